@@ -1,0 +1,195 @@
+"""Data: SAIL worlds and episodes (from `runtime dataset`), tokenizer, vocabulary, splits, world rules,
+rendered frames (from `runtime render`). Everything here mirrors runtime/src/{sail,world}.rs."""
+import json
+import os
+import re
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+MAPS = ["grid", "jelly", "l"]
+ACTIONS = ["MOVE", "LEFT", "RIGHT", "STOP"]
+MOVE, LEFT, RIGHT, STOP = range(4)
+HEADINGS = [0, 90, 180, 270]
+VIEWS = ["FRONT", "LEFT", "BACK", "RIGHT"]
+MAX_TOKENS = 64
+MAX_STEPS = 30
+TOKEN_RE = re.compile(r"[a-z0-9]+")
+
+
+def runtime_bin():
+    return Path(os.environ.get("SAILNAV_RUNTIME", ROOT / "target" / "release" / "runtime"))
+
+
+def data_dir():
+    d = Path(os.environ.get("SAILNAV_DATA", ROOT / "build" / "data"))
+    if not (d / "l.episodes.json").exists():
+        subprocess.run([str(runtime_bin()), "dataset", "--out", str(d)], check=True, cwd=ROOT)
+    return d
+
+
+# ---------------------------------------------------------------- tokenizer / vocabulary
+
+def ascii_lower(text):
+    return "".join(chr(ord(ch) + 32) if "A" <= ch <= "Z" else ch for ch in text)
+
+
+def tokenize(text):
+    """ASCII-lowercase, tokens = maximal runs of [a-z0-9]."""
+    return TOKEN_RE.findall(ascii_lower(text))
+
+
+class Vocab:
+    def __init__(self, words):
+        self.words = list(words)
+        assert self.words[0] == "<pad>" and self.words[1] == "<unk>"
+        self.index = {w: i for i, w in enumerate(self.words)}
+
+    @classmethod
+    def build(cls, texts):
+        ws = sorted({t for text in texts for t in tokenize(text)})
+        return cls(["<pad>", "<unk>"] + ws)
+
+    def encode(self, text):
+        ids = [self.index.get(t, 1) for t in tokenize(text)]
+        if not 0 < len(ids) <= MAX_TOKENS:
+            raise ValueError(f"instruction has {len(ids)} tokens (1..{MAX_TOKENS} allowed): {text!r}")
+        return ids
+
+    def __len__(self):
+        return len(self.words)
+
+    def to_json(self):
+        return {"pad": 0, "unk": 1, "words": self.words}
+
+    @classmethod
+    def from_json(cls, obj):
+        return cls(obj["words"])
+
+
+# ---------------------------------------------------------------- worlds
+
+class World:
+    def __init__(self, obj):
+        self.name = obj["name"]
+        self.nodes = [(n["x"], n["y"]) for n in obj["nodes"]]
+        self.items = [n["item"] for n in obj["nodes"]]
+        self.node_index = {p: i for i, p in enumerate(self.nodes)}
+        self.edges = set()
+        for e in obj["edges"]:
+            a, b = e["a"], e["b"]
+            self.edges.add((a, b))
+            self.edges.add((b, a))
+
+    def can_move(self, pose):
+        return self.ahead(pose) is not None
+
+    def ahead(self, pose):
+        x, y, h = pose
+        a = self.node_index.get((x, y))
+        if a is None:
+            return None
+        dx, dy = heading_delta(h)
+        b = self.node_index.get((x + dx, y + dy))
+        if b is None or (a, b) not in self.edges:
+            return None
+        return (x + dx, y + dy, h)
+
+    def step(self, pose, action):
+        x, y, h = pose
+        if (x, y) not in self.node_index:
+            raise ValueError(f"pose {pose} is not at a node")
+        if action == MOVE:
+            nxt = self.ahead(pose)
+            if nxt is None:
+                raise ValueError(f"MOVE from {pose}: no edge ahead")
+            return nxt
+        if action == LEFT:
+            return (x, y, (h + 270) % 360)
+        if action == RIGHT:
+            return (x, y, (h + 90) % 360)
+        return pose
+
+
+def heading_delta(h):
+    return {0: (0, -1), 90: (1, 0), 180: (0, 1), 270: (-1, 0)}[h % 360]
+
+
+def view_directions(heading):
+    """Absolute directions of FRONT, LEFT, BACK, RIGHT for a heading."""
+    return [heading % 360, (heading + 270) % 360, (heading + 180) % 360, (heading + 90) % 360]
+
+
+def load_worlds(d=None):
+    d = Path(d) if d else data_dir()
+    return {m: World(json.loads((d / f"{m}.world.json").read_text())) for m in MAPS}
+
+
+def load_episodes(d=None):
+    d = Path(d) if d else data_dir()
+    out = {}
+    for m in MAPS:
+        eps = json.loads((d / f"{m}.episodes.json").read_text())
+        for e in eps:
+            e["start_pose"] = (e["start"]["x"], e["start"]["y"], e["start"]["heading"])
+            e["goal_pose"] = (e["goal"]["x"], e["goal"]["y"], e["goal"]["heading"])
+            e["gold"] = [ACTIONS.index(a) for a in e["actions"]]
+        out[m] = eps
+    return out
+
+
+def gold_poses(world, ep):
+    """Pose before each gold action (len = len(gold))."""
+    poses, p = [], ep["start_pose"]
+    for a in ep["gold"]:
+        poses.append(p)
+        p = world.step(p, a)
+    return poses
+
+
+def splits(episodes, heldout):
+    """train = the two other maps; dev = first n//2 of heldout (file order); test = the rest."""
+    train = [e for m in MAPS if m != heldout for e in episodes[m]]
+    h = episodes[heldout]
+    n = len(h) // 2
+    return train, h[:n], h[n:]
+
+
+def success(final, goal):
+    return tuple(final) == tuple(goal)
+
+
+def position_success(final, goal):
+    return tuple(final[:2]) == tuple(goal[:2])
+
+
+# ---------------------------------------------------------------- frames
+
+def frames_dir(m, size=64):
+    return ROOT / "build" / "frames" / (m if size == 64 else f"{m}-{size}")
+
+
+def render(m, out, size=64, augment=0, seed=0):
+    cmd = [str(runtime_bin()), "render", "--map", m, "--out", str(out), "--size", str(size)]
+    if augment:
+        cmd += ["--augment", str(augment), "--seed", str(seed)]
+    subprocess.run(cmd, check=True, cwd=ROOT)
+
+
+def ensure_frames(m, size=64):
+    d = frames_dir(m, size)
+    if not (d / "labels.json").exists():
+        render(m, d, size)
+    return d
+
+
+def load_png(path):
+    from PIL import Image
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"), dtype=np.uint8)
+
+
+def load_labels(d):
+    return json.loads((Path(d) / "labels.json").read_text())

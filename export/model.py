@@ -1,0 +1,300 @@
+"""The whole model in one file (Unal, Can, Yemez 2019, section 2), nanoGPT style.
+
+Encoder : masked bidirectional LSTM, 100 per direction, over one-hot words. A one-hot word times W_ih is a
+          row lookup, so each direction's input projection (with its bias) is an Embedding of width 4*100;
+          this is exactly the one-hot LSTM. The recurrence is written out (no nn.LSTM) so training and the
+          exported ONNX graph run the same arithmetic; masking makes padding exact (padded positions keep
+          the state and emit zeros; the backward direction starts at the last real token).
+Decoder : LSTM cell (200) over x = v ⊕ heading ⊕ prev_action (language only: prev_action), global dot
+          attention scaled by 1/sqrt(N), ĥ = tanh(W_c [ctx; h]), log_softmax(W_o ĥ); next state (ĥ, c).
+Head    : FC over the four concatenated view features, 4F -> 500 ReLU -> 100.
+Backbone: compact CNN (plain 3x3 convs + ReLU + global average pool) or ResNet-18/152 (torchvision layout).
+"""
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+ENC_HIDDEN = 100
+DEC_HIDDEN = 200
+FC_HIDDEN = 500
+VISUAL = 100
+N_ACTIONS = 4
+MASK_NEG = 1.0e9
+
+
+def lstm_gates(gates, c):
+    n = gates.shape[-1] // 4  # a Python int at trace time: constant Slice ops in ONNX
+    i, f, g, o = gates[:, :n], gates[:, n:2 * n], gates[:, 2 * n:3 * n], gates[:, 3 * n:]
+    c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+    h_new = torch.sigmoid(o) * torch.tanh(c_new)
+    return h_new, c_new
+
+
+class Encoder(nn.Module):
+    def __init__(self, vocab_size, hidden=ENC_HIDDEN):
+        super().__init__()
+        self.hidden = hidden
+        self.in_f = nn.Embedding(vocab_size, 4 * hidden)  # = W_ih one-hot + b_ih, forward direction
+        self.in_b = nn.Embedding(vocab_size, 4 * hidden)
+        self.hh_f = nn.Linear(hidden, 4 * hidden, bias=False)
+        self.hh_b = nn.Linear(hidden, 4 * hidden, bias=False)
+        for emb in (self.in_f, self.in_b):
+            nn.init.uniform_(emb.weight, -1 / math.sqrt(hidden), 1 / math.sqrt(hidden))
+            with torch.no_grad():  # forget-gate bias 1 folded into the lookup rows
+                emb.weight[:, hidden:2 * hidden] += 1.0
+
+    def forward(self, tokens, mask):
+        """tokens [B,T] int64, mask [B,T] float (1 real, 0 pad; real tokens first).
+        Returns states [B,T,2H] (zeros at pads), h0 [B,2H], c0 [B,2H] = [fwd final; bwd final]."""
+        B, T = tokens.shape
+        H = self.hidden
+        xf, xb = self.in_f(tokens), self.in_b(tokens)
+        m = mask.unsqueeze(-1)
+        zeros = torch.zeros(B, H, dtype=xf.dtype, device=xf.device)
+        h, c = zeros, zeros
+        outs_f = []
+        for t in range(T):
+            hn, cn = lstm_gates(xf[:, t] + self.hh_f(h), c)
+            mt = m[:, t]
+            h = mt * hn + (1 - mt) * h
+            c = mt * cn + (1 - mt) * c
+            outs_f.append(mt * hn)
+        hf, cf = h, c
+        h, c = zeros, zeros
+        outs_b = [None] * T
+        for t in reversed(range(T)):
+            hn, cn = lstm_gates(xb[:, t] + self.hh_b(h), c)
+            mt = m[:, t]
+            h = mt * hn + (1 - mt) * h
+            c = mt * cn + (1 - mt) * c
+            outs_b[t] = mt * hn
+        states = torch.cat([torch.stack(outs_f, 1), torch.stack(outs_b, 1)], dim=-1)
+        return states, torch.cat([hf, h], -1), torch.cat([cf, c], -1)
+
+
+class Decoder(nn.Module):
+    def __init__(self, in_dim, hidden=DEC_HIDDEN, states=2 * ENC_HIDDEN, dropout=0.0):
+        super().__init__()
+        self.ih = nn.Linear(in_dim, 4 * hidden)
+        self.hh = nn.Linear(hidden, 4 * hidden, bias=False)
+        self.w_c = nn.Linear(states + hidden, hidden, bias=False)
+        self.w_o = nn.Linear(hidden, N_ACTIONS)
+        self.drop = nn.Dropout(dropout)
+        with torch.no_grad():
+            self.ih.bias[hidden:2 * hidden] += 1.0
+
+    def forward(self, states, mask, x, h, c):
+        """states [S,T,200] (S = 1 or B), mask [S,T], x [B,in], h/c [B,200].
+        Returns log_probs [B,4], h_out (= ĥ) [B,200], c_out [B,200], attention [B,T]."""
+        h_t, c_t = lstm_gates(self.ih(x) + self.hh(h), c)
+        n = mask.sum(dim=1, keepdim=True)                                # [S,1] number of real words
+        scores = torch.matmul(states, h_t.unsqueeze(2)).squeeze(2)        # [B,T]
+        scores = scores / torch.sqrt(n) - (1.0 - mask) * MASK_NEG
+        att = torch.softmax(scores, dim=-1)
+        ctx = torch.matmul(att.unsqueeze(1), states).squeeze(1)           # [B,200]
+        h_hat = torch.tanh(self.w_c(torch.cat([ctx, h_t], dim=-1)))
+        log_probs = torch.log_softmax(self.w_o(self.drop(h_hat)), dim=-1)
+        return log_probs, h_hat, c_t, att
+
+
+class Head(nn.Module):
+    def __init__(self, feat_dim, hidden=FC_HIDDEN, out=VISUAL):
+        super().__init__()
+        self.fc1 = nn.Linear(4 * feat_dim, hidden)
+        self.fc2 = nn.Linear(hidden, out)
+
+    def forward(self, u):
+        return self.fc2(F.relu(self.fc1(u)))
+
+
+class Navigator(nn.Module):
+    """kind 'vg' (visually grounded) or 'lo' (language only). Backbone is separate (frozen)."""
+
+    def __init__(self, kind, vocab_size, feat_dim=0, dropout=0.0):
+        super().__init__()
+        self.kind, self.feat_dim = kind, feat_dim
+        self.encoder = Encoder(vocab_size)
+        in_dim = VISUAL + 4 + 4 if kind == "vg" else 4
+        self.decoder = Decoder(in_dim, dropout=dropout)
+        self.head = Head(feat_dim) if kind == "vg" else None
+        self.drop = nn.Dropout(dropout)
+
+    def decoder_input(self, u, heading, prev_action):
+        if self.kind == "vg":
+            v = self.drop(self.head(u))
+            return torch.cat([v, heading, prev_action], dim=-1)
+        return prev_action
+
+    def teacher_forcing(self, tokens, mask, u, heading, prev_action):
+        """u [B,L,4F] (vg), heading/prev_action [B,L,4] -> log_probs [B,L,4]."""
+        states, h, c = self.encoder(tokens, mask)
+        states = self.drop(states)
+        out = []
+        for t in range(prev_action.shape[1]):
+            x = self.decoder_input(u[:, t] if u is not None else None, heading[:, t], prev_action[:, t])
+            lp, h, c, _ = self.decoder(states, mask, x, h, c)
+            out.append(lp)
+        return torch.stack(out, 1)
+
+
+# ---------------------------------------------------------------- backbones
+
+class CompactCNN(nn.Module):
+    """Plain 3x3 stride-2 convs + ReLU, global average pool. 64x64 -> 2x2 -> F."""
+
+    def __init__(self, channels=(16, 32, 64, 128, 128)):
+        super().__init__()
+        layers, cin = [], 3
+        for cout in channels:
+            layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.ReLU()]
+            cin = cout
+        self.features = nn.Sequential(*layers)
+        self.out_dim = cin
+
+    def forward(self, images):
+        return self.features(images).mean(dim=(2, 3))
+
+
+class BasicBlock(nn.Module):
+    expansion = 1
+
+    def __init__(self, cin, planes, stride=1, downsample=None):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, planes, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.downsample = downsample
+
+    def forward(self, x):
+        idt = x if self.downsample is None else self.downsample(x)
+        out = F.relu(self.bn1(self.conv1(x)))
+        return F.relu(self.bn2(self.conv2(out)) + idt)
+
+
+class Bottleneck(nn.Module):
+    expansion = 4
+
+    def __init__(self, cin, planes, stride=1, downsample=None):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, planes, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, stride, 1, bias=False)  # torchvision v1.5: stride here
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.conv3 = nn.Conv2d(planes, planes * 4, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(planes * 4)
+        self.downsample = downsample
+
+    def forward(self, x):
+        idt = x if self.downsample is None else self.downsample(x)
+        out = F.relu(self.bn1(self.conv1(x)))
+        out = F.relu(self.bn2(self.conv2(out)))
+        return F.relu(self.bn3(self.conv3(out)) + idt)
+
+
+RESNETS = {"resnet18": (BasicBlock, [2, 2, 2, 2]), "resnet152": (Bottleneck, [3, 8, 36, 3])}
+
+
+class ResNet(nn.Module):
+    """torchvision's ResNet layout (same state_dict keys); forward returns the pooled features
+    (the paper's 'output of the last pooling layer'), no fc."""
+
+    def __init__(self, arch):
+        super().__init__()
+        block, layers = RESNETS[arch]
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        self.cin = 64
+        self.layer1 = self._layer(block, 64, layers[0])
+        self.layer2 = self._layer(block, 128, layers[1], 2)
+        self.layer3 = self._layer(block, 256, layers[2], 2)
+        self.layer4 = self._layer(block, 512, layers[3], 2)
+        self.out_dim = 512 * block.expansion
+        for mod in self.modules():
+            if isinstance(mod, nn.Conv2d):
+                nn.init.kaiming_normal_(mod.weight, mode="fan_out", nonlinearity="relu")
+
+    def _layer(self, block, planes, n, stride=1):
+        down = None
+        if stride != 1 or self.cin != planes * block.expansion:
+            down = nn.Sequential(nn.Conv2d(self.cin, planes * block.expansion, 1, stride, bias=False),
+                                 nn.BatchNorm2d(planes * block.expansion))
+        layers = [block(self.cin, planes, stride, down)]
+        self.cin = planes * block.expansion
+        layers += [block(self.cin, planes) for _ in range(1, n)]
+        return nn.Sequential(*layers)
+
+    def load_torchvision(self, path):
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+        sd = {k: v for k, v in sd.items() if not k.startswith("fc.")}
+        self.load_state_dict(sd)
+
+    def forward(self, x):
+        x = self.maxpool(F.relu(self.bn1(self.conv1(x))))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return x.mean(dim=(2, 3))
+
+
+def fold_batchnorm(module):
+    """Fold every Conv2d followed by BatchNorm2d (eval statistics) into one Conv2d with bias, in place."""
+    for name, child in list(module.named_children()):
+        fold_batchnorm(child)
+    pairs = [("conv1", "bn1"), ("conv2", "bn2"), ("conv3", "bn3")]
+    for cn, bn in pairs:
+        conv, bnm = getattr(module, cn, None), getattr(module, bn, None)
+        if isinstance(conv, nn.Conv2d) and isinstance(bnm, nn.BatchNorm2d):
+            setattr(module, cn, _fuse(conv, bnm))
+            setattr(module, bn, nn.Identity())
+    if isinstance(module, nn.Sequential) and len(module) == 2 and isinstance(module[0], nn.Conv2d) \
+            and isinstance(module[1], nn.BatchNorm2d):
+        module[0] = _fuse(module[0], module[1])
+        module[1] = nn.Identity()
+    return module
+
+
+def _fuse(conv, bn):
+    fused = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                      bias=True)
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    with torch.no_grad():
+        fused.weight.copy_(conv.weight * scale.reshape(-1, 1, 1, 1))
+        b = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+        fused.bias.copy_((b - bn.running_mean) * scale + bn.bias)
+    return fused
+
+
+def make_backbone(arch):
+    return CompactCNN() if arch == "compact" else ResNet(arch)
+
+
+# ---------------------------------------------------------------- export wrappers (graph = contract)
+
+class EncoderGraph(nn.Module):
+    def __init__(self, encoder):
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(self, tokens):
+        mask = (tokens != 0).to(torch.float32)
+        return self.encoder(tokens, mask)
+
+
+class DecoderGraphVG(nn.Module):
+    def __init__(self, decoder):
+        super().__init__()
+        self.decoder = decoder
+
+    def forward(self, states, mask, v, heading, prev_action, h, c):
+        return self.decoder(states, mask, torch.cat([v, heading, prev_action], dim=-1), h, c)
+
+
+class DecoderGraphLO(nn.Module):
+    def __init__(self, decoder):
+        super().__init__()
+        self.decoder = decoder
+
+    def forward(self, states, mask, prev_action, h, c):
+        return self.decoder(states, mask, prev_action, h, c)
