@@ -86,7 +86,7 @@ def parity(module, path, feeds, tol=PARITY_TOL):
 
 
 def export_folder(out, name, kind, model, vocab, backbone=None, arch="compact", image=None, heldout=None,
-                  backbone_weights="", training=None, seed=0):
+                  backbone_weights="", training=None, seed=0, reference=None):
     """Writes out/{encoder,backbone,head,decoder}.onnx, vocab.json, training.json, manifest.json.
     Returns {graph: max parity diff}."""
     out = Path(out)
@@ -178,6 +178,9 @@ def export_folder(out, name, kind, model, vocab, backbone=None, arch="compact", 
         manifest["image"] = dict(image)
         manifest["backbone"] = {"arch": arch, "weights": backbone_weights}
     files = sorted(g["file"] for g in graphs.values()) + ["vocab.json", "training.json"]
+    if reference is not None:  # the PyTorch weights the fixtures are computed from (python -m export.fixtures)
+        torch.save(reference, out / "reference.pt")
+        files.append("reference.pt")
     manifest["files"] = {fn: sha256(out / fn) for fn in files}
     Path(out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return diffs
@@ -217,8 +220,14 @@ def export_checkpoint(ckpt_path, out):
     if ck["kind"] == "vg":
         backbone = make_backbone(ck["arch"])
         backbone.load_state_dict(ck["backbone"])
+    training = {k: v for k, v in ck["training"].items() if k != "history"}
+    training["history"] = [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in h.items()}
+                           for h in ck["training"].get("history", [])]
+    reference = {k: ck[k] for k in ("name", "kind", "heldout", "vocab", "feat_dim", "model", "arch", "backbone",
+                                    "image") if k in ck}
     return export_folder(out, ck["name"], ck["kind"], model, vocab, backbone, ck.get("arch", "compact"),
-                         ck.get("image"), ck["heldout"], ck.get("backbone_weights", ""), ck["training"])
+                         ck.get("image"), ck["heldout"], ck.get("backbone_weights", ""), training,
+                         reference=reference)
 
 
 def main():

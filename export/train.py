@@ -1,0 +1,451 @@
+"""Training: backbone pretraining on rendered frames (scene labels), navigation training by the paper's protocol.
+
+python -m export.train backbone --heldout jelly            # build/train/backbone-jelly.pt
+python -m export.train nav --kind vg --heldout jelly        # build/train/vg-jelly/{last,best}.pt, .log
+Adam (default parameters), gradient-norm clip 5, up to 100 epochs, best epoch by dev success (batched greedy),
+early stop after `--patience` epochs without dev improvement. CPU, seeded, deterministic, fixed threads.
+"""
+import argparse
+import json
+import math
+import os
+import subprocess
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from . import data
+from .beam import beam_search
+from .data import MAX_STEPS, MAX_TOKENS, MOVE, STOP
+from .model import CompactCNN, Navigator
+
+TRAIN_DIR = data.ROOT / "build" / "train"
+
+
+def set_seed(seed):
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    torch.use_deterministic_algorithms(True)
+
+
+def git_commit():
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=data.ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except Exception:
+        return "unknown"
+
+
+# ---------------------------------------------------------------- observations
+
+class Features:
+    """Backbone features per (map, node, absolute direction): table[map] [n_nodes, 4, F] (dir order 0,90,180,270)."""
+
+    def __init__(self, table, worlds):
+        self.table, self.worlds = table, worlds
+
+    def obs(self, m, pose):
+        x, y, h = pose
+        i = self.worlds[m].node_index[(x, y)]
+        return np.concatenate([self.table[m][i, d // 90] for d in data.view_directions(h)])
+
+
+def one_hot(i, n=4):
+    v = np.zeros(n, dtype=np.float32)
+    if i is not None:
+        v[i] = 1.0
+    return v
+
+
+def pad_tokens(ids, T=MAX_TOKENS):
+    t = np.zeros((1, T), dtype=np.int64)
+    t[0, :len(ids)] = ids
+    return t
+
+
+class Agent:
+    """A trained model + world + observations, exposing the beam's scorer (inference, B = live hypotheses)."""
+
+    def __init__(self, model, vocab, worlds, feats=None):
+        self.model, self.vocab, self.worlds, self.feats = model.eval(), vocab, worlds, feats
+
+    @torch.no_grad()
+    def encode(self, text):
+        tok = torch.from_numpy(pad_tokens(self.vocab.encode(text)))
+        mask = (tok != 0).float()
+        states, h0, c0 = self.model.encoder(tok, mask)
+        return states, mask, h0[0], c0[0]
+
+    @torch.no_grad()
+    def decode(self, m, states, mask, poses, prevs, hs, cs):
+        pa = torch.from_numpy(np.stack([one_hot(p) for p in prevs]))
+        if self.model.kind == "vg":
+            u = torch.from_numpy(np.stack([self.feats.obs(m, p) for p in poses]))
+            hd = torch.from_numpy(np.stack([one_hot(p[2] // 90) for p in poses]))
+            x = torch.cat([self.model.head(u), hd, pa], -1)
+        else:
+            x = pa
+        lp, h, c, _ = self.model.decoder(states, mask, x, torch.stack(hs), torch.stack(cs))
+        return lp.numpy(), list(h), list(c)
+
+    def run(self, ep, K):
+        m, w = ep["map"], self.worlds[ep["map"]]
+        states, mask, h0, c0 = self.encode(ep["text"])
+        score = lambda poses, prevs, hs, cs: self.decode(m, states, mask, poses, prevs, hs, cs)
+        hy = beam_search(score, w.can_move, w.step, ep["start_pose"], h0, c0, K=K)
+        return hy
+
+    def teacher(self, ep):
+        m, w = ep["map"], self.worlds[ep["map"]]
+        states, mask, h, c = self.encode(ep["text"])
+        out, prev = [], None
+        for pose, a in zip(data.gold_poses(w, ep), ep["gold"]):
+            lp, hs, cs = self.decode(m, states, mask, [pose], [prev], [h], [c])
+            h, c, prev = hs[0], cs[0], a
+            out.append(lp[0])
+        return out
+
+
+def evaluate(agent, eps, K):
+    ok = pos = 0
+    for ep in eps:
+        hy = agent.run(ep, K)
+        ok += data.success(hy.pose, ep["goal_pose"])
+        pos += data.position_success(hy.pose, ep["goal_pose"])
+    return {"success": ok / len(eps), "position_success": pos / len(eps), "n": len(eps)}
+
+
+# ---------------------------------------------------------------- batched tensors for training
+
+def encode_batch(vocab, eps, word_dropout=0.0, rng=None):
+    ids = [vocab.encode(e["text"]) for e in eps]
+    T = max(len(i) for i in ids)
+    tok = np.zeros((len(eps), T), dtype=np.int64)
+    for b, i in enumerate(ids):
+        tok[b, :len(i)] = i
+    if word_dropout > 0:
+        drop = (rng.random(tok.shape) < word_dropout) & (tok > 0)
+        tok[drop] = 1
+    tok = torch.from_numpy(tok)
+    return tok, (tok != 0).float()
+
+
+def step_batch(eps, worlds, feats, kind):
+    L = max(len(e["gold"]) for e in eps)
+    B = len(eps)
+    pa = np.zeros((B, L, 4), np.float32)
+    hd = np.zeros((B, L, 4), np.float32)
+    tgt = np.full((B, L), -100, np.int64)
+    u = np.zeros((B, L, 4 * feats.table[data.MAPS[0]].shape[-1]), np.float32) if kind == "vg" else None
+    for b, e in enumerate(eps):
+        poses = data.gold_poses(worlds[e["map"]], e)
+        for t, (p, a) in enumerate(zip(poses, e["gold"])):
+            tgt[b, t] = a
+            if t > 0:
+                pa[b, t, e["gold"][t - 1]] = 1
+            hd[b, t, p[2] // 90] = 1
+            if u is not None:
+                u[b, t] = feats.obs(e["map"], p)
+    return (torch.from_numpy(u) if u is not None else None), torch.from_numpy(hd), torch.from_numpy(pa), \
+        torch.from_numpy(tgt)
+
+
+@torch.no_grad()
+def batched_greedy(model, vocab, worlds, feats, eps):
+    """Greedy (K = 1) for many episodes at once: the same decisions as beam_search(K=1) up to float rounding
+    of batched matmuls. Used for model selection on dev each epoch."""
+    model.eval()
+    tok, mask = encode_batch(vocab, eps)
+    states, h, c = model.encoder(tok, mask)
+    B = len(eps)
+    poses = [e["start_pose"] for e in eps]
+    prev = torch.zeros(B, 4)
+    done = [False] * B
+    for _ in range(MAX_STEPS):
+        if model.kind == "vg":
+            u = torch.from_numpy(np.stack([feats.obs(e["map"], p) for e, p in zip(eps, poses)]))
+            hd = torch.from_numpy(np.stack([one_hot(p[2] // 90) for p in poses]))
+            x = torch.cat([model.head(u), hd, prev], -1)
+        else:
+            x = prev
+        lp, h, c, _ = model.decoder(states, mask, x, h, c)
+        legal = torch.tensor([[worlds[e["map"]].can_move(p), True, True, True] for e, p in zip(eps, poses)])
+        a = torch.where(legal, lp, torch.tensor(-math.inf)).argmax(-1).tolist()
+        prev = torch.zeros(B, 4)
+        for b in range(B):
+            if done[b]:
+                continue
+            prev[b, a[b]] = 1
+            if a[b] == STOP:
+                done[b] = True
+            else:
+                poses[b] = worlds[eps[b]["map"]].step(poses[b], a[b])
+        if all(done):
+            break
+    ok = sum(data.success(p, e["goal_pose"]) for p, e in zip(poses, eps))
+    pos = sum(data.position_success(p, e["goal_pose"]) for p, e in zip(poses, eps))
+    return ok / B, pos / B
+
+
+# ---------------------------------------------------------------- navigation training
+
+def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None):
+    tok, mask = encode_batch(vocab, eps, word_dropout, rng)
+    u, hd, pa, tgt = step_batch(eps, worlds, feats, model.kind)
+    lp = model.teacher_forcing(tok, mask, u, hd, pa)
+    return F.nll_loss(lp.reshape(-1, 4), tgt.reshape(-1), ignore_index=-100)
+
+
+def load_features(heldout, worlds):
+    p = TRAIN_DIR / f"features-{heldout}.npz"
+    z = np.load(p)
+    return Features({m: z[m] for m in data.MAPS}, worlds)
+
+
+def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=0.0, word_dropout=0.0,
+              name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False):
+    set_seed(seed)
+    name = name or f"{kind}-{heldout}"
+    out = Path(out_dir) / name
+    out.mkdir(parents=True, exist_ok=True)
+    log = log or out / "train.log"
+    episodes = data.load_episodes()
+    worlds = data.load_worlds()
+    train, dev, test = data.splits(episodes, heldout)
+    if max_train:
+        train, dev = train[:max_train], dev[:max_train]
+    vocab = data.Vocab.build(e["text"] for e in train)
+    for e in train + dev + test:
+        vocab.encode(e["text"])  # asserts 1..64 tokens
+    feats = load_features(heldout, worlds) if kind == "vg" else None
+    feat_dim = feats.table[data.MAPS[0]].shape[-1] if feats else 0
+    model = Navigator(kind, len(vocab), feat_dim, dropout=dropout)
+    opt = torch.optim.Adam(model.parameters())
+    rng = np.random.default_rng(seed)
+    state = {"epoch": 0, "best_dev": -1.0, "best_epoch": 0, "history": [], "wall": 0.0}
+    last = out / "last.pt"
+    if last.exists():
+        ck = torch.load(last, weights_only=False)
+        model.load_state_dict(ck["model"]); opt.load_state_dict(ck["opt"])
+        state = ck["state"]; rng.bit_generator.state = ck["rng"]; torch.set_rng_state(ck["torch_rng"])
+    def say(msg):
+        with open(log, "a") as f:
+            f.write(msg + "\n")
+        if not quiet:
+            print(msg, flush=True)
+    cfg = dict(kind=kind, heldout=heldout, epochs=epochs, patience=patience, batch=batch, seed=seed,
+               dropout=dropout, word_dropout=word_dropout, n_train=len(train), n_dev=len(dev), n_test=len(test))
+    if state["epoch"] == 0:
+        say(f"# {name} {json.dumps(cfg)}")
+    while state["epoch"] < epochs and state["epoch"] - state["best_epoch"] < patience:
+        t0 = time.time()
+        model.train()
+        order = rng.permutation(len(train))
+        tot, nb = 0.0, 0
+        for i in range(0, len(order), batch):
+            eps = [train[j] for j in order[i:i + batch]]
+            loss = nav_loss(model, vocab, worlds, feats, eps, word_dropout, rng)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            opt.step()
+            tot += loss.item(); nb += 1
+        dev_ok, dev_pos = batched_greedy(model, vocab, worlds, feats, dev)
+        state["epoch"] += 1
+        state["wall"] += time.time() - t0
+        state["history"].append({"epoch": state["epoch"], "loss": tot / nb, "dev_success": dev_ok,
+                                 "dev_position_success": dev_pos})
+        improved = dev_ok > state["best_dev"]
+        if improved:
+            state["best_dev"], state["best_epoch"] = dev_ok, state["epoch"]
+            torch.save({"model": model.state_dict(), "epoch": state["epoch"]}, out / "best.pt")
+        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "state": state,
+                    "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()}, last)
+        say(f"epoch {state['epoch']:3d} loss {tot / nb:.4f} dev {dev_ok:.4f} pos {dev_pos:.4f}"
+            f"{' *' if improved else ''} ({time.time() - t0:.1f}s)")
+    return model, vocab, worlds, feats, (train, dev, test), state, cfg, out
+
+
+def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, backbone_rec=None, quick=False):
+    """Load the best epoch, evaluate dev/test greedy + beam (spec implementation), write final checkpoint."""
+    train, dev, test = split
+    best = torch.load(out / "best.pt", weights_only=False)
+    model.load_state_dict(best["model"])
+    agent = Agent(model, vocab, worlds, feats)
+    res = {}
+    for sname, eps in (("dev", dev), ("test", test)):
+        for K, kname in ((1, "greedy"), (10, "beam")):
+            res[f"{sname}_{kname}"] = evaluate(agent, eps, K)
+    training = {
+        "name": f"{kind}-{heldout}", "kind": kind, "heldout": heldout,
+        "maps": [m for m in data.MAPS if m != heldout], "config": cfg,
+        "best_epoch": state["best_epoch"], "epochs_run": state["epoch"], "seed": cfg["seed"],
+        "selection": "dev success (position+heading) of batched greedy decoding, evaluated after every epoch",
+        "results": res, "wall_time_seconds": round(state["wall"], 1),
+        "commit": git_commit(), "date": datetime.now(timezone.utc).strftime("%Y-%m-%d"),
+        "history": state["history"],
+    }
+    if backbone_rec:
+        training["backbone"] = backbone_rec
+    ck = {"name": f"{kind}-{heldout}", "kind": kind, "heldout": heldout, "vocab": vocab.words,
+          "feat_dim": model.feat_dim, "model": model.state_dict(), "training": training}
+    if kind == "vg":
+        bb = torch.load(TRAIN_DIR / f"backbone-{heldout}.pt", weights_only=False)
+        ck.update(arch="compact", backbone=bb["model"], image=bb["image"], backbone_weights=bb["weights"])
+        training["backbone"] = bb["record"]
+    torch.save(ck, out / "final.pt")
+    (out / "results.json").write_text(json.dumps(training, indent=1))
+    return training
+
+
+# ---------------------------------------------------------------- backbone pretraining
+
+LABEL_HEADS = ["floor_ahead", "wall_ahead", "item_here", "item_ahead", "floor_ahead2", "item_ahead2",
+               "continues", "open_left", "open_right", "steps_to_wall"]
+FLOORS = ["blue", "brick", "concrete", "flower", "grass", "gravel", "wood", "yellow"]
+WALLS = ["butterfly", "fish", "tower"]
+ITEMS = ["", "barstool", "chair", "easel", "hatrack", "lamp", "sofa"]
+MAX_WALL_STEPS = 4
+
+
+def label_classes(head):
+    """Class list per head; index 0 = null (absent) where the label can be null."""
+    if head in ("floor_ahead", "floor_ahead2"):
+        return [None] + FLOORS
+    if head == "wall_ahead":
+        return [None] + WALLS
+    if head in ("item_ahead", "item_ahead2"):
+        return [None] + ITEMS
+    if head == "item_here":
+        return ITEMS
+    if head in ("continues", "open_left", "open_right"):
+        return [False, True]
+    return list(range(MAX_WALL_STEPS + 1))
+
+
+def label_index(head, value):
+    if head == "steps_to_wall":
+        return min(int(value), MAX_WALL_STEPS)
+    if head in ("item_here", "item_ahead", "item_ahead2") and value == "empty":
+        value = ""
+    if isinstance(value, str):
+        value = value.lower()
+    return label_classes(head).index(value)
+
+
+def load_frames(d):
+    lab = data.load_labels(d)
+    imgs = np.stack([data.load_png(Path(d) / v["file"]) for v in lab["views"]])
+    ys = np.array([[label_index(h, v["label"][h]) for h in LABEL_HEADS] for v in lab["views"]], np.int64)
+    return imgs, ys, lab
+
+
+def normalise(imgs, mean, std):
+    x = imgs.astype(np.float32) * np.float32(1.0 / 255.0)
+    x = (x - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+    return np.ascontiguousarray(x.transpose(0, 3, 1, 2))
+
+
+def pretrain_backbone(heldout, augment=2000, epochs=30, seed=0, batch=64):
+    """Multi-head scene-label classification on node + augmented frames of the two training maps only."""
+    set_seed(seed)
+    t0 = time.time()
+    maps = [m for m in data.MAPS if m != heldout]
+    X, Y = [], []
+    for m in maps:
+        d = data.ensure_frames(m)
+        aug = data.ROOT / "build" / "frames" / f"{m}-aug{augment}"
+        if not (aug / "labels.json").exists():
+            data.render(m, aug, 64, augment, seed=1 + data.MAPS.index(m))
+        for dd in (d, aug):
+            x, y, _ = load_frames(dd)
+            X.append(x); Y.append(y)
+    X, Y = np.concatenate(X), np.concatenate(Y)
+    mean = (X.reshape(-1, 3).mean(0) / 255.0).round(4).tolist()
+    std = (X.reshape(-1, 3).astype(np.float32).std(0) / 255.0).round(4).tolist()
+    Xn = torch.from_numpy(normalise(X, mean, std))
+    Yt = torch.from_numpy(Y)
+    net = CompactCNN()
+    heads = torch.nn.ModuleList([torch.nn.Linear(net.out_dim, len(label_classes(h))) for h in LABEL_HEADS])
+    opt = torch.optim.Adam(list(net.parameters()) + list(heads.parameters()), lr=2e-3)
+    g = torch.Generator().manual_seed(seed)
+    log = TRAIN_DIR / f"backbone-{heldout}.log"
+    n = len(Xn)
+    for ep in range(epochs):
+        perm = torch.randperm(n, generator=g)
+        tot = 0.0
+        for i in range(0, n, batch):
+            idx = perm[i:i + batch]
+            f = net(Xn[idx])
+            loss = sum(F.cross_entropy(hd(f), Yt[idx, k]) for k, hd in enumerate(heads))
+            opt.zero_grad(); loss.backward(); opt.step()
+            tot += loss.item() * len(idx)
+        with torch.no_grad():
+            acc = [(hd(net(Xn[:2000])).argmax(-1) == Yt[:2000, k]).float().mean().item() for k, hd in enumerate(heads)]
+        with open(log, "a") as fh:
+            fh.write(f"epoch {ep + 1} loss {tot / n:.4f} acc " + " ".join(f"{a:.3f}" for a in acc) + "\n")
+    # held-out map accuracy (reported only, never used for training or selection)
+    xh, yh, _ = load_frames(data.ensure_frames(heldout))
+    with torch.no_grad():
+        fh_ = net(torch.from_numpy(normalise(xh, mean, std)))
+        acc_h = {h: round((heads[k](fh_).argmax(-1) == torch.from_numpy(yh[:, k])).float().mean().item(), 4)
+                 for k, h in enumerate(LABEL_HEADS)}
+        ft = net(Xn)
+        acc_t = {h: round((heads[k](ft).argmax(-1) == Yt[:, k]).float().mean().item(), 4)
+                 for k, h in enumerate(LABEL_HEADS)}
+    image = {"height": 64, "width": 64, "layout": "NCHW", "scale": 1.0 / 255.0, "mean": mean, "std": std}
+    record = {"arch": "compact", "maps": maps, "frames": int(n), "augment_per_map": augment, "epochs": epochs,
+              "seed": seed, "train_accuracy": acc_t, "heldout_node_frame_accuracy": acc_h,
+              "wall_time_seconds": round(time.time() - t0, 1)}
+    weights = f"pretrained on rendered frames of maps {', '.join(maps)}; frozen"
+    torch.save({"model": net.state_dict(), "image": image, "record": record, "weights": weights},
+               TRAIN_DIR / f"backbone-{heldout}.pt")
+    # feature table for every map (node frames, 4 absolute directions)
+    net.eval()
+    table = {}
+    worlds = data.load_worlds()
+    for m in data.MAPS:
+        x, _, lab = load_frames(data.ensure_frames(m))
+        with torch.no_grad():
+            f = net(torch.from_numpy(normalise(x, mean, std))).numpy()
+        w = worlds[m]
+        t = np.zeros((len(w.nodes), 4, f.shape[1]), np.float32)
+        for v, fv in zip(lab["views"], f):
+            t[w.node_index[tuple(v["node"])], v["direction"] // 90] = fv
+        table[m] = t
+    np.savez(TRAIN_DIR / f"features-{heldout}.npz", **table)
+    return record
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("what", choices=["backbone", "nav"])
+    ap.add_argument("--kind", choices=["vg", "lo"], default="vg")
+    ap.add_argument("--heldout", choices=data.MAPS, required=True)
+    ap.add_argument("--epochs", type=int, default=100)
+    ap.add_argument("--patience", type=int, default=15)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--dropout", type=float, default=0.0)
+    ap.add_argument("--word-dropout", type=float, default=0.0)
+    ap.add_argument("--name")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--augment", type=int, default=2000)
+    ap.add_argument("--bb-epochs", type=int, default=30)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    TRAIN_DIR.mkdir(parents=True, exist_ok=True)
+    if a.what == "backbone":
+        print(json.dumps(pretrain_backbone(a.heldout, a.augment, a.bb_epochs), indent=1))
+        return
+    r = train_nav(a.kind, a.heldout, a.epochs, a.patience, a.batch, a.seed, a.dropout, a.word_dropout, a.name)
+    tr = finish(a.kind, a.heldout, *r)
+    print(json.dumps(tr["results"], indent=1))
+
+
+if __name__ == "__main__":
+    main()
