@@ -69,8 +69,9 @@ def graph_spec(m, fname):
     return {"file": fname, "inputs": io(m.graph.input), "outputs": io(m.graph.output)}
 
 
-def parity(module, path, feeds, tol=PARITY_TOL):
-    """Run PyTorch and onnxruntime on the same inputs; return max abs difference (asserts <= tol)."""
+def parity(module, path, feeds, tol=PARITY_TOL, relative=False):
+    """Run PyTorch and onnxruntime on the same inputs; return max abs difference (asserts <= tol, or
+    <= tol * max(1, max |reference|) when relative: random-weight ResNets have huge activations)."""
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     names = [i.name for i in sess.get_inputs()]
     with torch.no_grad():
@@ -80,7 +81,8 @@ def parity(module, path, feeds, tol=PARITY_TOL):
     worst = 0.0
     for r, g in zip(ref, got):
         assert r.shape == g.shape, (path, r.shape, g.shape)
-        worst = max(worst, float(np.max(np.abs(r.numpy() - g))) if g.size else 0.0)
+        d = float(np.max(np.abs(r.numpy() - g))) if g.size else 0.0
+        worst = max(worst, d / max(1.0, float(np.max(np.abs(g)))) if relative else d)
     assert worst <= tol, f"{path.name}: onnxruntime differs from PyTorch by {worst:g} > {tol:g}"
     return worst
 
@@ -124,7 +126,7 @@ def export_folder(out, name, kind, model, vocab, backbone=None, arch="compact", 
                     shapes={"images": [4, 3, H, W], "features": [4, feat_dim]})
         graphs["backbone"] = graph_spec(m, "backbone.onnx")
         diffs["backbone"] = parity(bb, out / "backbone.onnx", {"images": imgs},
-                                   tol=PARITY_TOL if arch == "compact" else 1e-3)
+                                   relative=arch != "compact")
         head = model.head.eval()
         u = rng.standard_normal((B, 4 * feat_dim)).astype(np.float32)
         m = _export(head, (torch.from_numpy(u),), out / "head.onnx", ["u"], ["v"], dynamic=["u", "v"],

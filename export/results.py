@@ -1,0 +1,81 @@
+"""Writes export/RESULTS.md (Table 1 layout) from models/<kind>-<map>/training.json.
+
+python -m export.results
+"""
+import json
+from pathlib import Path
+
+from . import data
+
+PAPER = {"lo": 60.50, "vg": 65.45}
+NAMES = {"lo": "Language only", "vg": "Visually grounded"}
+
+
+def load(models):
+    out = {}
+    for kind in ("lo", "vg"):
+        for m in data.MAPS:
+            p = Path(models) / f"{kind}-{m}" / "training.json"
+            if p.exists():
+                out[(kind, m)] = json.loads(p.read_text())
+    return out
+
+
+def pct(x):
+    return f"{100 * x:.2f}"
+
+
+def table(recs):
+    lines = []
+    for metric, title in (("success", "position + heading (the paper's metric)"),
+                          ("position_success", "position only")):
+        lines += [f"### Test success, {title}", "",
+                  "| model | decoding | paper (avg) | grid | jelly | l | **ours (avg)** | ours − paper |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for kind in ("lo", "vg"):
+            for dec in ("greedy", "beam"):
+                vals = [recs[(kind, m)]["results"][f"test_{dec}"][metric] if (kind, m) in recs else None
+                        for m in data.MAPS]
+                have = [v for v in vals if v is not None]
+                avg = sum(have) / len(have) if len(have) == 3 else None
+                paper = f"{PAPER[kind]:.2f}" if metric == "success" and dec == "beam" else "—"
+                delta = f"{100 * avg - PAPER[kind]:+.2f}" if avg is not None and metric == "success" else "—"
+                label = "greedy (K=1)" if dec == "greedy" else "beam (K=10)"
+                lines.append(f"| {NAMES[kind]} | {label} | {paper} | " +
+                             " | ".join(pct(v) if v is not None else "n/a" for v in vals) +
+                             f" | **{pct(avg) if avg is not None else 'n/a'}** | {delta} |")
+        lines.append("")
+    return lines
+
+
+def dev_table(recs):
+    lines = ["### Dev success (model selection half), position + heading", "",
+             "| model | decoding | grid | jelly | l | avg |", "|---|---|---|---|---|---|"]
+    for kind in ("lo", "vg"):
+        for dec in ("greedy", "beam"):
+            vals = [recs[(kind, m)]["results"][f"dev_{dec}"]["success"] if (kind, m) in recs else None
+                    for m in data.MAPS]
+            avg = sum(vals) / 3 if all(v is not None for v in vals) else None
+            lines.append(f"| {NAMES[kind]} | {dec} | " + " | ".join(pct(v) if v is not None else "n/a" for v in vals)
+                         + f" | {pct(avg) if avg is not None else 'n/a'} |")
+    lines.append("")
+    lines += ["### Training runs", "", "| model | best epoch | epochs run | wall time (s) | config |",
+              "|---|---|---|---|---|"]
+    for (kind, m), r in sorted(recs.items()):
+        c = r["config"]
+        lines.append(f"| {kind}-{m} | {r['best_epoch']} | {r['epochs_run']} | {r['wall_time_seconds']} | "
+                     f"batch {c['batch']}, dropout {c['dropout']}, word dropout {c['word_dropout']}, "
+                     f"patience {c['patience']}, seed {c['seed']} |")
+    lines.append("")
+    return lines
+
+
+def main(models=data.ROOT / "models", out=data.ROOT / "export" / "RESULTS.md", preamble=None):
+    recs = load(models)
+    head = Path(out).read_text().split("<!-- table -->")[0] if Path(out).exists() else "# Results\n\n"
+    body = ["<!-- table -->", ""] + table(recs) + dev_table(recs)
+    Path(out).write_text(head + "\n".join(body))
+
+
+if __name__ == "__main__":
+    main()
