@@ -7,3 +7,14 @@
 pub mod sail;
 pub mod world;
 pub mod dataset;
+pub mod tokenizer;
+pub mod model;
+pub mod beam;
+pub mod observe;
+pub mod atlas;
+pub mod navigator;
+pub mod probe;
+pub mod render;
+pub mod draw;
+pub mod eval;
+pub mod report;

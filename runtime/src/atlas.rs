@@ -1,0 +1,115 @@
+//! Backbone features of every (node, absolute direction) of a known map, computed once from
+//! the rendered frames: the observation of imagined poses in the beam, and a fast observer for
+//! evaluation (identical to rendering each step, since the renderer is deterministic).
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::{bail, ensure, Context, Result};
+
+use crate::model::Model;
+use crate::observe::{view_directions, Observation, Observer};
+use crate::sail::Map;
+use crate::world::{Pose, HEADINGS};
+
+const MAGIC: &[u8; 8] = b"SNATLAS1";
+
+pub struct Atlas {
+    pub map: String,
+    /// sha256 of the backbone graph the features come from.
+    pub backbone_sha256: String,
+    pub feature: usize,
+    index: HashMap<(i32, i32), usize>,
+    /// nodes × 4 directions (0, 90, 180, 270) × F.
+    data: Vec<f32>,
+    buf: Vec<f32>,
+}
+
+impl Atlas {
+    /// Renders every node × direction of `map` at the model's image size and runs the backbone.
+    pub fn build(model: &mut Model, map: &Map) -> Result<Atlas> {
+        let img = model.image().context("a language-only model needs no atlas")?.clone();
+        ensure!(img.height == img.width, "the renderer makes square frames; the model wants {}x{}", img.width, img.height);
+        let f = model.feature_width();
+        let n = img.height * img.width * 3;
+        // One frame per node and direction, rendered in parallel; the backbone then takes
+        // them four at a time.
+        let frames: Vec<Vec<u8>> = {
+            use rayon::prelude::*;
+            let jobs: Vec<(usize, u16)> = (0..map.nodes.len()).flat_map(|i| HEADINGS.map(|d| (i, d))).collect();
+            jobs.par_iter().map(|&(i, d)| crate::render::render_node_direction(map, map.nodes[i].x, map.nodes[i].y, d, img.width as u32)).collect()
+        };
+        let mut data = vec![0.0; map.nodes.len() * 4 * f];
+        let mut set = vec![0u8; 4 * n];
+        for i in 0..map.nodes.len() {
+            for d in 0..4 {
+                set[d * n..(d + 1) * n].copy_from_slice(&frames[i * 4 + d]);
+            }
+            model.backbone_features(&set, &mut data[i * 4 * f..(i + 1) * 4 * f])?;
+        }
+        let backbone = &model.manifest.graphs["backbone"].file;
+        Ok(Atlas::from_parts(map, model.manifest.files[backbone].clone(), f, data))
+    }
+
+    fn from_parts(map: &Map, backbone_sha256: String, feature: usize, data: Vec<f32>) -> Atlas {
+        let index = map.nodes.iter().enumerate().map(|(i, n)| ((n.x, n.y), i)).collect();
+        Atlas { map: map.name.to_string(), backbone_sha256, feature, index, data, buf: vec![0.0; 4 * feature] }
+    }
+
+    /// Features of one view: node (x, y) looking in an absolute direction.
+    pub fn view(&self, x: i32, y: i32, direction: u16) -> Option<&[f32]> {
+        let i = *self.index.get(&(x, y))?;
+        let d = (direction / 90) as usize;
+        let f = self.feature;
+        Some(&self.data[(i * 4 + d) * f..(i * 4 + d + 1) * f])
+    }
+
+    /// Writes the atlas: magic, a JSON header line, then little-endian f32 data.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let header = serde_json::json!({"map": self.map, "backbone_sha256": self.backbone_sha256, "feature": self.feature, "nodes": self.index.len()});
+        let mut out = Vec::with_capacity(self.data.len() * 4 + 256);
+        out.extend_from_slice(MAGIC);
+        writeln!(out, "{header}")?;
+        for v in &self.data {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        std::fs::write(path, out).with_context(|| format!("cannot write {}", path.display()))
+    }
+
+    /// Reads an atlas written by `save`, refusing one made for another map or backbone.
+    pub fn load(path: &Path, model: &Model, map: &Map) -> Result<Atlas> {
+        let bytes = std::fs::read(path).with_context(|| format!("cannot read atlas {}", path.display()))?;
+        let what = |w: &str| anyhow::anyhow!("{}: {w} (rebuild it with `runtime atlas`)", path.display());
+        if !bytes.starts_with(MAGIC) {
+            return Err(what("not a sailnav atlas"));
+        }
+        let nl = bytes.iter().position(|&b| b == b'\n').ok_or_else(|| what("no header"))?;
+        let header: serde_json::Value = serde_json::from_slice(&bytes[MAGIC.len()..nl]).map_err(|_| what("malformed header"))?;
+        let backbone = model.manifest.graphs.get("backbone").map(|g| &g.file).context("a language-only model needs no atlas")?;
+        if header["map"] != map.name {
+            return Err(what(&format!("made for map {}, not {}", header["map"], map.name)));
+        }
+        if header["backbone_sha256"] != model.manifest.files[backbone].as_str() {
+            return Err(what(&format!("made with another backbone than {}'s", model.manifest.name)));
+        }
+        let f = model.feature_width();
+        let data: Vec<f32> = bytes[nl + 1..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        if data.len() != map.nodes.len() * 4 * f {
+            bail!(what(&format!("holds {} values, expected {} nodes x 4 x {f}", data.len(), map.nodes.len())));
+        }
+        Ok(Atlas::from_parts(map, model.manifest.files[backbone].clone(), f, data))
+    }
+}
+
+impl Observer for Atlas {
+    fn observe(&mut self, pose: Pose) -> Result<Observation<'_>> {
+        let f = self.feature;
+        for (v, dir) in view_directions(pose.heading).into_iter().enumerate() {
+            let i = *self.index.get(&(pose.x, pose.y)).with_context(|| format!("pose {pose} is not a node of map {}", self.map))?;
+            let d = (dir / 90) as usize;
+            self.buf[v * f..(v + 1) * f].copy_from_slice(&self.data[(i * 4 + d) * f..(i * 4 + d + 1) * f]);
+        }
+        Ok(Observation::Features(&self.buf))
+    }
+}

@@ -1,0 +1,190 @@
+//! The bounded beam of DESIGN.md, in fixed memory: heapless containers sized by `MAX_BEAM`
+//! hypotheses and `MAX_STEPS` actions. K = 1 is greedy decoding.
+//!
+//! The same spec is implemented in `export/beam.py`; fixtures demand identical answers.
+
+use std::cmp::Ordering;
+
+use anyhow::Result;
+use heapless::Vec as HVec;
+
+use crate::sail::Map;
+use crate::world::{self, Action, Pose};
+
+/// Capacity of the beam: the widest beam a model can be loaded with.
+pub const MAX_BEAM: usize = 16;
+/// Capacity of an action sequence (the contract's max steps is 30).
+pub const MAX_STEPS: usize = 32;
+
+pub type Actions = HVec<Action, MAX_STEPS>;
+
+/// One hypothesis. Its recurrent state lives in the scorer, in the row of its beam index.
+#[derive(Clone, Debug)]
+pub struct Hyp {
+    pub pose: Pose,
+    pub prev: Option<Action>,
+    /// Summed log-probability of `actions`.
+    pub score: f64,
+    pub actions: Actions,
+    pub finished: bool,
+}
+
+/// What the beam knows of the world: the map (MOVE needs an edge ahead) or nothing (a robot
+/// without a world model: MOVE is always allowed and the position is dead-reckoned).
+#[derive(Clone, Copy)]
+pub enum World<'a> {
+    Known(&'a Map),
+    Unknown,
+}
+
+impl World<'_> {
+    pub fn can_move(&self, pose: Pose) -> bool {
+        match self {
+            World::Known(map) => world::can_move(map, pose),
+            World::Unknown => true,
+        }
+    }
+
+    pub fn step(&self, pose: Pose, action: Action) -> Pose {
+        match self {
+            World::Known(map) => world::step(map, pose, action).expect("MOVE is masked where illegal"),
+            World::Unknown => match action {
+                Action::Move => {
+                    let (dx, dy) = world::heading_delta(pose.heading);
+                    Pose::new(pose.x + dx, pose.y + dy, pose.heading)
+                }
+                Action::Left => Pose::new(pose.x, pose.y, (pose.heading + 270) % 360),
+                Action::Right => Pose::new(pose.x, pose.y, (pose.heading + 90) % 360),
+                Action::Stop => pose,
+            },
+        }
+    }
+}
+
+/// The model side of the beam: scores hypotheses and keeps their recurrent states.
+pub trait Scorer {
+    /// Writes the log-probabilities (MOVE, LEFT, RIGHT, STOP) of every unfinished hypothesis of
+    /// `beam` into `out[i]` (`i` = beam index), given each one's own pose.
+    fn score(&mut self, beam: &[Hyp], out: &mut [[f32; 4]]) -> Result<()>;
+    /// The next beam: row `j` takes the state the last `score` produced for old index
+    /// `parents[j]`.
+    fn reorder(&mut self, parents: &[usize]);
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Candidate {
+    score: f64,
+    /// Position in the candidate walk: hypothesis index first, then action order; the tie-break.
+    order: u16,
+    parent: u8,
+    action: Option<Action>,
+}
+
+/// The beam's containers, allocated once.
+pub struct Beam {
+    pub width: usize,
+    pub max_steps: usize,
+    hyps: HVec<Hyp, MAX_BEAM>,
+    next: HVec<Hyp, MAX_BEAM>,
+    candidates: HVec<Candidate, { 4 * MAX_BEAM }>,
+    parents: HVec<usize, MAX_BEAM>,
+    log_probs: [[f32; 4]; MAX_BEAM],
+    rounds: usize,
+}
+
+impl Beam {
+    pub fn new(width: usize, max_steps: usize) -> Beam {
+        assert!((1..=MAX_BEAM).contains(&width), "beam width {width} is outside 1..={MAX_BEAM}");
+        assert!((1..=MAX_STEPS).contains(&max_steps), "max steps {max_steps} is outside 1..={MAX_STEPS}");
+        Beam {
+            width,
+            max_steps,
+            hyps: HVec::new(),
+            next: HVec::new(),
+            candidates: HVec::new(),
+            parents: HVec::new(),
+            log_probs: [[0.0; 4]; MAX_BEAM],
+            rounds: 0,
+        }
+    }
+
+    /// Starts over with one hypothesis at `start`.
+    pub fn reset(&mut self, start: Pose) {
+        self.hyps.clear();
+        let _ = self.hyps.push(Hyp { pose: start, prev: None, score: 0.0, actions: HVec::new(), finished: false });
+        self.rounds = 0;
+    }
+
+    pub fn hyps(&self) -> &[Hyp] {
+        &self.hyps
+    }
+
+    pub fn rounds(&self) -> usize {
+        self.rounds
+    }
+
+    /// The log-probabilities the last round scored, by the beam index of that round.
+    pub fn last_log_probs(&self) -> &[[f32; 4]] {
+        &self.log_probs[..self.parents.len().max(1)]
+    }
+
+    pub fn done(&self) -> bool {
+        self.rounds >= self.max_steps || self.hyps.iter().all(|h| h.finished)
+    }
+
+    /// One round: score, expand, keep the K best. Returns whether the search is over.
+    pub fn round(&mut self, scorer: &mut dyn Scorer, world: World) -> Result<bool> {
+        if self.done() {
+            return Ok(true);
+        }
+        scorer.score(&self.hyps, &mut self.log_probs[..self.hyps.len()])?;
+        self.candidates.clear();
+        let mut order = 0u16;
+        for (i, h) in self.hyps.iter().enumerate() {
+            if h.finished {
+                let _ = self.candidates.push(Candidate { score: h.score, order, parent: i as u8, action: None });
+                order += 4;
+                continue;
+            }
+            let legal_move = world.can_move(h.pose);
+            for a in Action::ALL {
+                if a != Action::Move || legal_move {
+                    let score = h.score + self.log_probs[i][a.index()] as f64;
+                    let _ = self.candidates.push(Candidate { score, order: order + a.index() as u16, parent: i as u8, action: Some(a) });
+                }
+            }
+            order += 4;
+        }
+        // An unstable sort on a total key is a stable sort by score, and needs no buffer.
+        self.candidates.sort_unstable_by(|a, b| match b.score.total_cmp(&a.score) {
+            Ordering::Equal => a.order.cmp(&b.order),
+            o => o,
+        });
+        self.candidates.truncate(self.width);
+        self.next.clear();
+        self.parents.clear();
+        for c in &self.candidates {
+            let parent = &self.hyps[c.parent as usize];
+            let hyp = match c.action {
+                None => parent.clone(),
+                Some(a) => {
+                    let mut actions = parent.actions.clone();
+                    let _ = actions.push(a);
+                    Hyp { pose: world.step(parent.pose, a), prev: Some(a), score: c.score, actions, finished: a == Action::Stop }
+                }
+            };
+            let _ = self.next.push(hyp);
+            let _ = self.parents.push(c.parent as usize);
+        }
+        scorer.reorder(&self.parents);
+        std::mem::swap(&mut self.hyps, &mut self.next);
+        self.rounds += 1;
+        Ok(self.done())
+    }
+
+    /// The answer: the best finished hypothesis, else the best unfinished one. The beam is kept
+    /// sorted, so that is the first finished one, else the first.
+    pub fn answer(&self) -> &Hyp {
+        self.hyps.iter().find(|h| h.finished).unwrap_or(&self.hyps[0])
+    }
+}

@@ -1,0 +1,434 @@
+//! A model folder (`models/<name>/`): its manifest, checked against the files and the graphs,
+//! and the four graphs planned by tract once, at load, with concrete shapes.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, ensure, Context, Result};
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+use tract_onnx::prelude::*;
+
+use crate::tokenizer::Vocab;
+
+pub const FORMAT: &str = "sailnav-model/1";
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kind {
+    /// Visually grounded: backbone + head feed the decoder.
+    Vg,
+    /// Language only: the decoder sees the previous action and nothing else.
+    Lo,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(untagged)]
+pub enum Dim {
+    Fixed(usize),
+    /// A symbolic axis; only "B" (the batch = beam width) is allowed.
+    Symbol(String),
+}
+
+#[derive(Clone, Debug, Deserialize)]
+pub struct TensorSpec {
+    pub dtype: String,
+    pub shape: Vec<Dim>,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+pub struct GraphSpec {
+    pub file: String,
+    /// In graph order (serde_json keeps the file's key order).
+    pub inputs: serde_json::Map<String, serde_json::Value>,
+    pub outputs: serde_json::Map<String, serde_json::Value>,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+pub struct TokenizerSpec {
+    pub lowercase: String,
+    pub token: String,
+    pub vocab: String,
+    pub pad_id: u32,
+    pub unk_id: u32,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+pub struct Dims {
+    pub encoder_hidden: usize,
+    pub decoder_hidden: usize,
+    pub states: usize,
+    #[serde(default)]
+    pub feature: usize,
+    #[serde(default)]
+    pub visual: usize,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+pub struct ImageSpec {
+    pub height: usize,
+    pub width: usize,
+    pub layout: String,
+    pub scale: f32,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+#[derive(Clone, Debug, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub name: String,
+    pub kind: Kind,
+    #[serde(default)]
+    pub heldout: Option<String>,
+    pub actions: Vec<String>,
+    pub headings: Vec<u16>,
+    #[serde(default)]
+    pub views: Vec<String>,
+    pub tokenizer: TokenizerSpec,
+    pub max_tokens: usize,
+    pub max_steps: usize,
+    pub beam_width: usize,
+    pub dims: Dims,
+    #[serde(default)]
+    pub image: Option<ImageSpec>,
+    #[serde(default)]
+    pub backbone: Option<serde_json::Value>,
+    pub graphs: BTreeMap<String, GraphSpec>,
+    pub files: BTreeMap<String, String>,
+    #[serde(default)]
+    pub training: Option<String>,
+}
+
+/// A manifest problem, naming the file and the field.
+fn bad(file: &Path, field: &str, what: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::anyhow!("{}: field {field}: {what}", file.display())
+}
+
+impl Manifest {
+    pub fn load(dir: &Path) -> Result<Manifest> {
+        let path = dir.join("manifest.json");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {} (is {} a model folder? models/ holds one per model)", path.display(), dir.display()))?;
+        let m: Manifest = serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a sailnav manifest: {e}", path.display()))?;
+        m.check(&path)?;
+        Ok(m)
+    }
+
+    /// Checks the fixed conventions of the contract; graphs are checked against their files
+    /// at load.
+    fn check(&self, path: &Path) -> Result<()> {
+        if self.format != FORMAT {
+            return Err(bad(path, "format", format!("{:?}, this runtime reads {FORMAT:?}", self.format)));
+        }
+        if self.actions != ["MOVE", "LEFT", "RIGHT", "STOP"] {
+            return Err(bad(path, "actions", format!("{:?}, the contract fixes MOVE, LEFT, RIGHT, STOP", self.actions)));
+        }
+        if self.headings != [0, 90, 180, 270] {
+            return Err(bad(path, "headings", format!("{:?}, the contract fixes 0, 90, 180, 270", self.headings)));
+        }
+        if self.tokenizer.lowercase != "ascii" || self.tokenizer.token != "[a-z0-9]+" {
+            return Err(bad(path, "tokenizer", "this runtime implements ASCII lower-casing and [a-z0-9]+ tokens only"));
+        }
+        if self.max_steps == 0 || self.max_steps > crate::beam::MAX_STEPS {
+            return Err(bad(path, "max_steps", format!("{} is outside 1..={}", self.max_steps, crate::beam::MAX_STEPS)));
+        }
+        if self.max_tokens == 0 || self.max_tokens > 1024 {
+            return Err(bad(path, "max_tokens", format!("{} is outside 1..=1024", self.max_tokens)));
+        }
+        let needed: &[&str] = match self.kind {
+            Kind::Vg => &["encoder", "backbone", "head", "decoder"],
+            Kind::Lo => &["encoder", "decoder"],
+        };
+        for g in needed {
+            let spec = self.graphs.get(*g).ok_or_else(|| bad(path, "graphs", format!("no {g} graph")))?;
+            if !self.files.contains_key(&spec.file) {
+                return Err(bad(path, "files", format!("{} (graph {g}) has no sha256 entry", spec.file)));
+            }
+        }
+        if self.kind == Kind::Vg {
+            let image = self.image.as_ref().ok_or_else(|| bad(path, "image", "missing for a visually grounded model"))?;
+            if image.layout != "NCHW" {
+                return Err(bad(path, "image.layout", format!("{:?}, expected \"NCHW\"", image.layout)));
+            }
+            if self.views != ["FRONT", "LEFT", "BACK", "RIGHT"] {
+                return Err(bad(path, "views", format!("{:?}, the contract fixes FRONT, LEFT, BACK, RIGHT", self.views)));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// sha256 of a file, lower-case hex.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let digest = Sha256::digest(&bytes);
+    Ok(digest.iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// One tract plan with its input tensors allocated once. Inputs are shared with tract as
+/// `Arc`s so a step clones a pointer, never a buffer; they become writable again once the
+/// previous turn's values are released.
+pub struct Graph {
+    pub name: String,
+    pub file: PathBuf,
+    state: TypedSimpleState,
+    inputs: Vec<Arc<Tensor>>,
+    input_names: Vec<String>,
+    output_names: Vec<String>,
+    ran: bool,
+}
+
+impl Graph {
+    /// Loads `spec.file`, checks its inputs and outputs (names, order, dtypes, shapes with B =
+    /// `batch`) against the manifest, and plans it.
+    fn load(dir: &Path, manifest_path: &Path, name: &str, spec: &GraphSpec, batch: usize) -> Result<Graph> {
+        let file = dir.join(&spec.file);
+        let field = |rest: &str| format!("graphs.{name}.{rest}");
+        let parse_specs = |which: &str, map: &serde_json::Map<String, serde_json::Value>| -> Result<Vec<(String, DatumType, Vec<usize>)>> {
+            map.iter()
+                .map(|(k, v)| {
+                    let t: TensorSpec = serde_json::from_value(v.clone()).map_err(|e| bad(manifest_path, &field(&format!("{which}.{k}")), e))?;
+                    let dt = match t.dtype.as_str() {
+                        "float32" => f32::datum_type(),
+                        "int64" => i64::datum_type(),
+                        other => return Err(bad(manifest_path, &field(&format!("{which}.{k}.dtype")), format!("{other:?} is not float32 or int64"))),
+                    };
+                    let shape = t
+                        .shape
+                        .iter()
+                        .map(|d| match d {
+                            Dim::Fixed(n) => Ok(*n),
+                            Dim::Symbol(s) if s == "B" => Ok(batch),
+                            Dim::Symbol(s) => Err(bad(manifest_path, &field(&format!("{which}.{k}.shape")), format!("unknown axis {s:?} (only \"B\")"))),
+                        })
+                        .collect::<Result<Vec<_>>>()?;
+                    Ok((k.clone(), dt, shape))
+                })
+                .collect()
+        };
+        let ins = parse_specs("inputs", &spec.inputs)?;
+        let outs = parse_specs("outputs", &spec.outputs)?;
+
+        let mut model = tract_onnx::onnx()
+            .model_for_path(&file)
+            .map_err(|e| anyhow::anyhow!("cannot load {} as ONNX: {e}", file.display()))?;
+        let names: Vec<String> = model.input_outlets()?.iter().map(|o| model.node(o.node).name.clone()).collect();
+        let want: Vec<&String> = ins.iter().map(|i| &i.0).collect();
+        if names.iter().collect::<Vec<_>>() != want {
+            return Err(bad(manifest_path, &field("inputs"), format!("{want:?}, but {} has inputs {names:?}", file.display())));
+        }
+        let out_names: Vec<String> =
+            model.output_outlets()?.iter().map(|o| model.outlet_label(*o).map(str::to_string).unwrap_or_else(|| model.node(o.node).name.clone())).collect();
+        let want: Vec<&String> = outs.iter().map(|o| &o.0).collect();
+        if out_names.iter().collect::<Vec<_>>() != want {
+            return Err(bad(manifest_path, &field("outputs"), format!("{want:?}, but {} has outputs {out_names:?}", file.display())));
+        }
+        for (i, (_, dt, shape)) in ins.iter().enumerate() {
+            model.set_input_fact(i, InferenceFact::dt_shape(*dt, shape.as_slice()))?;
+        }
+        let typed = model
+            .into_optimized()
+            .map_err(|e| anyhow::anyhow!("{}: tract cannot plan it with the manifest's input shapes ({}): {e}", file.display(), field("inputs")))?;
+        for (i, (oname, dt, shape)) in outs.iter().enumerate() {
+            let fact = typed.output_fact(i)?;
+            let got = fact.shape.as_concrete().map(|s| s.to_vec());
+            if fact.datum_type != *dt || got.as_deref() != Some(shape.as_slice()) {
+                return Err(bad(
+                    manifest_path,
+                    &field(&format!("outputs.{oname}")),
+                    format!("{dt:?} {shape:?}, but {} computes {:?} {:?}", file.display(), fact.datum_type, fact.shape),
+                ));
+            }
+        }
+        let plan = typed.into_runnable()?;
+        let state = TypedSimpleState::new(&plan)?;
+        let inputs = ins
+            .iter()
+            .map(|(_, dt, shape)| {
+                let t = if *dt == i64::datum_type() { Tensor::zero::<i64>(shape)? } else { Tensor::zero::<f32>(shape)? };
+                Ok(Arc::new(t))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Graph {
+            name: name.to_string(),
+            file,
+            state,
+            inputs,
+            input_names: ins.into_iter().map(|i| i.0).collect(),
+            output_names: outs.into_iter().map(|o| o.0).collect(),
+            ran: false,
+        })
+    }
+
+    pub fn input_index(&self, name: &str) -> Result<usize> {
+        self.input_names.iter().position(|n| n == name).with_context(|| format!("{}: no input {name:?}", self.file.display()))
+    }
+
+    pub fn output_index(&self, name: &str) -> Result<usize> {
+        self.output_names.iter().position(|n| n == name).with_context(|| format!("{}: no output {name:?}", self.file.display()))
+    }
+
+    fn release(&mut self) {
+        if self.ran {
+            // Drops tract's references to the last turn's values, inputs included.
+            let _ = self.state.reset_turn();
+            self.ran = false;
+        }
+    }
+
+    /// The writable buffer of input `ix`.
+    pub fn input_f32(&mut self, ix: usize) -> Result<&mut [f32]> {
+        self.release();
+        let t = Arc::get_mut(&mut self.inputs[ix]).context("graph input still shared with tract")?;
+        t.to_plain_array_view_mut::<f32>()?.into_slice().context("graph input is not contiguous")
+    }
+
+    pub fn input_i64(&mut self, ix: usize) -> Result<&mut [i64]> {
+        self.release();
+        let t = Arc::get_mut(&mut self.inputs[ix]).context("graph input still shared with tract")?;
+        t.to_plain_array_view_mut::<i64>()?.into_slice().context("graph input is not contiguous")
+    }
+
+    /// Runs the plan on the current inputs. Outputs stay readable until an input is written.
+    pub fn run(&mut self) -> Result<()> {
+        self.release();
+        for (ix, t) in self.inputs.iter().enumerate() {
+            self.state.set_input(ix, TValue::from_const(t.clone()))?;
+        }
+        self.ran = true;
+        self.state.exec().with_context(|| format!("running {}", self.file.display()))
+    }
+
+    pub fn output_f32(&self, ix: usize) -> Result<&[f32]> {
+        ensure!(self.ran, "{}: output read before run", self.file.display());
+        Ok(self.state.output(ix)?.try_as_plain_ram()?.as_slice::<f32>()?)
+    }
+}
+
+/// A loaded model: manifest, vocabulary and planned graphs for one batch size.
+pub struct Model {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+    pub vocab: Vocab,
+    pub encoder: Graph,
+    pub backbone: Option<Graph>,
+    pub head: Option<Graph>,
+    pub decoder: Graph,
+    /// Rows of the head and decoder plans: the beam width.
+    pub batch: usize,
+}
+
+impl Model {
+    /// Loads `dir`, checks every file's sha256 and every graph against the manifest, and plans
+    /// the head and decoder for `batch` rows (the beam width; 1 for greedy).
+    pub fn load(dir: &Path, batch: usize) -> Result<Model> {
+        ensure!(batch >= 1 && batch <= crate::beam::MAX_BEAM, "beam width {batch} is outside 1..={}", crate::beam::MAX_BEAM);
+        let manifest = Manifest::load(dir)?;
+        let mpath = dir.join("manifest.json");
+        for (file, want) in &manifest.files {
+            let got = sha256_file(&dir.join(file)).map_err(|e| bad(&mpath, &format!("files.{file}"), e))?;
+            if &got != want {
+                return Err(bad(&mpath, &format!("files.{file}"), format!("sha256 {want}, but {} has {got} (corrupted or replaced; re-export the model)", dir.join(file).display())));
+            }
+        }
+        let vocab = Vocab::load(&dir.join(&manifest.tokenizer.vocab))?;
+        if vocab.pad != manifest.tokenizer.pad_id || vocab.unk != manifest.tokenizer.unk_id {
+            return Err(bad(&mpath, "tokenizer.pad_id/unk_id", "does not match vocab.json"));
+        }
+        let graph = |name: &str| -> Result<Option<Graph>> {
+            match manifest.graphs.get(name) {
+                Some(spec) => Ok(Some(Graph::load(dir, &mpath, name, spec, batch)?)),
+                None => Ok(None),
+            }
+        };
+        let encoder = graph("encoder")?.expect("checked by Manifest::check");
+        let decoder = graph("decoder")?.expect("checked by Manifest::check");
+        let (backbone, head) = match manifest.kind {
+            Kind::Vg => (graph("backbone")?, graph("head")?),
+            Kind::Lo => (None, None),
+        };
+        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, head, decoder, batch };
+        model.check_wiring(&mpath)?;
+        Ok(model)
+    }
+
+    /// The graphs must fit each other: what the navigator will feed them.
+    fn check_wiring(&self, mpath: &Path) -> Result<()> {
+        let m = &self.manifest;
+        let need = |g: &Graph, names: &[&str]| -> Result<()> {
+            for n in names {
+                if !g.input_names.iter().any(|x| x == n) && !g.output_names.iter().any(|x| x == n) {
+                    bail!(bad(mpath, &format!("graphs.{}", g.name), format!("names no {n:?} (the contract requires it)")));
+                }
+            }
+            Ok(())
+        };
+        need(&self.encoder, &["tokens", "states", "h0", "c0"])?;
+        let mut dec = vec!["states", "mask", "prev_action", "h", "c", "log_probs", "h_out", "c_out", "attention"];
+        if m.kind == Kind::Vg {
+            dec.extend(["v", "heading"]);
+            need(self.backbone.as_ref().unwrap(), &["images", "features"])?;
+            need(self.head.as_ref().unwrap(), &["u", "v"])?;
+        }
+        need(&self.decoder, &dec)?;
+        let tokens = self.encoder.inputs[0].shape();
+        if tokens != [1, m.max_tokens] {
+            bail!(bad(mpath, "graphs.encoder.inputs.tokens", format!("shape {tokens:?}, expected [1, max_tokens = {}]", m.max_tokens)));
+        }
+        if let (Some(bb), Some(img)) = (&self.backbone, &m.image) {
+            let s = bb.inputs[0].shape();
+            if s != [4, 3, img.height, img.width] {
+                bail!(bad(mpath, "graphs.backbone.inputs.images", format!("shape {s:?}, but image is {}x{} (expected [4, 3, H, W])", img.height, img.width)));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn kind(&self) -> Kind {
+        self.manifest.kind
+    }
+
+    pub fn image(&self) -> Option<&ImageSpec> {
+        self.manifest.image.as_ref()
+    }
+
+    /// Width of one view's backbone features.
+    pub fn feature_width(&self) -> usize {
+        self.manifest.dims.feature
+    }
+}
+
+impl Model {
+    /// Runs the backbone on four frames (FRONT, LEFT, BACK, RIGHT; RGB bytes H × W × 3 each)
+    /// and writes the 4 × F features into `out`. Normalisation as the manifest says.
+    pub fn backbone_features(&mut self, frames: &[u8], out: &mut [f32]) -> Result<()> {
+        let img = self.manifest.image.clone().context("a language-only model has no backbone")?;
+        let bb = self.backbone.as_mut().context("a language-only model has no backbone")?;
+        let (h, w) = (img.height, img.width);
+        ensure!(frames.len() == 4 * h * w * 3, "frame set has {} bytes, the model needs 4 x {w} x {h} x 3 = {}", frames.len(), 4 * h * w * 3);
+        preprocess(frames, &img, bb.input_f32(0)?);
+        bb.run()?;
+        let f = bb.output_f32(0)?;
+        ensure!(out.len() == f.len(), "feature buffer of {} for {} features", out.len(), f.len());
+        out.copy_from_slice(f);
+        Ok(())
+    }
+}
+
+/// u8 H × W × 3 per view → f32 [4, 3, H, W], (x · scale − mean) / std per channel.
+pub fn preprocess(frames: &[u8], img: &ImageSpec, out: &mut [f32]) {
+    let plane = img.height * img.width;
+    for v in 0..4 {
+        let src = &frames[v * plane * 3..(v + 1) * plane * 3];
+        let dst = &mut out[v * 3 * plane..(v + 1) * 3 * plane];
+        for c in 0..3 {
+            let (mean, std, scale) = (img.mean[c], img.std[c], img.scale);
+            let d = &mut dst[c * plane..(c + 1) * plane];
+            for (p, o) in d.iter_mut().enumerate() {
+                *o = (src[p * 3 + c] as f32 * scale - mean) / std;
+            }
+        }
+    }
+}

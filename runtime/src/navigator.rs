@@ -1,0 +1,320 @@
+//! The step-wise navigator: `begin` runs the encoder once per instruction; each round runs
+//! backbone (four frames per distinct pose) → head → decoder for the whole beam in one batch.
+//! Every buffer is sized at construction from the manifest; the step loop allocates nothing.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{ensure, Context, Result};
+use heapless::Vec as HVec;
+
+use crate::beam::{Beam, Hyp, Scorer, World, MAX_BEAM};
+use crate::model::{Kind, Model};
+use crate::observe::{Observation, Observer};
+use crate::world::{Action, Pose};
+
+/// Where one round's time and allocations went (reset by `round`).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepStats {
+    pub observe: Duration,
+    pub backbone: Duration,
+    pub head: Duration,
+    pub decoder: Duration,
+    pub total: Duration,
+    /// Backbone runs (distinct poses whose frames were seen this round).
+    pub backbone_runs: u32,
+    /// Allocations (count, bytes) inside tract calls, when a counter is installed (`probe`).
+    pub tract_allocs: (u64, u64),
+}
+
+struct DecoderInputs {
+    states: usize,
+    mask: usize,
+    v: Option<usize>,
+    heading: Option<usize>,
+    prev: usize,
+    h: usize,
+    c: usize,
+    log_probs: usize,
+    h_out: usize,
+    c_out: usize,
+    attention: usize,
+}
+
+/// Buffers of the recurrent state and the observations, by beam index.
+struct Core {
+    ix: DecoderInputs,
+    hd: usize,
+    t: usize,
+    f4: usize,
+    dv: usize,
+    n_tokens: usize,
+    h: Vec<f32>,
+    c: Vec<f32>,
+    next_h: Vec<f32>,
+    next_c: Vec<f32>,
+    attention: Vec<f32>,
+    feats: Vec<f32>,
+    cache: HVec<Pose, MAX_BEAM>,
+    rows: HVec<usize, MAX_BEAM>,
+    stats: StepStats,
+}
+
+/// Times `f` into `slot` and counts the allocations it makes into `allocs`.
+fn tract_call<T>(slot: &mut Duration, allocs: &mut (u64, u64), f: impl FnOnce() -> Result<T>) -> Result<T> {
+    let (a0, b0) = crate::probe::allocs();
+    let t0 = Instant::now();
+    let r = f();
+    *slot += t0.elapsed();
+    let (a1, b1) = crate::probe::allocs();
+    allocs.0 += a1 - a0;
+    allocs.1 += b1 - b0;
+    r
+}
+
+struct Scoring<'a> {
+    model: &'a mut Model,
+    core: &'a mut Core,
+    observer: &'a mut dyn Observer,
+}
+
+impl Scorer for Scoring<'_> {
+    fn score(&mut self, beam: &[Hyp], out: &mut [[f32; 4]]) -> Result<()> {
+        let (model, core) = (&mut *self.model, &mut *self.core);
+        let (hd, t, f4, dv) = (core.hd, core.t, core.f4, core.dv);
+        core.rows.clear();
+        for (i, h) in beam.iter().enumerate() {
+            if !h.finished {
+                let _ = core.rows.push(i);
+            }
+        }
+        let n = core.rows.len();
+        if model.kind() == Kind::Vg {
+            core.cache.clear();
+            for r in 0..n {
+                let pose = beam[core.rows[r]].pose;
+                let slot = match core.cache.iter().position(|p| *p == pose) {
+                    Some(s) => s,
+                    None => {
+                        let s = core.cache.len();
+                        let _ = core.cache.push(pose);
+                        let dst = &mut core.feats[s * f4..(s + 1) * f4];
+                        let t0 = Instant::now();
+                        let obs = self.observer.observe(pose)?;
+                        core.stats.observe += t0.elapsed();
+                        match obs {
+                            Observation::Frames(frames) => {
+                                let stats = &mut core.stats;
+                                tract_call(&mut stats.backbone, &mut stats.tract_allocs, || model.backbone_features(frames, dst))?;
+                                core.stats.backbone_runs += 1;
+                            }
+                            Observation::Features(x) => {
+                                ensure!(x.len() == f4, "observation has {} features, the model needs {f4}", x.len());
+                                dst.copy_from_slice(x);
+                            }
+                        }
+                        s
+                    }
+                };
+                let head = model.head.as_mut().expect("vg model has a head");
+                head.input_f32(0)?[r * f4..(r + 1) * f4].copy_from_slice(&core.feats[slot * f4..(slot + 1) * f4]);
+            }
+            let head = model.head.as_mut().expect("vg model has a head");
+            let stats = &mut core.stats;
+            tract_call(&mut stats.head, &mut stats.tract_allocs, || head.run())?;
+            let v = head.output_f32(0)?;
+            model.decoder.input_f32(core.ix.v.unwrap())?[..n * dv].copy_from_slice(&v[..n * dv]);
+        }
+        let dec = &mut model.decoder;
+        if let Some(ix) = core.ix.heading {
+            let buf = dec.input_f32(ix)?;
+            for (r, &i) in core.rows.iter().enumerate() {
+                buf[r * 4..r * 4 + 4].fill(0.0);
+                buf[r * 4 + beam[i].pose.heading_index()] = 1.0;
+            }
+        }
+        let buf = dec.input_f32(core.ix.prev)?;
+        for (r, &i) in core.rows.iter().enumerate() {
+            buf[r * 4..r * 4 + 4].fill(0.0);
+            if let Some(a) = beam[i].prev {
+                buf[r * 4 + a.index()] = 1.0;
+            }
+        }
+        for (ix, src) in [(core.ix.h, &core.h), (core.ix.c, &core.c)] {
+            let buf = dec.input_f32(ix)?;
+            for (r, &i) in core.rows.iter().enumerate() {
+                buf[r * hd..(r + 1) * hd].copy_from_slice(&src[i * hd..(i + 1) * hd]);
+            }
+        }
+        let stats = &mut core.stats;
+        tract_call(&mut stats.decoder, &mut stats.tract_allocs, || dec.run())?;
+        let lp = dec.output_f32(core.ix.log_probs)?;
+        let ho = dec.output_f32(core.ix.h_out)?;
+        let co = dec.output_f32(core.ix.c_out)?;
+        let at = dec.output_f32(core.ix.attention)?;
+        for (r, &i) in core.rows.iter().enumerate() {
+            out[i].copy_from_slice(&lp[r * 4..r * 4 + 4]);
+            core.next_h[i * hd..(i + 1) * hd].copy_from_slice(&ho[r * hd..(r + 1) * hd]);
+            core.next_c[i * hd..(i + 1) * hd].copy_from_slice(&co[r * hd..(r + 1) * hd]);
+            core.attention[i * t..(i + 1) * t].copy_from_slice(&at[r * t..(r + 1) * t]);
+        }
+        Ok(())
+    }
+
+    fn reorder(&mut self, parents: &[usize]) {
+        let core = &mut *self.core;
+        let hd = core.hd;
+        for (j, &p) in parents.iter().enumerate() {
+            core.h[j * hd..(j + 1) * hd].copy_from_slice(&core.next_h[p * hd..(p + 1) * hd]);
+            core.c[j * hd..(j + 1) * hd].copy_from_slice(&core.next_c[p * hd..(p + 1) * hd]);
+        }
+    }
+}
+
+/// The answer of a decode.
+#[derive(Clone, Debug)]
+pub struct Decoded {
+    pub actions: Vec<Action>,
+    pub score: f64,
+    pub final_pose: Pose,
+    /// Whether the answer ends with STOP (else it was cut at max steps).
+    pub finished: bool,
+}
+
+/// Per-step log-probabilities and attention along a given action sequence.
+#[derive(Clone, Debug)]
+pub struct Forced {
+    pub log_probs: Vec<[f32; 4]>,
+    /// One row of `n_tokens` weights per step.
+    pub attention: Vec<Vec<f32>>,
+}
+
+pub struct Navigator {
+    pub model: Model,
+    pub beam: Beam,
+    core: Core,
+}
+
+impl Navigator {
+    /// A navigator with a beam as wide as the model's plans (`Model::load(dir, width)`).
+    pub fn new(model: Model) -> Result<Navigator> {
+        let m = &model.manifest;
+        let dec = &model.decoder;
+        let vg = m.kind == Kind::Vg;
+        let ix = DecoderInputs {
+            states: dec.input_index("states")?,
+            mask: dec.input_index("mask")?,
+            v: if vg { Some(dec.input_index("v")?) } else { None },
+            heading: if vg { Some(dec.input_index("heading")?) } else { None },
+            prev: dec.input_index("prev_action")?,
+            h: dec.input_index("h")?,
+            c: dec.input_index("c")?,
+            log_probs: dec.output_index("log_probs")?,
+            h_out: dec.output_index("h_out")?,
+            c_out: dec.output_index("c_out")?,
+            attention: dec.output_index("attention")?,
+        };
+        let k = model.batch;
+        let (hd, t) = (m.dims.decoder_hidden, m.max_tokens);
+        let f4 = if vg { 4 * m.dims.feature } else { 0 };
+        let core = Core {
+            ix,
+            hd,
+            t,
+            f4,
+            dv: m.dims.visual,
+            n_tokens: 0,
+            h: vec![0.0; k * hd],
+            c: vec![0.0; k * hd],
+            next_h: vec![0.0; k * hd],
+            next_c: vec![0.0; k * hd],
+            attention: vec![0.0; k * t],
+            feats: vec![0.0; k * f4],
+            cache: HVec::new(),
+            rows: HVec::new(),
+            stats: StepStats::default(),
+        };
+        let beam = Beam::new(k, m.max_steps);
+        Ok(Navigator { model, beam, core })
+    }
+
+    pub fn width(&self) -> usize {
+        self.beam.width
+    }
+
+    /// Tokenizes the instruction (refusing empty or oversized ones), runs the encoder once and
+    /// starts the beam at `start`.
+    pub fn begin(&mut self, text: &str, start: Pose) -> Result<()> {
+        let enc = &mut self.model.encoder;
+        let n = self.model.vocab.encode_into(text, enc.input_i64(0)?)?;
+        enc.run()?;
+        let (si, hi, ci) = (enc.output_index("states")?, enc.output_index("h0")?, enc.output_index("c0")?);
+        let dec = &mut self.model.decoder;
+        dec.input_f32(self.core.ix.states)?.copy_from_slice(enc.output_f32(si)?);
+        let mask = dec.input_f32(self.core.ix.mask)?;
+        mask.fill(0.0);
+        mask[..n].fill(1.0);
+        let hd = self.core.hd;
+        self.core.h[..hd].copy_from_slice(enc.output_f32(hi)?);
+        self.core.c[..hd].copy_from_slice(enc.output_f32(ci)?);
+        self.core.n_tokens = n;
+        self.beam.reset(start);
+        Ok(())
+    }
+
+    /// One beam round: every unfinished hypothesis observes its own pose. Returns whether the
+    /// search is over. With width 1 the last action of `beam.hyps()[0]` is the greedy step.
+    pub fn round(&mut self, world: World, observer: &mut dyn Observer) -> Result<bool> {
+        self.core.stats = StepStats::default();
+        let t0 = Instant::now();
+        let mut scoring = Scoring { model: &mut self.model, core: &mut self.core, observer };
+        let done = self.beam.round(&mut scoring, world)?;
+        self.core.stats.total = t0.elapsed();
+        Ok(done)
+    }
+
+    pub fn stats(&self) -> StepStats {
+        self.core.stats
+    }
+
+    /// The instruction's token count of the current `begin`.
+    pub fn n_tokens(&self) -> usize {
+        self.core.n_tokens
+    }
+
+    /// The paper's decoding: the full beam from `start`, each hypothesis observing its own pose.
+    pub fn decode(&mut self, text: &str, start: Pose, world: World, observer: &mut dyn Observer) -> Result<Decoded> {
+        self.begin(text, start)?;
+        while !self.round(world, observer)? {}
+        let best = self.beam.answer();
+        Ok(Decoded { actions: best.actions.to_vec(), score: best.score, final_pose: best.pose, finished: best.finished })
+    }
+
+    /// Runs the decoder along `actions` (teacher forcing) with a single hypothesis and returns
+    /// the unmasked log-probabilities and the attention of every step.
+    pub fn force(&mut self, text: &str, start: Pose, actions: &[Action], world: World, observer: &mut dyn Observer) -> Result<Forced> {
+        self.begin(text, start)?;
+        let mut hyp = [Hyp { pose: start, prev: None, score: 0.0, actions: Default::default(), finished: false }];
+        let mut lp = [[0.0f32; 4]];
+        let mut out = Forced { log_probs: Vec::new(), attention: Vec::new() };
+        for &a in actions {
+            let mut scoring = Scoring { model: &mut self.model, core: &mut self.core, observer };
+            scoring.score(&hyp, &mut lp)?;
+            scoring.reorder(&[0]);
+            out.log_probs.push(lp[0]);
+            out.attention.push(self.core.attention[..self.core.n_tokens].to_vec());
+            if a != Action::Stop {
+                ensure!(a != Action::Move || world.can_move(hyp[0].pose), "forced MOVE from {} has no edge ahead", hyp[0].pose);
+                hyp[0].pose = world.step(hyp[0].pose, a);
+            }
+            hyp[0].prev = Some(a);
+        }
+        Ok(out)
+    }
+
+    /// Attention weights over the real tokens of beam index `i` from the last round.
+    pub fn attention(&self, i: usize) -> Result<&[f32]> {
+        let t = self.core.t;
+        let row = self.core.attention.get(i * t..i * t + self.core.n_tokens).context("beam index out of range")?;
+        Ok(row)
+    }
+}

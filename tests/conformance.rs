@@ -1,0 +1,183 @@
+//! Conformance: the tract runtime against the PyTorch reference, driven by `fixtures/` (written
+//! by `python -m export.fixtures` from the committed models). Per-step log-probs within 1e-4,
+//! identical greedy and beam action sequences, backbone features within 1e-4.
+
+use std::path::{Path, PathBuf};
+
+use sailnav::atlas::Atlas;
+use sailnav::beam::World;
+use sailnav::eval::Blind;
+use sailnav::model::{Kind, Model};
+use sailnav::navigator::Navigator;
+use sailnav::observe::{read_png, Observer};
+use sailnav::sail::{sail_dir, Sail, MAP_NAMES};
+use sailnav::world::{Action, Pose};
+use serde::Deserialize;
+
+const TOL: f32 = 1e-4;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+#[derive(Deserialize)]
+struct Decode {
+    actions: Vec<Action>,
+    #[serde(rename = "final")]
+    final_pose: Pose,
+    score: f64,
+}
+
+#[derive(Deserialize)]
+struct Episode {
+    id: String,
+    map: String,
+    text: String,
+    tokens: Vec<i64>,
+    start: Pose,
+    gold: Vec<Action>,
+    teacher_log_probs: Vec<[f32; 4]>,
+    greedy: Decode,
+    beam: Decode,
+}
+
+#[derive(Deserialize)]
+struct Episodes {
+    model: String,
+    beam_width: usize,
+    episodes: Vec<Episode>,
+}
+
+#[derive(Deserialize)]
+struct Frame {
+    file: String,
+    map: String,
+    x: i32,
+    y: i32,
+    direction: u16,
+    features: Vec<f32>,
+}
+
+#[derive(Deserialize)]
+struct Frames {
+    size: usize,
+    frames: Vec<Frame>,
+}
+
+/// Every model folder under models/ that is a fold or deployment model (not a bench export).
+fn shipped_models() -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(root().join("models"))
+        .expect("models/ is missing")
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().join("manifest.json").exists())
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| !n.starts_with("bench-"))
+        .collect();
+    names.sort();
+    names
+}
+
+fn load_fixture<T: for<'de> Deserialize<'de>>(path: &Path) -> T {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("fixture {} is missing ({e}); regenerate with `python -m export.fixtures`", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("fixture {} is malformed: {e}", path.display()))
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+fn check_model(sail: &Sail, name: &str) {
+    let fixture_dir = root().join("fixtures").join(name);
+    let fx: Episodes = load_fixture(&fixture_dir.join("episodes.json"));
+    assert_eq!(fx.model, name, "{}: fixture is for another model", fixture_dir.display());
+    let per_map: Vec<usize> = MAP_NAMES.iter().map(|m| fx.episodes.iter().filter(|e| e.map == *m).count()).collect();
+    assert!(fx.episodes.len() >= 30 && per_map.iter().all(|&n| n >= 10), "{name}: fixture too small: {per_map:?}");
+    let dir = root().join("models").join(name);
+    let mut greedy = Navigator::new(Model::load(&dir, 1).unwrap()).unwrap();
+    let mut beam = Navigator::new(Model::load(&dir, fx.beam_width).unwrap()).unwrap();
+    let vg = greedy.model.kind() == Kind::Vg;
+
+    let mut atlases: Vec<Option<Atlas>> = Vec::new();
+    for map in &sail.maps {
+        atlases.push(if vg { Some(Atlas::build(&mut greedy.model, map).unwrap()) } else { None });
+    }
+    let mut blind = Blind;
+    let mut worst = 0.0f32;
+    for ep in &fx.episodes {
+        let m = MAP_NAMES.iter().position(|n| *n == ep.map).unwrap();
+        let map = &sail.maps[m];
+        let world = World::Known(map);
+        let what = format!("{name} episode {} ({})", ep.id, ep.map);
+
+        let mut ids = vec![0i64; greedy.model.manifest.max_tokens];
+        let n = greedy.model.vocab.encode_into(&ep.text, &mut ids).unwrap();
+        assert_eq!(&ids[..n], ep.tokens.as_slice(), "{what}: tokens differ from Python's");
+
+        let obs: &mut dyn Observer = match &mut atlases[m] {
+            Some(a) => a,
+            None => &mut blind,
+        };
+        let forced = greedy.force(&ep.text, ep.start, &ep.gold, world, obs).unwrap();
+        assert_eq!(forced.log_probs.len(), ep.teacher_log_probs.len(), "{what}: teacher-forced step count");
+        for (s, (ours, theirs)) in forced.log_probs.iter().zip(&ep.teacher_log_probs).enumerate() {
+            let d = max_diff(ours, theirs);
+            worst = worst.max(d);
+            assert!(d <= TOL, "{what}: step {s}: log-probs {ours:?} vs reference {theirs:?} (diff {d:e})");
+        }
+        for (label, nav, want) in [("greedy", &mut greedy, &ep.greedy), ("beam", &mut beam, &ep.beam)] {
+            let got = nav.decode(&ep.text, ep.start, world, obs).unwrap();
+            assert_eq!(got.actions, want.actions, "{what}: {label} actions differ");
+            assert_eq!(got.final_pose, want.final_pose, "{what}: {label} final pose differs");
+            assert!((got.score - want.score).abs() < 1e-3, "{what}: {label} score {} vs {}", got.score, want.score);
+        }
+    }
+    eprintln!("{name}: {} episodes conform; worst log-prob difference {worst:e}", fx.episodes.len());
+
+    if vg {
+        let fr: Frames = load_fixture(&fixture_dir.join("frames.json"));
+        assert!(fr.frames.len() >= 8, "{name}: fewer than 8 fixture frames");
+        let img = greedy.model.image().unwrap().clone();
+        assert_eq!(fr.size, img.width, "{name}: fixture frames are not at the model's size");
+        let f = greedy.model.feature_width();
+        let n = fr.size * fr.size * 3;
+        for frame in &fr.frames {
+            let png = read_png(&fixture_dir.join(&frame.file), fr.size, fr.size).unwrap();
+            let map = sail.map(&frame.map).unwrap();
+            let rendered = sailnav::render::render_node_direction(map, frame.x, frame.y, frame.direction, fr.size as u32);
+            assert!(png == rendered, "{name}: {} is stale: the renderer now draws another picture", frame.file);
+            // The backbone sees four views; put the frame in every slot.
+            let mut set = vec![0u8; 4 * n];
+            for v in 0..4 {
+                set[v * n..(v + 1) * n].copy_from_slice(&png);
+            }
+            let mut out = vec![0.0; 4 * f];
+            greedy.model.backbone_features(&set, &mut out).unwrap();
+            let d = max_diff(&out[..f], &frame.features);
+            assert!(d <= TOL, "{name}: {}: backbone features differ by {d:e}", frame.file);
+            let a = atlases[MAP_NAMES.iter().position(|m| *m == frame.map).unwrap()].as_ref().unwrap();
+            assert_eq!(a.view(frame.x, frame.y, frame.direction).unwrap(), &out[..f], "{name}: atlas disagrees with a direct backbone run");
+        }
+    }
+}
+
+#[test]
+fn every_model_has_fixtures_and_conforms() {
+    let sail = Sail::load(&sail_dir(None)).unwrap();
+    let models = shipped_models();
+    assert!(!models.is_empty(), "models/ holds no model");
+    for name in &models {
+        check_model(&sail, name);
+    }
+}
+
+#[test]
+fn every_fixture_set_has_a_model() {
+    for e in std::fs::read_dir(root().join("fixtures")).expect("fixtures/ is missing").flatten() {
+        if e.path().is_dir() {
+            let name = e.file_name().to_string_lossy().to_string();
+            assert!(root().join("models").join(&name).join("manifest.json").exists(), "fixtures/{name} has no model in models/{name}: stale fixture set");
+        }
+    }
+}
