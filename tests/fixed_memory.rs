@@ -1,0 +1,123 @@
+//! Fixed memory: a counting global allocator runs 10 000 navigator steps and shows that the
+//! runtime's own code allocates nothing in the steady-state loop and that total allocations per
+//! step (tract's included) do not grow.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+
+use sailnav::atlas::Atlas;
+use sailnav::beam::World;
+use sailnav::model::{Kind, Model};
+use sailnav::navigator::Navigator;
+use sailnav::observe::{Live, Observer};
+use sailnav::sail::{sail_dir, Sail};
+use sailnav::world::Pose;
+
+struct Counting;
+static COUNT: AtomicU64 = AtomicU64::new(0);
+static BYTES: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        COUNT.fetch_add(1, Relaxed);
+        BYTES.fetch_add(l.size() as u64, Relaxed);
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        COUNT.fetch_add(1, Relaxed);
+        BYTES.fetch_add(n as u64, Relaxed);
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static A: Counting = Counting;
+
+fn counter() -> (u64, u64) {
+    (COUNT.load(Relaxed), BYTES.load(Relaxed))
+}
+
+const STEPS: usize = 10_000;
+const WARMUP: usize = 50;
+
+/// Runs `STEPS` rounds, restarting the instruction whenever the beam is done, and returns per
+/// round (total allocations, tract's allocations).
+fn run(nav: &mut Navigator, world: World, obs: &mut dyn Observer, start: Pose) -> Vec<(u64, u64)> {
+    let texts = ["go forward to the chair and turn left", "turn right and walk down the brick hall to the lamp", "face the easel"];
+    let mut out = Vec::with_capacity(STEPS);
+    let mut k = 0;
+    nav.begin(texts[0], start).unwrap();
+    while out.len() < STEPS {
+        let (a0, _) = counter();
+        let done = nav.round(world, obs).unwrap();
+        let (a1, _) = counter();
+        out.push((a1 - a0, nav.stats().tract_allocs.0));
+        if done {
+            k += 1;
+            nav.begin(texts[k % texts.len()], start).unwrap();
+        }
+    }
+    out
+}
+
+fn report(label: &str, rounds: &[(u64, u64)]) {
+    let steady = &rounds[WARMUP..];
+    let own: Vec<u64> = steady.iter().map(|(t, tr)| t - tr).collect();
+    let total: Vec<u64> = steady.iter().map(|(t, _)| *t).collect();
+    let max_own = *own.iter().max().unwrap();
+    eprintln!(
+        "{label}: {} steady rounds: own allocations max {max_own}; total per round min {} max {} mean {:.1}",
+        steady.len(),
+        total.iter().min().unwrap(),
+        total.iter().max().unwrap(),
+        total.iter().sum::<u64>() as f64 / total.len() as f64
+    );
+    assert_eq!(max_own, 0, "{label}: the runtime's own code allocated in the step loop");
+    let n = steady.len() / 4;
+    let first: u64 = total[..n].iter().sum();
+    let last: u64 = total[total.len() - n..].iter().sum();
+    assert!(last <= first, "{label}: allocations per round grow: first quarter {first}, last quarter {last}");
+    assert!(total.iter().max() == total.iter().min(), "{label}: allocations per round vary: {:?}", (total.iter().min(), total.iter().max()));
+}
+
+fn first_model(kind: Kind) -> Option<std::path::PathBuf> {
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let mut dirs: Vec<_> = std::fs::read_dir(models).ok()?.flatten().map(|e| e.path()).filter(|p| p.join("manifest.json").exists()).collect();
+    dirs.sort();
+    dirs.into_iter().find(|d| {
+        let n = d.file_name().unwrap().to_string_lossy().to_string();
+        n.starts_with(match kind {
+            Kind::Vg => "vg-",
+            Kind::Lo => "lo-",
+        })
+    })
+}
+
+#[test]
+fn steady_state_loop_allocates_nothing_of_its_own() {
+    sailnav::probe::install(counter);
+    let sail = Sail::load(&sail_dir(None)).unwrap();
+    let map = sail.map("jelly").unwrap();
+    let start = Pose::new(18, 19, 90);
+
+    let vg = first_model(Kind::Vg).expect("models/ holds no visually grounded model");
+    // Greedy on live frames: the robot's loop (backbone every step).
+    let mut nav = Navigator::new(Model::load(&vg, 1).unwrap()).unwrap();
+    let size = nav.model.image().unwrap().width as u32;
+    let views = sailnav::render::render_pose(map, start, size);
+    let mut live = Live { frames: views.concat() };
+    report("vg greedy, live frames", &run(&mut nav, World::Unknown, &mut live, start));
+
+    // Beam of 10 over the atlas: the paper's offline decoding.
+    let mut nav = Navigator::new(Model::load(&vg, 10).unwrap()).unwrap();
+    let mut atlas = Atlas::build(&mut nav.model, map).unwrap();
+    report("vg beam 10, atlas", &run(&mut nav, World::Known(map), &mut atlas, start));
+
+    let lo = first_model(Kind::Lo).expect("models/ holds no language-only model");
+    let mut nav = Navigator::new(Model::load(&lo, 10).unwrap()).unwrap();
+    report("lo beam 10", &run(&mut nav, World::Known(map), &mut sailnav::eval::Blind, start));
+}
