@@ -1,0 +1,260 @@
+//! The renderer that plays Gazebo's role: first-person RGB frames of a SAIL map from any pose.
+//!
+//! A deterministic per-pixel ray caster (see `scene` for the geometry): camera at eye height,
+//! pitched 30° down, 90° horizontal and vertical field of view (square frames), textured floors,
+//! paintings on the hallway walls, the six items as 3D shapes, distance fog. Same inputs, same
+//! bytes: per-pixel code uses only IEEE arithmetic and `sqrt`, and augmentation draws from a
+//! seeded SplitMix64.
+
+mod label;
+mod math;
+mod objects;
+mod scene;
+pub mod textures;
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use rayon::prelude::*;
+use serde::Serialize;
+
+pub use label::{scene_label, snap_direction, SceneLabel};
+pub use scene::{Scene, EYE_H, K as CELLS_PER_SEGMENT, WALL_H};
+
+use crate::sail::Map;
+use crate::world::{Pose, HEADINGS};
+use math::{sincos_deg, v3, Rng};
+
+/// Camera pitch below the horizon, degrees.
+pub const PITCH_DEG: f64 = 30.0;
+/// Horizontal (and, frames being square, vertical) field of view, degrees.
+pub const FOV_DEG: f64 = 90.0;
+
+/// Samples per pixel side: small frames are supersampled so that floors and items stay legible
+/// at the model's 64 × 64 input.
+pub fn supersampling(size: u32) -> u32 {
+    160u32.div_ceil(size.max(1)).clamp(1, 4)
+}
+
+impl Scene {
+    /// RGB bytes (size × size × 3, row-major) seen from continuous SAIL position (x, y) facing
+    /// `yaw_deg` (0 = −y, 90 = +x).
+    pub fn render(&self, x: f32, y: f32, yaw_deg: f32, size: u32) -> Vec<u8> {
+        let size = size.max(1);
+        let (wx, wz) = self.world_pos(x, y);
+        let o = v3(wx, EYE_H, wz);
+        let (sy, cy) = sincos_deg(yaw_deg as f64);
+        let (sp, cp) = sincos_deg(PITCH_DEG);
+        let fwd = v3(sy as f32, 0.0, -cy as f32);
+        let right = v3(cy as f32, 0.0, sy as f32);
+        let up = v3(0.0, 1.0, 0.0);
+        // Pitched camera basis.
+        let f = fwd * cp as f32 - up * sp as f32;
+        let u = fwd * sp as f32 + up * cp as f32;
+        let half = 1.0f32; // tan(FOV / 2) for 90°
+        let ss = supersampling(size);
+        let n = size * ss;
+        let pix = 2.0 * half / n as f32;
+        let inv = 1.0 / (ss * ss) as f32;
+        let mut out = vec![0u8; (size * size * 3) as usize];
+        for j in 0..size {
+            for i in 0..size {
+                let mut acc = [0.0f32; 3];
+                for sj in 0..ss {
+                    for si in 0..ss {
+                        let px = (i * ss + si) as f32 + 0.5;
+                        let py = (j * ss + sj) as f32 + 0.5;
+                        let sx = (px * pix - half) * 1.0;
+                        let syy = half - py * pix;
+                        let d = (f + right * sx + u * syy).norm();
+                        let c = self.trace(o, d, pix);
+                        acc[0] += c[0];
+                        acc[1] += c[1];
+                        acc[2] += c[2];
+                    }
+                }
+                let k = ((j * size + i) * 3) as usize;
+                for ch in 0..3 {
+                    out[k + ch] = (acc[ch] * inv * 255.0 + 0.5).clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        out
+    }
+}
+
+/// One view from a continuous pose: RGB, size × size × 3, row-major.
+pub fn render_view(map: &Map, x: f32, y: f32, yaw_deg: f32, size: u32) -> Vec<u8> {
+    Scene::new(map).render(x, y, yaw_deg, size)
+}
+
+/// The four views of a pose in the order FRONT, LEFT, BACK, RIGHT (absolute directions h, h−90,
+/// h+180, h+90).
+pub fn render_pose(map: &Map, pose: Pose, size: u32) -> [Vec<u8>; 4] {
+    let scene = Scene::new(map);
+    let h = pose.heading as u32;
+    let dirs = [h, h + 270, h + 180, h + 90].map(|d| (d % 360) as f32);
+    dirs.map(|d| scene.render(pose.x as f32, pose.y as f32, d, size))
+}
+
+/// The view from node (x, y) in absolute `direction` (degrees).
+pub fn render_node_direction(map: &Map, x: i32, y: i32, direction: u16, size: u32) -> Vec<u8> {
+    render_view(map, x as f32, y as f32, direction as f32, size)
+}
+
+#[derive(Serialize)]
+struct ViewRecord {
+    file: String,
+    x: f32,
+    y: f32,
+    yaw: f32,
+    node: [i32; 2],
+    direction: u16,
+    label: SceneLabel,
+}
+
+#[derive(Serialize)]
+struct LabelsFile<'a> {
+    map: &'a str,
+    size: u32,
+    views: Vec<ViewRecord>,
+}
+
+struct ViewJob {
+    file: String,
+    x: f32,
+    y: f32,
+    yaw: f32,
+    node: (i32, i32),
+    direction: u16,
+}
+
+/// Every node × the four absolute directions, in map order, then directions 0, 90, 180, 270.
+fn node_jobs(map: &Map) -> Vec<ViewJob> {
+    let mut jobs = Vec::new();
+    for n in &map.nodes {
+        for &d in &HEADINGS {
+            jobs.push(ViewJob { file: format!("{}_{}_{}.png", n.x, n.y, d), x: n.x as f32, y: n.y as f32, yaw: d as f32, node: (n.x, n.y), direction: d });
+        }
+    }
+    jobs
+}
+
+/// `count` seeded random views along hallways and near nodes, with yaw offsets up to ±15°.
+///
+/// Half are on a segment, between a node and the segment's midpoint (so that node is the nearest),
+/// with a small sideways offset, facing along the segment; half are inside a node square facing
+/// any of the four directions. Each is labelled with its nearest node and nearest direction.
+fn augment_jobs(map: &Map, count: usize, seed: u64) -> Vec<ViewJob> {
+    let mut rng = Rng::new(seed);
+    let k = scene::K as f64;
+    let mut jobs = Vec::with_capacity(count);
+    for i in 0..count {
+        let yaw_off = rng.range(-15.0, 15.0);
+        let (node, x, y, dir);
+        if !map.edges.is_empty() && rng.unit() < 0.5 {
+            let e = &map.edges[rng.below(map.edges.len())];
+            let (a, b) = if rng.unit() < 0.5 { (e.a, e.b) } else { (e.b, e.a) };
+            let (na, nb) = (&map.nodes[a], &map.nodes[b]);
+            let t = rng.range(0.0, 0.45);
+            let side = rng.range(-0.25, 0.25) / k;
+            let (dx, dy) = ((nb.x - na.x) as f64, (nb.y - na.y) as f64);
+            x = na.x as f64 + dx * t + dy.abs() * side;
+            y = na.y as f64 + dy * t + dx.abs() * side;
+            let toward = if dx > 0.0 { 90 } else if dx < 0.0 { 270 } else if dy > 0.0 { 180 } else { 0 };
+            dir = if rng.unit() < 0.5 { toward } else { (toward + 180) % 360 };
+            node = (na.x, na.y);
+        } else {
+            let n = &map.nodes[rng.below(map.nodes.len())];
+            x = n.x as f64 + rng.range(-0.3, 0.3) / k;
+            y = n.y as f64 + rng.range(-0.3, 0.3) / k;
+            dir = HEADINGS[rng.below(4)];
+            node = (n.x, n.y);
+        }
+        let yaw = (dir as f64 + yaw_off).rem_euclid(360.0);
+        jobs.push(ViewJob { file: format!("aug_{i:05}.png"), x: x as f32, y: y as f32, yaw: yaw as f32, node, direction: dir });
+    }
+    jobs
+}
+
+fn progress(n: usize, what: &str) -> ProgressBar {
+    let pb = ProgressBar::with_draw_target(Some(n as u64), ProgressDrawTarget::stderr());
+    pb.set_style(ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}").unwrap().progress_chars("=> "));
+    pb.set_message(what.to_string());
+    pb
+}
+
+/// Writes `{x}_{y}_{dir}.png` for every node and absolute direction (and `aug_{k:05}.png` for
+/// `augment` seeded random views) plus `labels.json` into `out`. Returns the number of frames.
+pub fn render_map_job(map: &Map, out: &Path, size: u32, augment: usize, seed: u64) -> Result<usize> {
+    anyhow::ensure!(size > 0 && size <= 4096, "--size must be between 1 and 4096, not {size}");
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let scene = Scene::new(map);
+    let mut jobs = node_jobs(map);
+    jobs.extend(augment_jobs(map, augment, seed));
+    let pb = progress(jobs.len(), &format!("render {}", map.name));
+    let written: Vec<Result<()>> = jobs
+        .par_iter()
+        .map(|j| {
+            let rgb = scene.render(j.x, j.y, j.yaw, size);
+            let img = image::RgbImage::from_raw(size, size, rgb).expect("frame has size × size × 3 bytes");
+            let p = out.join(&j.file);
+            img.save_with_format(&p, image::ImageFormat::Png).with_context(|| format!("cannot write {}", p.display()))?;
+            pb.inc(1);
+            Ok(())
+        })
+        .collect();
+    pb.finish();
+    for r in written {
+        r?;
+    }
+    let views = jobs
+        .iter()
+        .map(|j| ViewRecord {
+            file: j.file.clone(),
+            x: j.x,
+            y: j.y,
+            yaw: j.yaw,
+            node: [j.node.0, j.node.1],
+            direction: j.direction,
+            label: scene_label(map, j.node.0, j.node.1, j.direction),
+        })
+        .collect();
+    let labels = LabelsFile { map: map.name, size, views };
+    let p = out.join("labels.json");
+    std::fs::write(&p, serde_json::to_vec_pretty(&labels)?).with_context(|| format!("cannot write {}", p.display()))?;
+    Ok(jobs.len())
+}
+
+/// Result of `bench_render`.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub frames: usize,
+    pub size: u32,
+    pub threads: usize,
+    pub seconds: f64,
+    pub frames_per_second: f64,
+    pub median_frame_ms: f64,
+}
+
+/// Renders every node × 4 directions of the given maps, multithreaded, and times it (no files).
+pub fn bench_render(maps: &[Map], size: u32) -> BenchReport {
+    let scenes: Vec<Scene> = maps.iter().map(Scene::new).collect();
+    let jobs: Vec<(usize, ViewJob)> = maps.iter().enumerate().flat_map(|(m, map)| node_jobs(map).into_iter().map(move |j| (m, j))).collect();
+    let t0 = Instant::now();
+    let mut per: Vec<f64> = jobs
+        .par_iter()
+        .map(|(m, j)| {
+            let t = Instant::now();
+            let f = scenes[*m].render(j.x, j.y, j.yaw, size);
+            std::hint::black_box(&f);
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    let seconds = t0.elapsed().as_secs_f64();
+    per.sort_by(f64::total_cmp);
+    let median = if per.is_empty() { 0.0 } else { per[per.len() / 2] };
+    BenchReport { frames: jobs.len(), size, threads: rayon::current_num_threads(), seconds, frames_per_second: jobs.len() as f64 / seconds, median_frame_ms: median }
+}
