@@ -132,6 +132,14 @@ fn check_model(sail: &Sail, name: &str) {
             assert_eq!(got.final_pose, want.final_pose, "{what}: {label} final pose differs");
             assert!((got.score - want.score).abs() < 1e-3, "{what}: {label} score {} vs {}", got.score, want.score);
         }
+        // Step by step, as on the robot: greedy one action per step gives the same sequence.
+        greedy.begin(&ep.text, ep.start).unwrap();
+        let mut stepped = Vec::new();
+        while !greedy.stopped() {
+            stepped.push(greedy.step(world, obs).unwrap());
+        }
+        assert_eq!(stepped, ep.greedy.actions, "{what}: step-wise greedy differs from offline greedy");
+        assert_eq!(greedy.pose(), ep.greedy.final_pose, "{what}: step-wise greedy ends elsewhere");
     }
     eprintln!("{name}: {} episodes conform; worst log-prob difference {worst:e}", fx.episodes.len());
 

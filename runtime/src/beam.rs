@@ -115,6 +115,12 @@ impl Beam {
         self.rounds = 0;
     }
 
+    /// Starts over with one hypothesis at `pose` that has already taken `prev`.
+    pub fn reset_to(&mut self, pose: Pose, prev: Option<Action>) {
+        self.reset(pose);
+        self.hyps[0].prev = prev;
+    }
+
     pub fn hyps(&self) -> &[Hyp] {
         &self.hyps
     }

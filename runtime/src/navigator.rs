@@ -192,6 +192,20 @@ pub struct Navigator {
     pub model: Model,
     pub beam: Beam,
     core: Core,
+    live: Live,
+}
+
+/// The robot's own state between steps: where it is and the decoder state of the actions it
+/// has taken. The beam plans from it; only the first planned action is committed.
+struct Live {
+    pose: Pose,
+    prev: Option<Action>,
+    h: Vec<f32>,
+    c: Vec<f32>,
+    next_h: Vec<f32>,
+    next_c: Vec<f32>,
+    steps: usize,
+    stopped: bool,
 }
 
 impl Navigator {
@@ -234,7 +248,17 @@ impl Navigator {
             stats: StepStats::default(),
         };
         let beam = Beam::new(k, m.max_steps);
-        Ok(Navigator { model, beam, core })
+        let live = Live {
+            pose: Pose::new(0, 0, 0),
+            prev: None,
+            h: vec![0.0; hd],
+            c: vec![0.0; hd],
+            next_h: vec![0.0; hd],
+            next_c: vec![0.0; hd],
+            steps: 0,
+            stopped: true,
+        };
+        Ok(Navigator { model, beam, core, live })
     }
 
     pub fn width(&self) -> usize {
@@ -257,8 +281,62 @@ impl Navigator {
         self.core.h[..hd].copy_from_slice(enc.output_f32(hi)?);
         self.core.c[..hd].copy_from_slice(enc.output_f32(ci)?);
         self.core.n_tokens = n;
+        self.beam.max_steps = self.model.manifest.max_steps;
         self.beam.reset(start);
+        self.live.pose = start;
+        self.live.prev = None;
+        self.live.h.copy_from_slice(&self.core.h[..hd]);
+        self.live.c.copy_from_slice(&self.core.c[..hd]);
+        self.live.steps = 0;
+        self.live.stopped = false;
         Ok(())
+    }
+
+    /// One step on the robot (after `begin`): plans from the robot's current state and commits
+    /// the first action only. With width 1 that is greedy decoding (one round); wider, the
+    /// receding-horizon beam: the observer serves the live frames at the robot's pose and
+    /// imagined ones (an atlas) elsewhere. After STOP or max steps, `stopped()` is true.
+    pub fn step(&mut self, world: World, observer: &mut dyn Observer) -> Result<Action> {
+        ensure!(!self.live.stopped, "no instruction is running (call begin first)");
+        let hd = self.core.hd;
+        let max = self.model.manifest.max_steps;
+        self.beam.max_steps = max - self.live.steps;
+        self.beam.reset_to(self.live.pose, self.live.prev);
+        self.core.h[..hd].copy_from_slice(&self.live.h);
+        self.core.c[..hd].copy_from_slice(&self.live.c);
+        let t0 = Instant::now();
+        self.core.stats = StepStats::default();
+        let mut done = {
+            let mut scoring = Scoring { model: &mut self.model, core: &mut self.core, observer };
+            self.beam.round(&mut scoring, world)?
+        };
+        // The decoder state after the robot's current pose, whatever action follows.
+        self.live.next_h.copy_from_slice(&self.core.next_h[..hd]);
+        self.live.next_c.copy_from_slice(&self.core.next_c[..hd]);
+        while self.beam.width > 1 && !done {
+            let mut scoring = Scoring { model: &mut self.model, core: &mut self.core, observer };
+            done = self.beam.round(&mut scoring, world)?;
+        }
+        self.core.stats.total = t0.elapsed();
+        let action = self.beam.answer().actions[0];
+        std::mem::swap(&mut self.live.h, &mut self.live.next_h);
+        std::mem::swap(&mut self.live.c, &mut self.live.next_c);
+        self.live.prev = Some(action);
+        self.live.pose = world.step(self.live.pose, action);
+        self.live.steps += 1;
+        // Like the offline beam, the sequence is cut after max steps.
+        self.live.stopped = action == Action::Stop || self.live.steps >= max;
+        Ok(action)
+    }
+
+    /// The robot's pose as the navigator tracks it (after `begin` and each `step`).
+    pub fn pose(&self) -> Pose {
+        self.live.pose
+    }
+
+    /// Whether the running instruction has finished (or none was begun).
+    pub fn stopped(&self) -> bool {
+        self.live.stopped
     }
 
     /// One beam round: every unfinished hypothesis observes its own pose. Returns whether the
