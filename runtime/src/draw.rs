@@ -218,7 +218,7 @@ pub fn draw_map(map: &Map, path: Option<&[Pose]>, second_path: Option<&[Pose]>, 
         c.rect((px - h) as i32, (py - h) as i32, (px + h).ceil() as i32, (py + h).ceil() as i32, [90, 90, 96]);
         c.rect((px - h) as i32 + 1, (py - h) as i32 + 1, (px + h).ceil() as i32 - 1, (py + h).ceil() as i32 - 1, to_u8(textures::PLAIN_FLOOR));
     }
-    let ps = (s * 0.2).max(7.0) as i32;
+    let ps = (s * 0.26).max(7.0) as i32;
     for e in &map.edges {
         let (a, b) = (&map.nodes[e.a], &map.nodes[e.b]);
         let (pa, pb) = (lay.at(a.x, a.y), lay.at(b.x, b.y));

@@ -174,12 +174,16 @@ impl Builder {
     }
     /// A square beam of half-thickness `h` from local point p to local point q.
     fn beam(&mut self, p: (f32, f32, f32), q: (f32, f32, f32), h: f32, color: Rgb) {
+        self.board(p, q, h, h, color);
+    }
+    /// A board from p to q: half width `hw` sideways (horizontal), half thickness `ht`.
+    fn board(&mut self, p: (f32, f32, f32), q: (f32, f32, f32), hw: f32, ht: f32, color: Rgb) {
         let (a, b) = (self.world(p.0, p.1, p.2), self.world(q.0, q.1, q.2));
         let axis = (b - a).norm();
         let side = if axis.cross(UP).len() > 1e-3 { axis.cross(UP).norm() } else { self.r };
         let third = axis.cross(side).norm();
         let c = (a + b) * 0.5;
-        self.prims.push(Prim { shape: Shape::Box { c, ax: [axis, side, third], half: [(b - a).len() * 0.5, h * self.s, h * self.s] }, color, glow: false });
+        self.prims.push(Prim { shape: Shape::Box { c, ax: [axis, side, third], half: [(b - a).len() * 0.5, hw * self.s, ht * self.s] }, color, glow: false });
     }
     fn cyl(&mut self, x: f32, z: f32, r: f32, y0: f32, y1: f32, color: Rgb, glow: bool) {
         let c = self.world(x, 0.0, z);
@@ -238,10 +242,10 @@ pub fn build(item: Item, cx: f32, cz: f32, face: (f32, f32), scale: f32) -> Opti
             b.beam((-0.16, 0.40, 0.09), (0.16, 0.40, 0.09), 0.02, wood);
             b.beam((-0.20, 0.67, 0.06), (0.20, 0.67, 0.06), 0.012, [0.97, 0.97, 0.95]);
             // Canvas (a thin box tilted like the frame) and a picture on its face.
-            b.beam((0.0, 0.43, 0.085), (0.0, 0.93, 0.02), 0.20, [0.97, 0.97, 0.95]);
-            b.beam((0.0, 0.47, 0.095), (0.0, 0.70, 0.066), 0.15, [0.20, 0.60, 0.25]);
-            b.beam((0.0, 0.70, 0.066), (0.0, 0.89, 0.042), 0.15, [0.45, 0.70, 0.95]);
-            b.sphere(0.07, 0.80, 0.055, 0.035, [0.98, 0.85, 0.1]);
+            b.board((0.0, 0.43, 0.085), (0.0, 0.93, 0.02), 0.20, 0.012, [0.97, 0.97, 0.95]);
+            b.board((0.0, 0.47, 0.100), (0.0, 0.70, 0.071), 0.16, 0.006, [0.20, 0.60, 0.25]);
+            b.board((0.0, 0.70, 0.071), (0.0, 0.89, 0.047), 0.16, 0.006, [0.45, 0.70, 0.95]);
+            b.sphere(0.07, 0.80, 0.06, 0.035, [0.98, 0.85, 0.1]);
             radius = 0.25;
             top = 1.05;
         }

@@ -275,8 +275,16 @@ fn place_object(item: crate::sail::Item, (ncx, ncz): (f32, f32), open: &[bool]) 
     match best {
         Some((_, k)) => {
             let (dx, dz) = dirs[k];
-            let off = 0.28;
-            objects::build(item, ncx + dx * off, ncz + dz * off, (-dx, -dz), 1.0)
+            let off = 0.30;
+            // Face into the node; where the hallway runs past (not away from the wall), turn
+            // 45° towards it so the item is not seen edge-on from the neighbouring nodes.
+            let mut face = (-dx, -dz);
+            if !open[(k + 2) % 4] {
+                if let Some(j) = [(k + 1) % 4, (k + 3) % 4].into_iter().filter(|&j| open[j]).min() {
+                    face = ((face.0 + dirs[j].0) * 0.707_106_77, (face.1 + dirs[j].1) * 0.707_106_77);
+                }
+            }
+            objects::build(item, ncx + dx * off, ncz + dz * off, face, 1.2)
         }
         None => {
             let off = 0.26;

@@ -21,11 +21,11 @@ pub fn feature_size(f: Floor) -> f32 {
     match f {
         Floor::Yellow => 0.30,
         Floor::Blue => 0.22,
-        Floor::Brick => 0.12,
+        Floor::Brick => 0.10,
         Floor::Concrete => 0.5,
         Floor::Flower => 0.30,
         Floor::Grass => 0.06,
-        Floor::Gravel => 0.09,
+        Floor::Gravel => 0.06,
         Floor::Wood => 0.16,
     }
 }
@@ -68,7 +68,7 @@ pub fn floor_pattern(f: Floor, a: f32, b: f32) -> Rgb {
         }
         Floor::Brick => {
             // Running bond, bricks across the hallway.
-            let (bw, bh) = (0.30, 0.12);
+            let (bw, bh) = (0.24, 0.10);
             let row = (a / bh).floor();
             let off = if (row as i32) & 1 == 1 { 0.5 } else { 0.0 };
             let col = (b / bw + off).floor();
@@ -122,7 +122,7 @@ pub fn floor_pattern(f: Floor, a: f32, b: f32) -> Rgb {
         }
         Floor::Gravel => {
             // Voronoi pebbles, dark gaps between.
-            let s = 0.09;
+            let s = 0.06;
             let (px, py) = (a / s, b / s);
             let (ix, iy) = (px.floor() as i32, py.floor() as i32);
             let (mut d1, mut d2, mut id) = (9.0f32, 9.0f32, 0u32);
