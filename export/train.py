@@ -350,7 +350,7 @@ def normalise(imgs, mean, std):
     return np.ascontiguousarray(x.transpose(0, 3, 1, 2))
 
 
-def pretrain_backbone(heldout, augment=2000, epochs=30, seed=0, batch=64):
+def pretrain_backbone(heldout, augment=1500, epochs=20, seed=0, batch=64):
     """Multi-head scene-label classification on node + augmented frames of the two training maps only."""
     set_seed(seed)
     t0 = time.time()
@@ -361,9 +361,8 @@ def pretrain_backbone(heldout, augment=2000, epochs=30, seed=0, batch=64):
         aug = data.ROOT / "build" / "frames" / f"{m}-aug{augment}"
         if not (aug / "labels.json").exists():
             data.render(m, aug, 64, augment, seed=1 + data.MAPS.index(m))
-        for dd in (d, aug):
-            x, y, _ = load_frames(dd)
-            X.append(x); Y.append(y)
+        x, y, _ = load_frames(aug)  # node frames + augmented views
+        X.append(x); Y.append(y)
     X, Y = np.concatenate(X), np.concatenate(Y)
     mean = (X.reshape(-1, 3).mean(0) / 255.0).round(4).tolist()
     std = (X.reshape(-1, 3).astype(np.float32).std(0) / 255.0).round(4).tolist()
@@ -434,8 +433,8 @@ def main():
     ap.add_argument("--word-dropout", type=float, default=0.0)
     ap.add_argument("--name")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--augment", type=int, default=2000)
-    ap.add_argument("--bb-epochs", type=int, default=30)
+    ap.add_argument("--augment", type=int, default=1500)
+    ap.add_argument("--bb-epochs", type=int, default=20)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     TRAIN_DIR.mkdir(parents=True, exist_ok=True)
