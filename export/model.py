@@ -112,7 +112,7 @@ class Head(nn.Module):
 class Navigator(nn.Module):
     """kind 'vg' (visually grounded) or 'lo' (language only). Backbone is separate (frozen)."""
 
-    def __init__(self, kind, vocab_size, feat_dim=0, dropout=0.0):
+    def __init__(self, kind, vocab_size, feat_dim=0, dropout=0.0, feat_dropout=0.0):
         super().__init__()
         self.kind, self.feat_dim = kind, feat_dim
         self.encoder = Encoder(vocab_size)
@@ -120,10 +120,11 @@ class Navigator(nn.Module):
         self.decoder = Decoder(in_dim, dropout=dropout)
         self.head = Head(feat_dim) if kind == "vg" else None
         self.drop = nn.Dropout(dropout)
+        self.feat_drop = nn.Dropout(feat_dropout)  # on the backbone features u (training only)
 
     def decoder_input(self, u, heading, prev_action):
         if self.kind == "vg":
-            v = self.drop(self.head(u))
+            v = self.drop(self.head(self.feat_drop(u)))
             return torch.cat([v, heading, prev_action], dim=-1)
         return prev_action
 

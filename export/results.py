@@ -65,6 +65,7 @@ def dev_table(recs):
         c = r["config"]
         lines.append(f"| {kind}-{m} | {r['best_epoch']} | {r['epochs_run']} | {r['wall_time_seconds']} | "
                      f"batch {c['batch']}, dropout {c['dropout']}, word dropout {c['word_dropout']}, "
+                     f"feature dropout {c.get('feat_dropout', 0.0)}, "
                      f"patience {c['patience']}, seed {c['seed']} |")
     lines.append("")
     return lines

@@ -207,7 +207,7 @@ def load_features(heldout, worlds):
 
 
 def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=0.0, word_dropout=0.0,
-              name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False):
+              name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0):
     set_seed(seed)
     name = name or f"{kind}-{heldout}"
     out = Path(out_dir) / name
@@ -223,7 +223,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         vocab.encode(e["text"])  # asserts 1..64 tokens
     feats = load_features(heldout, worlds) if kind == "vg" else None
     feat_dim = feats.table[data.MAPS[0]].shape[-1] if feats else 0
-    model = Navigator(kind, len(vocab), feat_dim, dropout=dropout)
+    model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout)
     opt = torch.optim.Adam(model.parameters())
     rng = np.random.default_rng(seed)
     state = {"epoch": 0, "best_dev": -1.0, "best_epoch": 0, "history": [], "wall": 0.0}
@@ -238,7 +238,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         if not quiet:
             print(msg, flush=True)
     cfg = dict(kind=kind, heldout=heldout, epochs=epochs, patience=patience, batch=batch, seed=seed,
-               dropout=dropout, word_dropout=word_dropout, n_train=len(train), n_dev=len(dev), n_test=len(test))
+               dropout=dropout, word_dropout=word_dropout, feat_dropout=feat_dropout, n_train=len(train), n_dev=len(dev), n_test=len(test))
     if state["epoch"] == 0:
         say(f"# {name} {json.dumps(cfg)}")
     while state["epoch"] < epochs and state["epoch"] - state["best_epoch"] < patience:
@@ -431,6 +431,7 @@ def main():
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--dropout", type=float, default=0.0)
     ap.add_argument("--word-dropout", type=float, default=0.0)
+    ap.add_argument("--feat-dropout", type=float, default=0.0)
     ap.add_argument("--name")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--augment", type=int, default=1500)
@@ -441,7 +442,8 @@ def main():
     if a.what == "backbone":
         print(json.dumps(pretrain_backbone(a.heldout, a.augment, a.bb_epochs), indent=1))
         return
-    r = train_nav(a.kind, a.heldout, a.epochs, a.patience, a.batch, a.seed, a.dropout, a.word_dropout, a.name)
+    r = train_nav(a.kind, a.heldout, a.epochs, a.patience, a.batch, a.seed, a.dropout, a.word_dropout, a.name,
+                  feat_dropout=a.feat_dropout)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 
