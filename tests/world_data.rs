@@ -1,0 +1,177 @@
+//! The SAIL data and the rules of the world, checked against the facts DESIGN.md states.
+
+use sailnav::sail::{sail_dir, Edge, Floor, Item, Map, Node, Sail, Wall, MAP_NAMES};
+use sailnav::world::{self, can_move, gold_actions, replay, split_indices, step, Action, MoveError, Pose, Split};
+
+fn sail() -> Sail {
+    Sail::load(&sail_dir(None)).expect("SAIL data at ../shared/sail (or SAIL_DIR)")
+}
+
+#[test]
+fn map_and_instruction_counts_match_design() {
+    let s = sail();
+    let expect = [("grid", 28, 40, 874), ("jelly", 38, 41, 1293), ("l", 34, 40, 1070)];
+    for (m, &(name, nodes, edges, ins)) in expect.iter().enumerate() {
+        assert_eq!(s.maps[m].name, name);
+        assert_eq!(s.maps[m].nodes.len(), nodes, "{name} nodes");
+        assert_eq!(s.maps[m].edges.len(), edges, "{name} edges");
+        assert_eq!(s.instructions[m].len(), ins, "{name} instructions");
+    }
+    assert_eq!(s.instructions.iter().map(Vec::len).sum::<usize>(), 3237);
+}
+
+#[test]
+fn every_edge_joins_grid_neighbours() {
+    for map in &sail().maps {
+        for e in &map.edges {
+            let (a, b) = (&map.nodes[e.a], &map.nodes[e.b]);
+            assert_eq!((a.x - b.x).abs() + (a.y - b.y).abs(), 1, "{}: edge {:?}-{:?}", map.name, (a.x, a.y), (b.x, b.y));
+        }
+    }
+}
+
+/// Is `sub` a subsequence of `seq`?
+fn subsequence(sub: &[Pose], seq: &[Pose]) -> bool {
+    let mut it = seq.iter();
+    sub.iter().all(|p| it.any(|q| q == p))
+}
+
+#[test]
+fn all_3237_gold_paths_replay() {
+    let s = sail();
+    let mut ok = 0;
+    let mut failures = Vec::new();
+    for (m, map) in s.maps.iter().enumerate() {
+        for ins in &s.instructions[m] {
+            let acts = match gold_actions(map, ins) {
+                Ok(a) => a,
+                Err(e) => {
+                    failures.push(e.to_string());
+                    continue;
+                }
+            };
+            assert_eq!(acts.last(), Some(&Action::Stop), "{}: gold ends with STOP", ins.id);
+            assert_eq!(acts.iter().filter(|&&a| a == Action::Stop).count(), 1);
+            let poses = replay(map, ins.path[0], &acts).unwrap_or_else(|e| panic!("{}: gold actions illegal: {e}", ins.id));
+            // Replay visits exactly the path; a 180° turn in place adds one intermediate pose.
+            if subsequence(&ins.path, &poses) && poses.last() == ins.path.last() && poses.len() <= ins.path.len() + 1 {
+                ok += 1;
+            } else {
+                failures.push(format!("{}: replay {:?} != path {:?}", ins.id, poses, ins.path));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{} do not replay:\n{}", failures.len(), failures.join("\n"));
+    assert_eq!(ok, 3237);
+}
+
+/// A hand-made map:  (0,0) - (1,0)
+///                     |
+///                   (0,1)
+fn tiny() -> Map {
+    let nodes = vec![Node { x: 0, y: 0, item: Item::Sofa }, Node { x: 1, y: 0, item: Item::Empty }, Node { x: 0, y: 1, item: Item::Lamp }];
+    let edges = vec![
+        Edge { a: 0, b: 1, wall: Wall::Fish, floor: Floor::Wood },
+        Edge { a: 0, b: 2, wall: Wall::Tower, floor: Floor::Grass },
+    ];
+    Map::new("grid", nodes, edges).unwrap()
+}
+
+#[test]
+fn turns_add_and_subtract_90_degrees() {
+    let m = tiny();
+    for h in [0u16, 90, 180, 270] {
+        let p = Pose::new(0, 0, h);
+        assert_eq!(step(&m, p, Action::Right).unwrap(), Pose::new(0, 0, (h + 90) % 360));
+        assert_eq!(step(&m, p, Action::Left).unwrap(), Pose::new(0, 0, (h + 270) % 360));
+        assert_eq!(step(&m, p, Action::Stop).unwrap(), p);
+    }
+    // Four RIGHTs (or LEFTs) come back to the start.
+    let mut p = Pose::new(0, 0, 90);
+    for _ in 0..4 {
+        p = step(&m, p, Action::Left).unwrap();
+    }
+    assert_eq!(p, Pose::new(0, 0, 90));
+}
+
+#[test]
+fn move_follows_edges_in_the_heading_convention() {
+    let m = tiny();
+    // 90 faces +x, 180 faces +y (down), 0 faces -y, 270 faces -x.
+    assert_eq!(step(&m, Pose::new(0, 0, 90), Action::Move).unwrap(), Pose::new(1, 0, 90));
+    assert_eq!(step(&m, Pose::new(0, 0, 180), Action::Move).unwrap(), Pose::new(0, 1, 180));
+    assert_eq!(step(&m, Pose::new(1, 0, 270), Action::Move).unwrap(), Pose::new(0, 0, 270));
+    assert_eq!(step(&m, Pose::new(0, 1, 0), Action::Move).unwrap(), Pose::new(0, 0, 0));
+    assert!(can_move(&m, Pose::new(0, 0, 90)));
+    // No edge: (0,0) facing -y or -x, (1,0) facing +y (no node (1,1)), and (1,0)-(0,1) is diagonal.
+    for p in [Pose::new(0, 0, 0), Pose::new(0, 0, 270), Pose::new(1, 0, 180), Pose::new(1, 0, 90), Pose::new(0, 1, 90)] {
+        assert!(!can_move(&m, p), "{p}");
+        assert_eq!(step(&m, p, Action::Move), Err(MoveError::NoEdgeAhead(p)));
+    }
+    // Off the map.
+    let off = Pose::new(5, 5, 0);
+    assert_eq!(step(&m, off, Action::Left), Err(MoveError::OffMap(off)));
+}
+
+#[test]
+fn move_is_legal_exactly_where_an_edge_leaves_on_the_real_maps() {
+    for map in &sail().maps {
+        for n in &map.nodes {
+            for h in world::HEADINGS {
+                let (dx, dy) = match h {
+                    0 => (0, -1),
+                    90 => (1, 0),
+                    180 => (0, 1),
+                    _ => (-1, 0),
+                };
+                let expect = map.edges.iter().any(|e| {
+                    let (a, b) = (&map.nodes[e.a], &map.nodes[e.b]);
+                    ((a.x, a.y) == (n.x, n.y) && (b.x, b.y) == (n.x + dx, n.y + dy)) || ((b.x, b.y) == (n.x, n.y) && (a.x, a.y) == (n.x + dx, n.y + dy))
+                });
+                let p = Pose::new(n.x, n.y, h);
+                assert_eq!(can_move(map, p), expect, "{} {p}", map.name);
+                match step(map, p, Action::Move) {
+                    Ok(q) => assert!(expect && q == Pose::new(n.x + dx, n.y + dy, h)),
+                    Err(e) => assert!(!expect && e == MoveError::NoEdgeAhead(p)),
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn replay_stops_at_stop() {
+    let m = tiny();
+    let start = Pose::new(0, 0, 90);
+    let poses = replay(&m, start, &[Action::Move, Action::Stop, Action::Move]).unwrap();
+    assert_eq!(poses, vec![start, Pose::new(1, 0, 90)]);
+    assert_eq!(replay(&m, start, &[Action::Move, Action::Move]), Err(MoveError::NoEdgeAhead(Pose::new(1, 0, 90))));
+}
+
+#[test]
+fn split_sizes_follow_the_protocol() {
+    let s = sail();
+    let counts = [s.instructions[0].len(), s.instructions[1].len(), s.instructions[2].len()];
+    let expect = [("grid", 437, 437, 1293 + 1070), ("jelly", 646, 647, 874 + 1070), ("l", 535, 535, 874 + 1293)];
+    for &(held, dev, test, train) in &expect {
+        let d = split_indices(held, Split::Dev, counts);
+        let t = split_indices(held, Split::Test, counts);
+        let tr = split_indices(held, Split::Train, counts);
+        assert_eq!((d.len(), t.len(), tr.len()), (dev, test, train), "fold {held}");
+        let hm = MAP_NAMES.iter().position(|m| *m == held).unwrap();
+        // Dev is the first half of the held-out map in file order, test the rest; train never
+        // touches the held-out map.
+        assert!(d.iter().enumerate().all(|(i, &(m, k))| m == hm && k == i));
+        assert!(t.iter().enumerate().all(|(i, &(m, k))| m == hm && k == dev + i));
+        assert!(tr.iter().all(|&(m, _)| m != hm));
+    }
+}
+
+#[test]
+fn success_needs_position_and_heading() {
+    let goal = Pose::new(3, 4, 90);
+    assert!(world::success(Pose::new(3, 4, 90), goal));
+    assert!(!world::success(Pose::new(3, 4, 180), goal));
+    assert!(world::position_success(Pose::new(3, 4, 180), goal));
+    assert!(!world::position_success(Pose::new(3, 5, 90), goal));
+}
