@@ -136,6 +136,10 @@ fn a_route_that_leaves_the_map_is_refused_by_map_job() {
     let e = sailnav::draw::map_job(&map, Some(path), &out).unwrap_err().to_string();
     assert!(e.contains("pose 2") && e.contains("(20, 19, 90)") && e.contains("jelly"), "{e}");
     assert!(!out.exists(), "no picture is written for a bad route");
+    // A jump between nodes that no hallway joins.
+    let path = sailnav::sail::parse_path("[(18, 19, 90), (18, 17, 90)]").unwrap();
+    let e = sailnav::draw::map_job(&map, Some(path), &out).unwrap_err().to_string();
+    assert!(e.contains("(18, 19, 90)") && e.contains("(18, 17, 90)") && e.contains("no hallway"), "{e}");
     // A good route is drawn.
     let path = sailnav::sail::parse_path("[(18, 19, 90), (19, 19, 90), (19, 19, 180)]").unwrap();
     sailnav::draw::map_job(&map, Some(path), &out).unwrap();

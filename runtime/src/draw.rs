@@ -14,7 +14,7 @@ use crate::render::textures;
 use crate::sail::{Floor, Item, Map, Wall};
 use crate::world::{heading_delta, Pose};
 
-const BG: [u8; 3] = [48, 48, 52];
+const BG: [u8; 3] = [92, 94, 102];
 const INK: [u8; 3] = [235, 235, 235];
 const PATH1: [u8; 3] = [230, 30, 30];
 const PATH2: [u8; 3] = [40, 110, 255];
@@ -274,6 +274,7 @@ pub fn draw_map(map: &Map, path: Option<&[Pose]>, second_path: Option<&[Pose]>, 
     for (e, &(x, y)) in entries.iter().zip(&pos) {
         match e {
             Entry::Floor(f) => {
+                c.rect(x - 1, y - 1, x + swatch + 1, y + swatch + 1, [200, 200, 200]);
                 for j in 0..swatch {
                     for i in 0..swatch {
                         c.put(x + i, y + j, to_u8(textures::floor_color(*f, i as f32 / swatch as f32, j as f32 / swatch as f32, 0.1)));
@@ -302,6 +303,12 @@ pub fn map_job(map: &Map, path: Option<Vec<Pose>>, out: &Path) -> Result<()> {
             }
             if pose.heading % 90 != 0 {
                 bail!("path pose {i} {pose}: heading is not a multiple of 90");
+            }
+        }
+        for (i, w) in p.windows(2).enumerate() {
+            let (a, b) = (map.node_at(w[0].x, w[0].y).unwrap(), map.node_at(w[1].x, w[1].y).unwrap());
+            if a != b && map.edge_between(a, b).is_none() {
+                bail!("path poses {i} {} and {} {}: no hallway joins them on map {}", w[0], i + 1, w[1], map.name);
             }
         }
     }
