@@ -23,8 +23,8 @@ pub type Actions = HVec<Action, MAX_STEPS>;
 pub struct Hyp {
     pub pose: Pose,
     pub prev: Option<Action>,
-    /// Summed log-probability of `actions`.
-    pub score: f64,
+    /// Summed log-probability of `actions`, in f32 and in path order, as `export/beam.py`.
+    pub score: f32,
     pub actions: Actions,
     pub finished: bool,
 }
@@ -73,7 +73,7 @@ pub trait Scorer {
 
 #[derive(Clone, Copy, Debug)]
 struct Candidate {
-    score: f64,
+    score: f32,
     /// Position in the candidate walk: hypothesis index first, then action order; the tie-break.
     order: u16,
     parent: u8,
@@ -129,11 +129,6 @@ impl Beam {
         self.rounds
     }
 
-    /// The log-probabilities the last round scored, by the beam index of that round.
-    pub fn last_log_probs(&self) -> &[[f32; 4]] {
-        &self.log_probs[..self.parents.len().max(1)]
-    }
-
     pub fn done(&self) -> bool {
         self.rounds >= self.max_steps || self.hyps.iter().all(|h| h.finished)
     }
@@ -155,7 +150,7 @@ impl Beam {
             let legal_move = world.can_move(h.pose);
             for a in Action::ALL {
                 if a != Action::Move || legal_move {
-                    let score = h.score + self.log_probs[i][a.index()] as f64;
+                    let score = h.score + self.log_probs[i][a.index()];
                     let _ = self.candidates.push(Candidate { score, order: order + a.index() as u16, parent: i as u8, action: Some(a) });
                 }
             }
@@ -192,5 +187,97 @@ impl Beam {
     /// sorted, so that is the first finished one, else the first.
     pub fn answer(&self) -> &Hyp {
         self.hyps.iter().find(|h| h.finished).unwrap_or(&self.hyps[0])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Log-probabilities that depend only on the actions taken so far.
+    struct Table(fn(&[Action]) -> [f32; 4]);
+
+    impl Scorer for Table {
+        fn score(&mut self, beam: &[Hyp], out: &mut [[f32; 4]]) -> Result<()> {
+            for (i, h) in beam.iter().enumerate() {
+                if !h.finished {
+                    out[i] = (self.0)(&h.actions);
+                }
+            }
+            Ok(())
+        }
+        fn reorder(&mut self, _parents: &[usize]) {}
+    }
+
+    fn decode(width: usize, world: World, table: fn(&[Action]) -> [f32; 4]) -> (Vec<Action>, f32) {
+        let mut beam = Beam::new(width, 30);
+        beam.reset(Pose::new(0, 0, 90));
+        while !beam.round(&mut Table(table), world).unwrap() {}
+        (beam.answer().actions.to_vec(), beam.answer().score)
+    }
+
+    // LEFT looks best first but leads nowhere good; MOVE then STOP is better overall.
+    fn trap(a: &[Action]) -> [f32; 4] {
+        match a {
+            [] => [-2.5, -0.1, -5.0, -5.0],
+            [Action::Left] => [-4.0, -4.0, -4.0, -3.0],
+            [Action::Move] => [-6.0, -6.0, -6.0, -0.01],
+            _ => [-9.0, -9.0, -9.0, -9.0],
+        }
+    }
+
+    #[test]
+    fn beam_recovers_from_the_greedy_trap() {
+        use Action::*;
+        let (greedy, gs) = decode(1, World::Unknown, trap);
+        assert_eq!(greedy, [Left, Stop]);
+        assert!((gs - (-3.1)).abs() < 1e-6);
+        let (beam, bs) = decode(2, World::Unknown, trap);
+        assert_eq!(beam, [Move, Stop]);
+        assert!((bs - (-2.51)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn ties_go_to_the_lower_hypothesis_then_the_action_order() {
+        use Action::*;
+        // Every action equally likely: K = 4 keeps all four, and the STOP at -1 stays best.
+        let (a, _) = decode(4, World::Unknown, |_| [-1.0; 4]);
+        assert_eq!(a, [Stop]);
+        // K = 3 keeps MOVE, LEFT, RIGHT (action order) and never sees STOP: the search runs to
+        // max steps and the first hypothesis, all MOVEs, is the answer.
+        let (a, _) = decode(3, World::Unknown, |_| [-1.0; 4]);
+        assert_eq!(a, [Move; 30]);
+        // MOVE and RIGHT tie first; MOVE is earlier in the action order.
+        let (a, _) = decode(1, World::Unknown, |a| if a.is_empty() { [-0.5, -2.0, -0.5, -3.0] } else { [-5.0, -5.0, -5.0, -0.1] });
+        assert_eq!(a, [Move, Stop]);
+    }
+
+    #[test]
+    fn move_is_masked_without_an_edge_ahead() {
+        use crate::sail::{Edge, Floor, Item, Node, Wall};
+        // Two nodes joined along x; at (0,0) facing 0 (−y) there is no hallway.
+        let nodes = vec![Node { x: 0, y: 0, item: Item::Empty }, Node { x: 1, y: 0, item: Item::Empty }];
+        let map = Map::new("grid", nodes, vec![Edge { a: 0, b: 1, wall: Wall::Fish, floor: Floor::Wood }]).unwrap();
+        let mut beam = Beam::new(4, 30);
+        beam.reset(Pose::new(0, 0, 0));
+        let wants_move = |a: &[Action]| if a.is_empty() { [-0.1, -3.0, -3.0, -3.0] } else { [-5.0, -5.0, -5.0, -0.01] };
+        while !beam.round(&mut Table(wants_move), World::Known(&map)).unwrap() {}
+        let best = beam.answer();
+        assert!(!best.actions.starts_with(&[Action::Move]), "MOVE into a wall: {:?}", best.actions);
+        // Facing +x the edge exists and MOVE is taken.
+        beam.reset(Pose::new(0, 0, 90));
+        while !beam.round(&mut Table(wants_move), World::Known(&map)).unwrap() {}
+        assert_eq!(beam.answer().actions[0], Action::Move);
+        assert_eq!(beam.answer().pose.x, 1);
+    }
+
+    #[test]
+    fn an_unfinished_search_stops_at_max_steps() {
+        let mut beam = Beam::new(2, 5);
+        beam.reset(Pose::new(0, 0, 0));
+        while !beam.round(&mut Table(|_| [-1.0, -0.1, -1.0, -9.0]), World::Unknown).unwrap() {}
+        assert_eq!(beam.rounds(), 5);
+        assert!(!beam.answer().finished);
+        assert_eq!(beam.answer().actions.len(), 5);
     }
 }

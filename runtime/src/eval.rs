@@ -157,7 +157,7 @@ pub fn eval_model(sail: &Sail, opts: &EvalOptions) -> Result<EvalReport> {
             gold: ep.actions.clone(),
             actions: best.actions.to_vec(),
             final_pose: best.pose,
-            score: best.score,
+            score: best.score as f64,
             finished: best.finished,
             success: success(best.pose, ep.goal),
             position_success: position_success(best.pose, ep.goal),

@@ -364,7 +364,7 @@ impl Navigator {
         self.begin(text, start)?;
         while !self.round(world, observer)? {}
         let best = self.beam.answer();
-        Ok(Decoded { actions: best.actions.to_vec(), score: best.score, final_pose: best.pose, finished: best.finished })
+        Ok(Decoded { actions: best.actions.to_vec(), score: best.score as f64, final_pose: best.pose, finished: best.finished })
     }
 
     /// Runs the decoder along `actions` (teacher forcing) with a single hypothesis and returns
