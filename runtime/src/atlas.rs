@@ -113,3 +113,24 @@ impl Observer for Atlas {
         Ok(Observation::Features(&self.buf))
     }
 }
+
+/// The receding-horizon observer on a robot: the live frames (borrowed, e.g. straight from
+/// shared memory) at the robot's own pose, the atlas's precomputed features at imagined poses.
+/// Without an atlas only the robot's pose can be observed (greedy). Allocates nothing.
+pub struct LiveWithAtlas<'a> {
+    pub pose: Pose,
+    pub frames: &'a [u8],
+    pub atlas: Option<&'a mut Atlas>,
+}
+
+impl Observer for LiveWithAtlas<'_> {
+    fn observe(&mut self, pose: Pose) -> Result<Observation<'_>> {
+        if pose == self.pose {
+            return Ok(Observation::Frames(self.frames));
+        }
+        match self.atlas.as_deref_mut() {
+            Some(a) => a.observe(pose),
+            None => bail!("pose {pose} is not the robot's ({}) and there is no atlas to imagine it", self.pose),
+        }
+    }
+}

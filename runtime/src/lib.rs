@@ -18,3 +18,7 @@ pub mod render;
 pub mod draw;
 pub mod eval;
 pub mod report;
+pub mod ipc;
+pub mod daemon;
+pub mod sim;
+pub mod drive;

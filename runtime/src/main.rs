@@ -92,6 +92,92 @@ enum Job {
         #[arg(long, default_value = "build/map.png")]
         out: PathBuf,
     },
+    /// The on-robot daemon: instructions in, one action per valid frame set out, over iceoryx2.
+    Daemon {
+        #[arg(long)]
+        model: PathBuf,
+        /// Known map: receding-horizon beam over it (greedy without).
+        #[arg(long)]
+        map: Option<String>,
+        /// Atlas file of the map (`runtime atlas`); built at start when missing.
+        #[arg(long)]
+        atlas: Option<PathBuf>,
+        /// Service prefix.
+        #[arg(long, default_value = sailnav::ipc::DEFAULT_ROBOT)]
+        robot: String,
+        /// Beam width (default: the manifest's with --map, 1 without).
+        #[arg(long)]
+        beam: Option<usize>,
+        /// Frame size for language-only models (vg models: the manifest's image size).
+        #[arg(long, default_value_t = 64)]
+        size: u32,
+        /// Frame sets older than this are stale.
+        #[arg(long, default_value_t = 2000)]
+        max_frame_age_ms: u64,
+        /// Drop an instruction after this long without a valid frame set.
+        #[arg(long, default_value_t = 30000)]
+        frame_timeout_ms: u64,
+        /// No per-step log lines.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// A simulated robot: renders its four views, publishes them, applies received actions.
+    Sim {
+        #[arg(long)]
+        map: String,
+        #[arg(long, default_value = sailnav::ipc::DEFAULT_ROBOT)]
+        robot: String,
+        #[arg(long, default_value_t = 64)]
+        size: u32,
+        /// Start pose "x,y,heading" (default: the first node, heading 0).
+        #[arg(long)]
+        start: Option<String>,
+        /// Camera period while no instruction runs, ms (0: only when needed).
+        #[arg(long, default_value_t = 100)]
+        period_ms: u64,
+        /// Publish at most N frame sets, then stay silent (a hung camera, for tests).
+        #[arg(long)]
+        max_frames: Option<u64>,
+    },
+    /// Run a split through `sim` + `daemon` as separate processes; success like `eval`.
+    Drive {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        map: String,
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// Beam width (default: the manifest's).
+        #[arg(long)]
+        beam: Option<usize>,
+        #[arg(long)]
+        atlas: Option<PathBuf>,
+        #[arg(long)]
+        heldout: Option<String>,
+        #[arg(long)]
+        limit: Option<usize>,
+        #[arg(long)]
+        robot: Option<String>,
+        /// Also run the offline `eval` beam and list the episodes that differ.
+        #[arg(long)]
+        compare: bool,
+        #[arg(long)]
+        json: Option<PathBuf>,
+        #[arg(long, default_value = "build/drive")]
+        logs: PathBuf,
+    },
+    /// Benchmark the IPC handoff latency of a frame set (published -> the receiver has it).
+    BenchIpc {
+        #[arg(long, default_value_t = 2000)]
+        frames: usize,
+        #[arg(long, default_value_t = 64)]
+        size: u32,
+        /// Internal: run as the receiving process.
+        #[arg(long, hide = true)]
+        sink: bool,
+        #[arg(long, default_value = sailnav::ipc::DEFAULT_ROBOT)]
+        robot: String,
+    },
     /// Benchmark: render all node x direction frames of the three maps, multithreaded.
     BenchRender {
         #[arg(long, default_value_t = 224)]
@@ -163,6 +249,61 @@ fn run(cli: Cli) -> Result<()> {
             let path = path.map(|p| sailnav::sail::parse_path(&p).map_err(|e| anyhow::anyhow!("--path: {e}"))).transpose()?;
             sailnav::draw::map_job(&map, path, &out)?;
             println!("wrote {}", out.display());
+        }
+        Job::Daemon { model, map, atlas, robot, beam, size, max_frame_age_ms, frame_timeout_ms, quiet } => {
+            let mut o = sailnav::daemon::DaemonOptions::new(model);
+            o.map = map.map(|m| sailnav::daemon::load_map(&dir, &m)).transpose()?;
+            o.atlas = atlas;
+            o.robot = robot;
+            o.beam = beam;
+            o.frame_size = size;
+            o.max_frame_age = std::time::Duration::from_millis(max_frame_age_ms);
+            o.frame_timeout = std::time::Duration::from_millis(frame_timeout_ms);
+            o.log_steps = !quiet;
+            sailnav::daemon::run_daemon(&o)?;
+        }
+        Job::Sim { map, robot, size, start, period_ms, max_frames } => {
+            let map = sailnav::sail::load_map(&dir, &map)?;
+            let start = start.map(|s| sailnav::sail::parse_path(&format!("[({s})]")).map_err(|e| anyhow::anyhow!("--start: {e}"))).transpose()?.map(|p| p[0]);
+            let o = sailnav::sim::SimOptions { robot, size, start, period: std::time::Duration::from_millis(period_ms), max_frames };
+            sailnav::sim::run_sim(&map, &o)?;
+        }
+        Job::Drive { model, map, split, beam, atlas, heldout, limit, robot, compare, json, logs } => {
+            let split = Split::parse(&split).with_context(|| format!("unknown split {split:?}: use train, dev or test"))?;
+            let o = sailnav::drive::DriveOptions { sail: dir.clone(), model: model.clone(), map, split, beam, atlas, heldout: heldout.clone(), limit, robot, logs, progress: true };
+            let r = sailnav::drive::drive(&o)?;
+            println!(
+                "drive {} on {} {:?} ({} episodes, beam {}, sim + daemon over iceoryx2): success {:.2} %, position only {:.2} %; step p50 {:.2} ms, p99 {:.2} ms; handoff p50 {:.1} us, p99 {:.1} us; {} frame sets rejected; {:.1} s",
+                r.model, r.map, r.split, r.episodes_run, r.beam, r.success, r.position_success, r.step_p50_ms, r.step_p99_ms, r.handoff_p50_us, r.handoff_p99_us, r.counters.rejected(), r.wall_s
+            );
+            if compare {
+                let sail = Sail::load(&dir)?;
+                let opts = eval::EvalOptions { model, split, beam: r.beam, heldout, limit, draw: None, progress: true };
+                let e = eval::eval_model(&sail, &opts)?;
+                let diff = sailnav::drive::differences(&r, &e);
+                println!("eval (offline beam) {} on {} {:?} ({} episodes, beam {}): success {:.2} %, position only {:.2} %", e.model, e.heldout, e.split, e.episodes_run, e.beam, e.success, e.position_success);
+                let flips = diff.iter().filter(|d| d.3 != d.4).count();
+                println!("{} of {} episodes have different action sequences ({} change success)", diff.len(), r.episodes_run, flips);
+                for (id, ea, da, es, ds) in diff.iter().take(20) {
+                    let names = |v: &[sailnav::world::Action]| v.iter().map(|a| a.name()).collect::<Vec<_>>().join(" ");
+                    println!("  {id}: eval [{}] ({}), drive [{}] ({})", names(ea), if *es { "success" } else { "fail" }, names(da), if *ds { "success" } else { "fail" });
+                }
+            }
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_vec_pretty(&r)?).with_context(|| format!("cannot write {}", path.display()))?;
+                println!("wrote {}", path.display());
+            }
+        }
+        Job::BenchIpc { frames, size, sink, robot } => {
+            if sink {
+                sailnav::drive::bench_sink(&robot)?;
+            } else {
+                let r = sailnav::drive::bench_ipc(frames, size)?;
+                println!(
+                    "bench-ipc: {} frame sets of 4 x {}x{}x3 = {} bytes, publish -> receiver has it (receiver polls every 50 us like the running daemon): p50 {:.1} us, p99 {:.1} us, max {:.1} us",
+                    r.frames, r.size, r.size, r.bytes, r.p50_us, r.p99_us, r.max_us
+                );
+            }
         }
         Job::BenchRender { size } => {
             let maps = sailnav::sail::MAP_NAMES.iter().map(|m| sailnav::sail::load_map(&dir, m)).collect::<Result<Vec<_>, _>>()?;

@@ -1,0 +1,438 @@
+//! `runtime daemon`: the on-robot loop. Waits for an instruction on `P/instruction`, then answers
+//! every valid frame set of `P/frames` with exactly one action on `P/actions`, until STOP or max
+//! steps; then waits for the next instruction. Status events go to `P/status`.
+//!
+//! Protocol (lock-step, what a camera/base pair must do):
+//! - after an instruction is accepted, and after each action, the camera captures one new frame
+//!   set and publishes it with the next sequence number and its capture time;
+//! - a frame set captured before the instruction was accepted or before the last action was
+//!   published shows the robot where it no longer is: it is rejected as stale;
+//! - a second instruction while one runs is rejected (`Busy`), not queued: cancel first.
+//!
+//! Beam mode: with a known map (and, for visually grounded models, its atlas) the receding
+//! horizon beam (width = the manifest's beam width unless `--beam`): each step plans from the
+//! robot's committed state with the live frames at its pose and the atlas elsewhere, and commits
+//! the first action. Without a map: greedy on the live frames.
+//!
+//! Fixed memory after start: the navigator's buffers are sized from the manifest at load; frame
+//! sets are read in place from shared memory; messages are formatted into stack buffers.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+
+use crate::atlas::{Atlas, LiveWithAtlas};
+use crate::beam::World;
+use crate::eval::Blind;
+use crate::ipc::{self, *};
+use crate::model::{Kind, Manifest, Model};
+use crate::navigator::Navigator;
+use crate::observe::Observer;
+use crate::sail::Map;
+use crate::tokenizer::TokenError;
+use crate::world::{Action, Pose, HEADINGS};
+use crate::msg;
+use iceoryx2::service::port_factory::PortFactory as _;
+
+#[derive(Clone, Debug)]
+pub struct DaemonOptions {
+    pub model: PathBuf,
+    pub map: Option<Map>,
+    pub atlas: Option<PathBuf>,
+    pub robot: String,
+    /// Beam width (default: the manifest's with a map, 1 without).
+    pub beam: Option<usize>,
+    /// Frame size for language-only models, which have no image spec (vg: the manifest's).
+    pub frame_size: u32,
+    /// Frame sets older than this are stale.
+    pub max_frame_age: Duration,
+    /// An instruction with no valid frame set for this long is dropped.
+    pub frame_timeout: Duration,
+    /// Log every step to stderr.
+    pub log_steps: bool,
+}
+
+impl DaemonOptions {
+    pub fn new(model: PathBuf) -> DaemonOptions {
+        DaemonOptions {
+            model,
+            map: None,
+            atlas: None,
+            robot: DEFAULT_ROBOT.to_string(),
+            beam: None,
+            frame_size: 64,
+            max_frame_age: Duration::from_secs(2),
+            frame_timeout: Duration::from_secs(30),
+            log_steps: true,
+        }
+    }
+}
+
+/// What a daemon did, when it shut down.
+#[derive(Clone, Copy, Debug)]
+pub struct DaemonSummary {
+    pub counters: Counters,
+}
+
+struct Running {
+    id: u64,
+    /// Frame sets captured before this (acceptance, then each action's publish time) are stale.
+    not_before_ns: u64,
+    last_valid: Instant,
+    steps: u32,
+}
+
+/// The camera stream the daemon follows: the publisher and its last sequence number.
+#[derive(Default)]
+struct Stream {
+    origin: Option<iceoryx2::identifiers::UniquePublisherId>,
+    last_sequence: Option<u64>,
+}
+
+fn log(m: &ipc::Msg) {
+    eprintln!("daemon: {}", m.as_str());
+}
+
+pub fn run_daemon(opts: &DaemonOptions) -> Result<DaemonSummary> {
+    let manifest = Manifest::load(&opts.model)?;
+    let vg = manifest.kind == Kind::Vg;
+    let width = opts.beam.unwrap_or(if opts.map.is_some() { manifest.beam_width } else { 1 });
+    if width > 1 && opts.map.is_none() && vg {
+        bail!("--beam {width} plans over imagined poses: it needs --map (and its atlas); without a map the daemon is greedy");
+    }
+    let model = Model::load(&opts.model, width)?;
+    let (fw, fh) = match model.image() {
+        Some(img) => (img.width as u32, img.height as u32),
+        None => (opts.frame_size, opts.frame_size),
+    };
+    let frame_bytes = 4 * fw as usize * fh as usize * 3;
+    let mut atlas = match (&opts.map, vg) {
+        (Some(map), true) => Some(match &opts.atlas {
+            Some(path) => Atlas::load(path, &model, map)?,
+            None => {
+                eprintln!("daemon: no --atlas given; building the atlas of map {} (render + backbone)", map.name);
+                let mut m = model;
+                let a = Atlas::build(&mut m, map)?;
+                return serve(opts, m, Some(a), width, fw, fh, frame_bytes);
+            }
+        }),
+        _ => None,
+    };
+    serve(opts, model, atlas.take(), width, fw, fh, frame_bytes)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: usize, fw: u32, fh: u32, frame_bytes: usize) -> Result<DaemonSummary> {
+    let vg = model.kind() == Kind::Vg;
+    let max_steps = model.manifest.max_steps;
+    let name = model.manifest.name.clone();
+    let mut nav = Navigator::new(model)?;
+    let names = Names::new(&opts.robot)?;
+    let node = ipc::node(&format!("sailnav-daemon-{}", std::process::id()))?;
+    let frames_svc = frames_service(&node, &names)?;
+    let frames = ctx(frames_svc.subscriber_builder().create(), "frames subscriber")?;
+    let actions = ctx(actions_service(&node, &names)?.publisher_builder().create(), "actions publisher")?;
+    let status = ctx(status_service(&node, &names)?.publisher_builder().create(), "status publisher")?;
+    let server = ctx(instruction_service(&node, &names)?.server_builder().create(), "instruction server")?;
+
+    let world = match &opts.map {
+        Some(m) => World::Known(m),
+        None => World::Unknown,
+    };
+    let mode = if width > 1 { MODE_RECEDING_HORIZON } else { MODE_GREEDY };
+    let mode_text = match (mode, opts.map.as_ref(), vg) {
+        (MODE_RECEDING_HORIZON, Some(m), true) => msg!("receding-horizon beam (width {width}) on map {} with the atlas for imagined poses, live frames at the robot's", m.name),
+        (MODE_RECEDING_HORIZON, Some(m), false) => msg!("receding-horizon beam (width {width}) on map {} (language only: frames are not looked at)", m.name),
+        (MODE_RECEDING_HORIZON, None, _) => msg!("receding-horizon beam (width {width}) without a map (language only, dead reckoning)"),
+        (_, Some(m), _) => msg!("greedy (width 1) on map {}", m.name),
+        _ => msg!("greedy (width 1) without a map: live frames only, dead-reckoned pose"),
+    };
+    let mut c = Counters::default();
+    let send_status = |s: StatusMsg| {
+        let _ = status.send_copy(s);
+    };
+    log(&msg!("model {name}, robot {:?}, frames {fw}x{fh} ({frame_bytes} bytes); mode: {}", opts.robot, mode_text.as_str()));
+    send_status(StatusMsg::new(StatusKind::Ready, mode, 0, 0, c, mode_text.as_str()));
+
+    let mut running: Option<Running> = None;
+    let mut next_id = 1u64;
+    let mut stream = Stream::default();
+    let mut housekeeping = Instant::now();
+    let mut blind = Blind;
+    // Poll fast while an instruction runs, slower when idle.
+    let poll = |busy: bool| if busy { Duration::from_micros(50) } else { Duration::from_millis(1) };
+
+    while node.wait(poll(running.is_some())).is_ok() {
+        // Instructions.
+        while let Some(req) = ctx(server.receive(), "instruction receive")? {
+            let r = *req.payload();
+            let resp = handle_request(&r, &mut nav, &opts.map, &mut running, &mut next_id, &mut c, &send_status);
+            if req.send_copy(resp).is_err() {
+                log(&msg!("could not answer an instruction request (client gone)"));
+            }
+            if resp.accepted == 1 && r.op == OP_START {
+                log(&msg!("instruction {} accepted at {}: {:?}", resp.instruction_id, nav.pose(), text_prefix(&r)));
+            } else if resp.accepted == 0 {
+                log(&msg!("instruction request rejected ({:?}): {}", resp.reject(), resp.message()));
+            }
+        }
+        // Frames.
+        while let Some(sample) = ctx(frames.receive(), "frames receive")? {
+            let t_recv = Instant::now();
+            let recv_ns = now_ns();
+            c.frames_received += 1;
+            let h = *sample.user_header();
+            let payload: &[u8] = sample.payload();
+            let origin = sample.header().publisher_id();
+            if stream.origin != Some(origin) {
+                stream.origin = Some(origin);
+                stream.last_sequence = None;
+            }
+            let id = running.as_ref().map_or(0, |r| r.id);
+            let reject = |c: &mut Counters, why: Refusal, m: ipc::Msg| {
+                match why {
+                    Refusal::Size => c.rejected_size += 1,
+                    Refusal::Layout => c.rejected_layout += 1,
+                    Refusal::Sequence => c.rejected_sequence += 1,
+                    Refusal::Stale => c.rejected_stale += 1,
+                    Refusal::Heading => c.rejected_heading += 1,
+                }
+                log(&msg!("frame set {} rejected ({why:?}): {}; rejected so far {}", h.sequence, m.as_str(), c.rejected()));
+                send_status(StatusMsg::new(StatusKind::FrameRejected, why as u32, id, h.sequence, *c, m.as_str()));
+            };
+            if h.layout_version != LAYOUT_VERSION {
+                reject(&mut c, Refusal::Layout, msg!("layout version {}, this daemon reads {LAYOUT_VERSION}", h.layout_version));
+                continue;
+            }
+            if let Some(last) = stream.last_sequence {
+                if h.sequence <= last {
+                    let what = if h.sequence == last { "repeated" } else { "old" };
+                    reject(&mut c, Refusal::Sequence, msg!("{what} sequence number {} (last was {last})", h.sequence));
+                    continue;
+                }
+                c.sequence_gaps += h.sequence - last - 1;
+            }
+            stream.last_sequence = Some(h.sequence);
+            if h.width != fw || h.height != fh || payload.len() != frame_bytes {
+                reject(&mut c, Refusal::Size, msg!("{}x{} with {} bytes, the model needs 4 views of {fw}x{fh}x3 = {frame_bytes} bytes", h.width, h.height, payload.len()));
+                continue;
+            }
+            if h.heading != HEADING_UNKNOWN && !HEADINGS.contains(&(h.heading as u16)) {
+                reject(&mut c, Refusal::Heading, msg!("heading {} is not 0, 90, 180, 270 or unknown", h.heading));
+                continue;
+            }
+            let Some(run) = running.as_mut() else {
+                c.frames_idle += 1;
+                continue;
+            };
+            if h.timestamp_ns > recv_ns + 1_000_000_000 {
+                reject(&mut c, Refusal::Stale, msg!("timestamp {} ns is in the future (now {recv_ns})", h.timestamp_ns));
+                continue;
+            }
+            let age = recv_ns.saturating_sub(h.timestamp_ns);
+            if age > opts.max_frame_age.as_nanos() as u64 {
+                reject(&mut c, Refusal::Stale, msg!("captured {:.1} ms ago (max {} ms)", age as f64 / 1e6, opts.max_frame_age.as_millis()));
+                continue;
+            }
+            if h.timestamp_ns < run.not_before_ns {
+                let what = if run.steps == 0 { "the instruction was accepted" } else { "the last action was published" };
+                reject(&mut c, Refusal::Stale, msg!("captured {:.3} ms before {what}", (run.not_before_ns - h.timestamp_ns) as f64 / 1e6));
+                continue;
+            }
+            if h.heading != HEADING_UNKNOWN && h.heading as u16 != nav.pose().heading {
+                c.heading_mismatches += 1;
+            }
+            // A valid frame set: exactly one action.
+            c.frames_valid += 1;
+            run.last_valid = Instant::now();
+            let pose = nav.pose();
+            let result = {
+                let mut obs = LiveWithAtlas { pose, frames: payload, atlas: atlas.as_mut() };
+                let observer: &mut dyn Observer = if vg { &mut obs } else { &mut blind };
+                nav.step(world, observer)
+            };
+            let action = match result {
+                Ok(a) => a,
+                Err(e) => {
+                    let m = msg!("step failed: {e:#}");
+                    log(&m);
+                    c.instructions_dropped += 1;
+                    send_status(StatusMsg::new(StatusKind::Dropped, DROP_ERROR, run.id, h.sequence, c, m.as_str()));
+                    running = None;
+                    continue;
+                }
+            };
+            run.steps += 1;
+            let after = nav.pose();
+            let last = nav.stopped();
+            let pub_ns = now_ns();
+            let latency_ns = t_recv.elapsed().as_nanos() as u64;
+            let handoff_ns = recv_ns.saturating_sub(h.timestamp_ns);
+            let a = ActionMsg {
+                instruction_id: run.id,
+                frame_sequence: h.sequence,
+                latency_ns,
+                handoff_ns,
+                step: run.steps,
+                action: action.index() as u32,
+                x: after.x,
+                y: after.y,
+                heading: after.heading as u32,
+                last: last as u32,
+            };
+            run.not_before_ns = pub_ns;
+            match actions.send_copy(a) {
+                Ok(_) => c.actions += 1,
+                Err(e) => log(&msg!("could not publish the action: {e:?}")),
+            }
+            if opts.log_steps {
+                let st = nav.stats();
+                log(&msg!(
+                    "instruction {} step {} frame {}: {} -> {} ({}); step {:.2} ms (backbone {:.2}, decoder {:.2}, {} backbone runs), handoff {:.3} ms",
+                    run.id,
+                    run.steps,
+                    h.sequence,
+                    pose,
+                    action.name(),
+                    after,
+                    latency_ns as f64 / 1e6,
+                    st.backbone.as_secs_f64() * 1e3,
+                    st.decoder.as_secs_f64() * 1e3,
+                    st.backbone_runs,
+                    handoff_ns as f64 / 1e6
+                ));
+            }
+            if last {
+                let code = if action == Action::Stop { FINISH_STOP } else { FINISH_MAX_STEPS };
+                c.instructions_finished += 1;
+                let m = msg!("instruction {} finished after {} steps at {} ({})", run.id, run.steps, after, if code == FINISH_STOP { "STOP" } else { "max steps" });
+                log(&m);
+                send_status(StatusMsg::new(StatusKind::Finished, code, run.id, h.sequence, c, m.as_str()));
+                running = None;
+            }
+            let _ = max_steps;
+        }
+        // Housekeeping: is the camera still there?
+        if housekeeping.elapsed() > Duration::from_millis(100) {
+            housekeeping = Instant::now();
+            if let Some(run) = &running {
+                node.try_cleanup_dead_nodes();
+                let drop = if frames_svc.dynamic_config().number_of_publishers() == 0 {
+                    Some((DROP_CAMERA_GONE, msg!("instruction {} dropped after {} steps: the camera is gone (no frames publisher)", run.id, run.steps)))
+                } else if run.last_valid.elapsed() > opts.frame_timeout {
+                    Some((DROP_FRAME_TIMEOUT, msg!("instruction {} dropped after {} steps: no valid frame set for {} ms", run.id, run.steps, opts.frame_timeout.as_millis())))
+                } else {
+                    None
+                };
+                if let Some((code, m)) = drop {
+                    log(&m);
+                    c.instructions_dropped += 1;
+                    send_status(StatusMsg::new(StatusKind::Dropped, code, run.id, 0, c, m.as_str()));
+                    running = None;
+                    stream = Stream::default();
+                }
+            }
+        }
+    }
+    let m = msg!(
+        "shutting down (signal); frames {} received, {} valid, {} idle, {} rejected (size {}, layout {}, sequence {}, stale {}, heading {}), {} gaps; {} actions; instructions {} accepted, {} rejected, {} finished, {} dropped",
+        c.frames_received, c.frames_valid, c.frames_idle, c.rejected(), c.rejected_size, c.rejected_layout, c.rejected_sequence, c.rejected_stale, c.rejected_heading, c.sequence_gaps,
+        c.actions, c.instructions_accepted, c.instructions_rejected, c.instructions_finished, c.instructions_dropped
+    );
+    log(&m);
+    if let Some(run) = &running {
+        c.instructions_dropped += 1;
+        send_status(StatusMsg::new(StatusKind::Dropped, DROP_CANCELLED, run.id, 0, c, "the daemon is shutting down"));
+    }
+    send_status(StatusMsg::new(StatusKind::Shutdown, 0, 0, 0, c, m.as_str()));
+    Ok(DaemonSummary { counters: c })
+}
+
+fn text_prefix(r: &InstructionRequest) -> &str {
+    let b = &r.text[..(r.text_len as usize).min(MAX_TEXT).min(80)];
+    match std::str::from_utf8(b) {
+        Ok(s) => s,
+        Err(e) => std::str::from_utf8(&b[..e.valid_up_to()]).unwrap_or(""),
+    }
+}
+
+fn handle_request(
+    r: &InstructionRequest,
+    nav: &mut Navigator,
+    map: &Option<Map>,
+    running: &mut Option<Running>,
+    next_id: &mut u64,
+    c: &mut Counters,
+    send_status: &dyn Fn(StatusMsg),
+) -> InstructionResponse {
+    let mut reject = |why: Reject, m: ipc::Msg| {
+        c.instructions_rejected += 1;
+        send_status(StatusMsg::new(StatusKind::InstructionRejected, why as u32, 0, 0, *c, m.as_str()));
+        InstructionResponse::new(0, false, why, m.as_str())
+    };
+    match r.op {
+        OP_CANCEL => {
+            return match running.take() {
+                Some(run) => {
+                    c.instructions_dropped += 1;
+                    let m = msg!("instruction {} cancelled after {} steps", run.id, run.steps);
+                    send_status(StatusMsg::new(StatusKind::Dropped, DROP_CANCELLED, run.id, 0, *c, m.as_str()));
+                    InstructionResponse::new(run.id, true, Reject::None, m.as_str())
+                }
+                None => reject(Reject::NotRunning, msg!("nothing to cancel: no instruction is running")),
+            };
+        }
+        OP_START => {}
+        op => return reject(Reject::BadOp, msg!("unknown op {op} (1 = start, 2 = cancel)")),
+    }
+    if let Some(run) = running.as_ref() {
+        return reject(Reject::Busy, msg!("instruction {} is running (step {}); instructions are not queued: cancel it or wait until it finishes", run.id, run.steps));
+    }
+    if r.text_len as usize > MAX_TEXT {
+        return reject(Reject::TooLong, msg!("text_len {} exceeds the {MAX_TEXT}-byte text field", r.text_len));
+    }
+    let text = match std::str::from_utf8(&r.text[..r.text_len as usize]) {
+        Ok(t) => t,
+        Err(e) => return reject(Reject::NotUtf8, msg!("the text is not UTF-8 (invalid byte at {})", e.valid_up_to())),
+    };
+    let heading_ok = HEADINGS.contains(&(r.start_heading as u16)) && r.start_heading < 360;
+    let start = match (map, r.has_start == 1) {
+        (Some(m), true) => {
+            let p = Pose::new(r.start_x, r.start_y, r.start_heading as u16);
+            if !heading_ok || m.node_at(p.x, p.y).is_none() {
+                return reject(Reject::BadStart, msg!("start ({}, {}, {}) is not a node and heading of map {}", r.start_x, r.start_y, r.start_heading, m.name));
+            }
+            p
+        }
+        (Some(m), false) => return reject(Reject::BadStart, msg!("the daemon knows map {}: the request needs a start pose (has_start = 1)", m.name)),
+        (None, true) => {
+            if !heading_ok {
+                return reject(Reject::BadStart, msg!("start heading {} is not 0, 90, 180 or 270", r.start_heading));
+            }
+            Pose::new(r.start_x, r.start_y, r.start_heading as u16)
+        }
+        (None, false) => Pose::new(0, 0, 0),
+    };
+    if let Err(e) = nav.begin(text, start) {
+        let (why, m) = match e.downcast_ref::<TokenError>() {
+            Some(TokenError::Empty) => (Reject::Empty, msg!("{e}")),
+            Some(TokenError::TooLong { .. }) => (Reject::TooLong, msg!("{e}")),
+            Some(TokenError::Control(_)) => (Reject::ControlCharacter, msg!("{e}")),
+            None => (Reject::Error, msg!("{e:#}")),
+        };
+        return reject(why, m);
+    }
+    let id = *next_id;
+    *next_id += 1;
+    c.instructions_accepted += 1;
+    let accepted = StatusMsg::new(StatusKind::Accepted, 0, id, 0, *c, text);
+    *running = Some(Running { id, not_before_ns: accepted.timestamp_ns, last_valid: Instant::now(), steps: 0 });
+    send_status(accepted);
+    InstructionResponse::new(id, true, Reject::None, "accepted")
+}
+
+/// Loads the map named `name` (for `--map`).
+pub fn load_map(sail: &std::path::Path, name: &str) -> Result<Map> {
+    crate::sail::load_map(sail, name).with_context(|| format!("map {name}"))
+}

@@ -1,0 +1,364 @@
+//! `runtime drive`: runs a split through `runtime sim` and `runtime daemon`, each its own process
+//! (the current executable with those subcommands), over iceoryx2, and scores the simulated
+//! robot's final poses like `runtime eval`. `bench-ipc` measures the frame handoff latency.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+
+use crate::eval::split_episodes;
+use iceoryx2::service::port_factory::PortFactory as _;
+use crate::ipc::{self, *};
+use crate::model::{Kind, Manifest};
+use crate::sail::{check_map_name, Sail};
+use crate::world::{position_success, success, Action, Pose, Split};
+
+/// A child process that is sent SIGTERM (then killed) when dropped.
+pub struct Proc {
+    pub child: Child,
+    pub what: String,
+}
+
+impl Proc {
+    pub fn spawn(what: &str, args: &[String], log: Option<&Path>) -> Result<Proc> {
+        let exe = std::env::current_exe().context("current executable")?;
+        Proc::spawn_exe(&exe, what, args, log)
+    }
+
+    pub fn spawn_exe(exe: &Path, what: &str, args: &[String], log: Option<&Path>) -> Result<Proc> {
+        let mut cmd = Command::new(exe);
+        cmd.args(args).stdin(Stdio::null()).stdout(Stdio::null());
+        match log {
+            Some(p) => {
+                let f = std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))?;
+                cmd.stderr(f);
+            }
+            None => {
+                cmd.stderr(Stdio::inherit());
+            }
+        }
+        let child = cmd.spawn().with_context(|| format!("cannot start {what} ({})", exe.display()))?;
+        Ok(Proc { child, what: what.to_string() })
+    }
+
+    pub fn signal(&self, sig: i32) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(self.child.id() as i32, sig) };
+    }
+
+    /// SIGTERM, then waits up to `timeout` for a clean exit (SIGKILL after). Returns the exit status.
+    pub fn terminate(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+        if let Ok(Some(s)) = self.child.try_wait() {
+            return Some(s);
+        }
+        self.signal(libc::SIGTERM);
+        let t0 = Instant::now();
+        while t0.elapsed() < timeout {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                return Some(s);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let _ = self.child.kill();
+        self.child.wait().ok()
+    }
+
+    pub fn alive(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.terminate(Duration::from_secs(5));
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct DriveOptions {
+    pub sail: PathBuf,
+    pub model: PathBuf,
+    pub map: String,
+    pub split: Split,
+    pub beam: Option<usize>,
+    pub atlas: Option<PathBuf>,
+    pub heldout: Option<String>,
+    pub limit: Option<usize>,
+    pub robot: Option<String>,
+    /// Where the daemon's and sim's logs go.
+    pub logs: PathBuf,
+    pub progress: bool,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct DriveEpisode {
+    pub id: String,
+    pub start: Pose,
+    pub goal: Pose,
+    pub actions: Vec<Action>,
+    pub final_pose: Pose,
+    pub success: bool,
+    pub position_success: bool,
+    /// Whether the daemon finished the instruction (STOP or max steps) rather than dropping it.
+    pub finished: bool,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct DriveReport {
+    pub model: String,
+    pub map: String,
+    pub split: Split,
+    pub beam: usize,
+    pub episodes_run: usize,
+    pub success: f64,
+    pub position_success: f64,
+    pub step_p50_ms: f64,
+    pub step_p99_ms: f64,
+    pub handoff_p50_us: f64,
+    pub handoff_p99_us: f64,
+    pub wall_s: f64,
+    pub counters: Counters,
+    pub episodes: Vec<DriveEpisode>,
+}
+
+pub fn percentile_ns(sorted: &[u64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize] as f64
+}
+
+pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
+    let t_start = Instant::now();
+    let sail = Sail::load(&opts.sail)?;
+    let map = sail.map(&opts.map)?.clone();
+    let manifest = Manifest::load(&opts.model)?;
+    let heldout = match (&opts.heldout, &manifest.heldout) {
+        (Some(h), _) | (None, Some(h)) => check_map_name(h)?,
+        (None, None) => bail!("{} names no held-out map; pass --heldout MAP", opts.model.display()),
+    };
+    let mut episodes: Vec<_> = split_episodes(&sail, heldout, opts.split)?.into_iter().filter(|e| e.map == map.name).collect();
+    if let Some(n) = opts.limit {
+        episodes.truncate(n);
+    }
+    if episodes.is_empty() {
+        bail!("the {:?} split of fold {heldout} has no episode on map {}", opts.split, map.name);
+    }
+    let beam = opts.beam.unwrap_or(manifest.beam_width);
+    let size = manifest.image.as_ref().map_or(64, |i| i.height as u32);
+    let robot = opts.robot.clone().unwrap_or_else(|| format!("sailnav-drive-{}", std::process::id()));
+    std::fs::create_dir_all(&opts.logs).with_context(|| format!("cannot create {}", opts.logs.display()))?;
+    let sail_arg = opts.sail.display().to_string();
+    let mut dargs = vec!["--sail".into(), sail_arg.clone(), "daemon".into(), "--model".into(), opts.model.display().to_string(), "--map".into(), map.name.into(), "--robot".into(), robot.clone(), "--beam".into(), beam.to_string()];
+    if let Some(a) = &opts.atlas {
+        dargs.extend(["--atlas".into(), a.display().to_string()]);
+    }
+    let sargs = vec!["--sail".into(), sail_arg, "sim".into(), "--map".into(), map.name.into(), "--robot".into(), robot.clone(), "--size".into(), size.to_string()];
+    let op = Operator::new(&robot, &format!("sailnav-drive-{}", std::process::id()))?;
+    let sim_client = {
+        let svc = sim_service(&op.node, &op.names)?;
+        let client = ctx(svc.client_builder().create(), "sim client")?;
+        (svc, client)
+    };
+    let dlog = opts.logs.join(format!("{robot}-daemon.log"));
+    let slog = opts.logs.join(format!("{robot}-sim.log"));
+    let mut sim = Proc::spawn("sim", &sargs, Some(&slog))?;
+    let mut daemon = Proc::spawn("daemon", &dargs, Some(&dlog))?;
+    let wait = |p: &mut Proc, r: Result<()>, log: &Path| -> Result<()> {
+        if let Err(e) = r {
+            let tail = std::fs::read_to_string(log).unwrap_or_default();
+            let alive = p.alive();
+            bail!("{e:#}; {} alive: {alive}; its log {}:\n{tail}", p.what, log.display());
+        }
+        Ok(())
+    };
+    let r = wait_for_server(&op.node, &sim_client.0, Duration::from_secs(120), "the sim");
+    wait(&mut sim, r, &slog)?;
+    let r = op.wait_for_daemon(Duration::from_secs(300));
+    wait(&mut daemon, r, &dlog)?;
+
+    let bar = if opts.progress { indicatif::ProgressBar::new(episodes.len() as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} ({eta})").unwrap());
+    bar.set_message(format!("drive {} {:?} beam {beam}", manifest.name, opts.split));
+    let mut results = Vec::with_capacity(episodes.len());
+    let (mut steps_ns, mut handoff_ns) = (Vec::new(), Vec::new());
+    let mut seen = Vec::new();
+    let mut acts = Vec::new();
+    let mut counters = Counters::default();
+    let t = Duration::from_secs(30);
+    for ep in &episodes {
+        let tp = SimRequest { op: SIM_TELEPORT, x: ep.start.x, y: ep.start.y, heading: ep.start.heading as u32 };
+        let r = ipc::call(&op.node, &sim_client.1, tp, t)?;
+        if r.ok != 1 {
+            bail!("the sim refused to teleport to {}", ep.start);
+        }
+        let applied_before = r.actions_applied;
+        seen.clear();
+        acts.clear();
+        op.drain_status(&mut seen)?;
+        op.drain_actions(&mut acts)?;
+        seen.clear();
+        acts.clear();
+        let resp = op.start(&ep.text, Some(ep.start), t)?;
+        if resp.accepted != 1 {
+            bail!("episode {}: the daemon rejected the instruction ({:?}): {}", ep.id, resp.reject(), resp.message());
+        }
+        let id = resp.instruction_id;
+        let end = op
+            .wait_status(&mut seen, Duration::from_secs(600), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped)))
+            .with_context(|| format!("episode {}", ep.id))?;
+        counters = end.counters;
+        // The final pose: once the sim has applied every action of this instruction.
+        let t0 = Instant::now();
+        let final_pose = loop {
+            op.drain_actions(&mut acts)?;
+            let mine = acts.iter().filter(|a| a.instruction_id == id).count() as u64;
+            let r = ipc::call(&op.node, &sim_client.1, SimRequest { op: SIM_WHERE, ..Default::default() }, t)?;
+            let done = acts.iter().any(|a| a.instruction_id == id && a.last == 1) || end.kind() == Some(StatusKind::Dropped);
+            if (done && r.actions_applied >= applied_before + mine) || t0.elapsed() > Duration::from_secs(10) {
+                break pose_of(r.x, r.y, r.heading);
+            }
+            op.node.wait(Duration::from_millis(1)).ok();
+        };
+        let mine: Vec<&ActionMsg> = acts.iter().filter(|a| a.instruction_id == id).collect();
+        for a in &mine {
+            steps_ns.push(a.latency_ns);
+            handoff_ns.push(a.handoff_ns);
+        }
+        results.push(DriveEpisode {
+            id: ep.id.clone(),
+            start: ep.start,
+            goal: ep.goal,
+            actions: mine.iter().filter_map(|a| action_from_u32(a.action)).collect(),
+            final_pose,
+            success: success(final_pose, ep.goal),
+            position_success: position_success(final_pose, ep.goal),
+            finished: end.kind() == Some(StatusKind::Finished),
+        });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    drop(op);
+    let ds = daemon.terminate(Duration::from_secs(10));
+    let ss = sim.terminate(Duration::from_secs(10));
+    if !ds.is_some_and(|s| s.success()) || !ss.is_some_and(|s| s.success()) {
+        eprintln!("drive: daemon exit {ds:?}, sim exit {ss:?} (logs in {})", opts.logs.display());
+    }
+    steps_ns.sort_unstable();
+    handoff_ns.sort_unstable();
+    let n = results.len().max(1) as f64;
+    Ok(DriveReport {
+        model: manifest.name.clone(),
+        map: map.name.to_string(),
+        split: opts.split,
+        beam,
+        episodes_run: results.len(),
+        success: 100.0 * results.iter().filter(|r| r.success).count() as f64 / n,
+        position_success: 100.0 * results.iter().filter(|r| r.position_success).count() as f64 / n,
+        step_p50_ms: percentile_ns(&steps_ns, 0.5) / 1e6,
+        step_p99_ms: percentile_ns(&steps_ns, 0.99) / 1e6,
+        handoff_p50_us: percentile_ns(&handoff_ns, 0.5) / 1e3,
+        handoff_p99_us: percentile_ns(&handoff_ns, 0.99) / 1e3,
+        wall_s: t_start.elapsed().as_secs_f64(),
+        counters,
+        episodes: results,
+    })
+}
+
+/// Which episodes drive and the offline eval answer differently (ids), given both reports.
+pub fn differences(drive: &DriveReport, eval: &crate::eval::EvalReport) -> Vec<(String, Vec<Action>, Vec<Action>, bool, bool)> {
+    let mut out = Vec::new();
+    for d in &drive.episodes {
+        if let Some(e) = eval.episodes.iter().find(|e| e.id == d.id) {
+            if e.actions != d.actions {
+                out.push((d.id.clone(), e.actions.clone(), d.actions.clone(), e.success, d.success));
+            }
+        }
+    }
+    out
+}
+
+/// `runtime bench-ipc`: frame handoff latency (published → the receiver has it), with a
+/// receiver process that polls like the daemon does while an instruction runs.
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchIpcReport {
+    pub frames: usize,
+    pub size: u32,
+    pub bytes: usize,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub max_us: f64,
+}
+
+/// The receiver side: takes frame sets like the daemon (same service, same polling) and answers
+/// each with an `ActionMsg` whose `handoff_ns` is capture → received.
+pub fn bench_sink(robot: &str) -> Result<()> {
+    let names = Names::new(robot)?;
+    let node = ipc::node(&format!("sailnav-bench-sink-{}", std::process::id()))?;
+    let frames = ctx(frames_service(&node, &names)?.subscriber_builder().create(), "frames subscriber")?;
+    let actions = ctx(actions_service(&node, &names)?.publisher_builder().create(), "actions publisher")?;
+    while node.wait(Duration::from_micros(50)).is_ok() {
+        while let Some(s) = ctx(frames.receive(), "frames receive")? {
+            let recv = now_ns();
+            let h = *s.user_header();
+            let a = ActionMsg { frame_sequence: h.sequence, handoff_ns: recv.saturating_sub(h.timestamp_ns), ..Default::default() };
+            let _ = actions.send_copy(a);
+        }
+    }
+    Ok(())
+}
+
+pub fn bench_ipc(n: usize, size: u32) -> Result<BenchIpcReport> {
+    let robot = format!("sailnav-bench-{}", std::process::id());
+    let op = Operator::new(&robot, &format!("sailnav-bench-{}", std::process::id()))?;
+    let publisher = frames_publisher(&op.frames, size, size)?;
+    let mut sink = Proc::spawn("bench sink", &["bench-ipc".into(), "--sink".into(), "--robot".into(), robot.clone()], None)?;
+    let t0 = Instant::now();
+    while op.frames.dynamic_config().number_of_subscribers() == 0 {
+        if t0.elapsed() > Duration::from_secs(60) || !sink.alive() {
+            bail!("the bench sink did not subscribe");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let bytes = 4 * size as usize * size as usize * 3;
+    let frames: Vec<u8> = (0..bytes).map(|i| (i % 251) as u8).collect();
+    let mut lat = Vec::with_capacity(n);
+    let mut acts = Vec::new();
+    for seq in 1..=(n as u64 + 20) {
+        publish_frames(&publisher, seq, 0, size, size, &frames)?;
+        let t = Instant::now();
+        loop {
+            acts.clear();
+            op.drain_actions(&mut acts)?;
+            if let Some(a) = acts.iter().find(|a| a.frame_sequence == seq) {
+                if seq > 20 {
+                    lat.push(a.handoff_ns);
+                }
+                break;
+            }
+            if t.elapsed() > Duration::from_secs(10) {
+                bail!("no answer for frame set {seq}");
+            }
+            std::hint::spin_loop();
+        }
+        // Spread the frames out like a camera would (and let the sink go back to sleep).
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let _ = sink.terminate(Duration::from_secs(5));
+    lat.sort_unstable();
+    Ok(BenchIpcReport {
+        frames: lat.len(),
+        size,
+        bytes,
+        p50_us: percentile_ns(&lat, 0.5) / 1e3,
+        p99_us: percentile_ns(&lat, 0.99) / 1e3,
+        max_us: *lat.last().unwrap_or(&0) as f64 / 1e3,
+    })
+}
+
+pub fn kind_of(model: &Path) -> Result<Kind> {
+    Ok(Manifest::load(model)?.kind)
+}

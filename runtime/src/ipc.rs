@@ -1,0 +1,664 @@
+//! The robot's shared-memory interface over iceoryx2 (0.10): every service name, sample type and
+//! quality-of-service setting, declared once. The README's "IPC wire format" section documents
+//! these types byte for byte; `export/ipc_client.py` mirrors them with ctypes.
+//!
+//! Services, under a robot prefix `P` (`--robot`, default "sailnav"):
+//!
+//! | service            | pattern           | payload                              | who → who            |
+//! |--------------------|-------------------|--------------------------------------|----------------------|
+//! | `P/frames`         | publish-subscribe | `[u8]` slice + user header `FrameHeader` | camera → daemon  |
+//! | `P/actions`        | publish-subscribe | `ActionMsg`                          | daemon → base        |
+//! | `P/instruction`    | request-response  | `InstructionRequest` → `InstructionResponse` | operator ↔ daemon |
+//! | `P/status`         | publish-subscribe | `StatusMsg`                          | daemon → anyone      |
+//! | `P/sim`            | request-response  | `SimRequest` → `SimResponse`         | driver ↔ simulated robot |
+//!
+//! Timestamps are CLOCK_MONOTONIC nanoseconds (Python: `time.clock_gettime_ns(time.CLOCK_MONOTONIC)`),
+//! comparable between processes of one machine.
+
+use std::fmt::Write as _;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFactory;
+
+use crate::world::{Action, Pose};
+
+/// Version of the frame layout (header fields + 4 views FRONT, LEFT, BACK, RIGHT, each H × W × 3
+/// RGB, row-major). A daemon rejects any other.
+pub const LAYOUT_VERSION: u32 = 1;
+/// `FrameHeader::heading` when the camera does not know the heading.
+pub const HEADING_UNKNOWN: u32 = u32::MAX;
+/// Capacity of an instruction's text, bytes of UTF-8.
+pub const MAX_TEXT: usize = 1024;
+/// Capacity of a response's or status event's message, bytes of UTF-8.
+pub const MAX_MESSAGE: usize = 256;
+
+pub const DEFAULT_ROBOT: &str = "sailnav";
+
+/// Subscriber queue of the frames service: a lock-step camera has at most one frame set in
+/// flight; the rest is slack for a camera that publishes too fast (gaps are counted).
+pub const FRAMES_BUFFER: usize = 8;
+pub const ACTIONS_BUFFER: usize = 32;
+pub const STATUS_BUFFER: usize = 256;
+
+// ---------------------------------------------------------------------------------------------
+// Sample types. All `repr(C)`, little-endian on the machines we run on, no implicit padding.
+
+/// Header of a frame set (the user header of `P/frames`; the payload is the `[u8]` slice of
+/// 4 × height × width × 3 bytes). 32 bytes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("SailnavFrameHeader")]
+#[repr(C)]
+pub struct FrameHeader {
+    /// Increases by one per frame set published by one camera (publisher).
+    pub sequence: u64,
+    /// Capture time, CLOCK_MONOTONIC ns.
+    pub timestamp_ns: u64,
+    /// `LAYOUT_VERSION`.
+    pub layout_version: u32,
+    /// The base's heading in degrees (0, 90, 180, 270), or `HEADING_UNKNOWN`.
+    pub heading: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// One committed action (`P/actions`). 56 bytes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("SailnavAction")]
+#[repr(C)]
+pub struct ActionMsg {
+    pub instruction_id: u64,
+    /// `FrameHeader::sequence` of the frame set this action answers.
+    pub frame_sequence: u64,
+    /// The step's latency: frame set taken from shared memory → action published, ns.
+    pub latency_ns: u64,
+    /// IPC handoff: frame capture timestamp → the daemon has the frame set, ns.
+    pub handoff_ns: u64,
+    /// 1 for the instruction's first action.
+    pub step: u32,
+    /// 0 MOVE, 1 LEFT, 2 RIGHT, 3 STOP.
+    pub action: u32,
+    /// The pose the daemon expects after the action.
+    pub x: i32,
+    pub y: i32,
+    pub heading: u32,
+    /// 1 when this action ends the instruction (STOP, or max steps reached).
+    pub last: u32,
+}
+
+pub const OP_START: u32 = 1;
+pub const OP_CANCEL: u32 = 2;
+
+/// Request of `P/instruction`. 1048 bytes.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("SailnavInstructionRequest")]
+#[repr(C)]
+pub struct InstructionRequest {
+    /// `OP_START` or `OP_CANCEL` (cancels the running instruction; text ignored).
+    pub op: u32,
+    /// Bytes of `text` used.
+    pub text_len: u32,
+    /// 1 when `start_*` hold the start pose (required when the daemon knows the map).
+    pub has_start: u32,
+    pub start_x: i32,
+    pub start_y: i32,
+    pub start_heading: u32,
+    /// UTF-8, not NUL-terminated.
+    pub text: [u8; MAX_TEXT],
+}
+
+impl Default for InstructionRequest {
+    fn default() -> Self {
+        InstructionRequest { op: OP_START, text_len: 0, has_start: 0, start_x: 0, start_y: 0, start_heading: 0, text: [0; MAX_TEXT] }
+    }
+}
+
+impl InstructionRequest {
+    /// A START request; text longer than `MAX_TEXT` is cut (the daemon then sees the cut text).
+    pub fn start(text: &[u8], start: Option<Pose>) -> Self {
+        let mut r = InstructionRequest::default();
+        let n = text.len().min(MAX_TEXT);
+        r.text[..n].copy_from_slice(&text[..n]);
+        r.text_len = n as u32;
+        if let Some(p) = start {
+            r.has_start = 1;
+            r.start_x = p.x;
+            r.start_y = p.y;
+            r.start_heading = p.heading as u32;
+        }
+        r
+    }
+
+    pub fn cancel() -> Self {
+        InstructionRequest { op: OP_CANCEL, ..Default::default() }
+    }
+}
+
+/// Why an instruction request was refused (`InstructionResponse::reason`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum Reject {
+    None = 0,
+    Empty = 1,
+    TooLong = 2,
+    NotUtf8 = 3,
+    ControlCharacter = 4,
+    /// Another instruction is running (requests are not queued: cancel it, or wait for FINISHED).
+    Busy = 5,
+    /// Missing or impossible start pose.
+    BadStart = 6,
+    BadOp = 7,
+    /// CANCEL with nothing running.
+    NotRunning = 8,
+    Error = 9,
+}
+
+impl Reject {
+    pub fn from_u32(v: u32) -> Option<Reject> {
+        use Reject::*;
+        [None, Empty, TooLong, NotUtf8, ControlCharacter, Busy, BadStart, BadOp, NotRunning, Error].into_iter().find(|r| *r as u32 == v)
+    }
+}
+
+/// Response of `P/instruction`. 280 bytes.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("SailnavInstructionResponse")]
+#[repr(C)]
+pub struct InstructionResponse {
+    /// The id actions and status events carry (0 when rejected).
+    pub instruction_id: u64,
+    /// 1 accepted, 0 rejected.
+    pub accepted: u32,
+    /// `Reject` code.
+    pub reason: u32,
+    pub message_len: u32,
+    pub message: [u8; MAX_MESSAGE],
+    pub _reserved: u32,
+}
+
+impl InstructionResponse {
+    pub fn new(instruction_id: u64, accepted: bool, reason: Reject, message: &str) -> Self {
+        let mut r = InstructionResponse { instruction_id, accepted: accepted as u32, reason: reason as u32, message_len: 0, message: [0; MAX_MESSAGE], _reserved: 0 };
+        r.message_len = copy_text(&mut r.message, message) as u32;
+        r
+    }
+
+    pub fn message(&self) -> &str {
+        text_of(&self.message, self.message_len)
+    }
+
+    pub fn reject(&self) -> Option<Reject> {
+        Reject::from_u32(self.reason)
+    }
+}
+
+/// Counters of a daemon since it started (in every `StatusMsg`). 128 bytes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, serde::Serialize)]
+#[type_name("SailnavCounters")]
+#[repr(C)]
+pub struct Counters {
+    pub frames_received: u64,
+    /// Frame sets that got an action.
+    pub frames_valid: u64,
+    /// Well-formed frame sets received while no instruction ran (ignored, not answered).
+    pub frames_idle: u64,
+    pub rejected_size: u64,
+    pub rejected_layout: u64,
+    pub rejected_sequence: u64,
+    pub rejected_stale: u64,
+    pub rejected_heading: u64,
+    /// Sequence numbers skipped by a camera (frame sets lost before the daemon had them).
+    pub sequence_gaps: u64,
+    pub actions: u64,
+    pub instructions_accepted: u64,
+    pub instructions_rejected: u64,
+    pub instructions_finished: u64,
+    pub instructions_dropped: u64,
+    /// Valid frame sets whose heading differs from the navigator's (acted on anyway).
+    pub heading_mismatches: u64,
+    pub _reserved: u64,
+}
+
+impl Counters {
+    pub fn rejected(&self) -> u64 {
+        self.rejected_size + self.rejected_layout + self.rejected_sequence + self.rejected_stale + self.rejected_heading
+    }
+}
+
+/// `StatusMsg::kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum StatusKind {
+    /// The daemon serves; `code` = `MODE_*`.
+    Ready = 1,
+    /// An instruction began (`instruction_id`); `timestamp_ns` is the acceptance time: frame sets
+    /// captured before it are stale.
+    Accepted = 2,
+    /// The instruction ended normally; `code` = `FINISH_*`.
+    Finished = 3,
+    /// The instruction was abandoned; `code` = `DROP_*`.
+    Dropped = 4,
+    /// A frame set was refused; `code` = `Refusal`; `frame_sequence` names it.
+    FrameRejected = 5,
+    /// The daemon is going down (signal).
+    Shutdown = 6,
+    /// A request was refused (`code` = `Reject`).
+    InstructionRejected = 7,
+}
+
+impl StatusKind {
+    pub fn from_u32(v: u32) -> Option<StatusKind> {
+        use StatusKind::*;
+        [Ready, Accepted, Finished, Dropped, FrameRejected, Shutdown, InstructionRejected].into_iter().find(|k| *k as u32 == v)
+    }
+}
+
+pub const MODE_GREEDY: u32 = 1;
+pub const MODE_RECEDING_HORIZON: u32 = 2;
+pub const FINISH_STOP: u32 = 1;
+pub const FINISH_MAX_STEPS: u32 = 2;
+pub const DROP_CAMERA_GONE: u32 = 1;
+pub const DROP_FRAME_TIMEOUT: u32 = 2;
+pub const DROP_CANCELLED: u32 = 3;
+pub const DROP_ERROR: u32 = 4;
+
+/// Why a frame set was refused (`StatusMsg::code` of `FrameRejected`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum Refusal {
+    Size = 1,
+    Layout = 2,
+    /// Sequence number not above the last one of this camera (repeated or old).
+    Sequence = 3,
+    /// Older than the maximum age, captured before the instruction began or before the last
+    /// action was published, or from the future.
+    Stale = 4,
+    Heading = 5,
+}
+
+impl Refusal {
+    pub fn from_u32(v: u32) -> Option<Refusal> {
+        use Refusal::*;
+        [Size, Layout, Sequence, Stale, Heading].into_iter().find(|r| *r as u32 == v)
+    }
+}
+
+/// One event of `P/status`. 424 bytes.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("SailnavStatus")]
+#[repr(C)]
+pub struct StatusMsg {
+    pub timestamp_ns: u64,
+    pub instruction_id: u64,
+    pub frame_sequence: u64,
+    /// `StatusKind`.
+    pub kind: u32,
+    pub code: u32,
+    pub counters: Counters,
+    pub message_len: u32,
+    pub _reserved: u32,
+    pub message: [u8; MAX_MESSAGE],
+}
+
+impl StatusMsg {
+    pub fn new(kind: StatusKind, code: u32, instruction_id: u64, frame_sequence: u64, counters: Counters, message: &str) -> Self {
+        let mut s = StatusMsg { timestamp_ns: now_ns(), instruction_id, frame_sequence, kind: kind as u32, code, counters, message_len: 0, _reserved: 0, message: [0; MAX_MESSAGE] };
+        s.message_len = copy_text(&mut s.message, message) as u32;
+        s
+    }
+
+    pub fn kind(&self) -> Option<StatusKind> {
+        StatusKind::from_u32(self.kind)
+    }
+
+    pub fn message(&self) -> &str {
+        text_of(&self.message, self.message_len)
+    }
+}
+
+pub const SIM_WHERE: u32 = 1;
+pub const SIM_TELEPORT: u32 = 2;
+
+/// Request of `P/sim` (the simulated robot). 16 bytes.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("SailnavSimRequest")]
+#[repr(C)]
+pub struct SimRequest {
+    /// `SIM_WHERE` (report the pose) or `SIM_TELEPORT` (put the robot at x, y, heading).
+    pub op: u32,
+    pub x: i32,
+    pub y: i32,
+    pub heading: u32,
+}
+
+/// Response of `P/sim`. 40 bytes.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("SailnavSimResponse")]
+#[repr(C)]
+pub struct SimResponse {
+    /// 1 done, 0 refused (teleport to a pose that is not a node).
+    pub ok: u32,
+    pub x: i32,
+    pub y: i32,
+    pub heading: u32,
+    pub frames_published: u64,
+    pub actions_applied: u64,
+    /// MOVE actions that had no edge ahead (the robot stayed).
+    pub blocked_moves: u64,
+}
+
+// Layout checks: the README documents these sizes.
+const _: () = assert!(std::mem::size_of::<FrameHeader>() == 32);
+const _: () = assert!(std::mem::size_of::<ActionMsg>() == 56);
+const _: () = assert!(std::mem::size_of::<InstructionRequest>() == 1048);
+const _: () = assert!(std::mem::size_of::<InstructionResponse>() == 280);
+const _: () = assert!(std::mem::size_of::<Counters>() == 128);
+const _: () = assert!(std::mem::size_of::<StatusMsg>() == 424);
+const _: () = assert!(std::mem::size_of::<SimRequest>() == 16);
+const _: () = assert!(std::mem::size_of::<SimResponse>() == 40);
+
+/// Copies as much of `s` as fits, cut at a character boundary; returns the bytes written.
+pub fn copy_text(dst: &mut [u8], s: &str) -> usize {
+    let mut n = s.len().min(dst.len());
+    while !s.is_char_boundary(n) {
+        n -= 1;
+    }
+    dst[..n].copy_from_slice(&s.as_bytes()[..n]);
+    n
+}
+
+fn text_of(buf: &[u8], len: u32) -> &str {
+    let b = &buf[..(len as usize).min(buf.len())];
+    std::str::from_utf8(b).unwrap_or("<not utf-8>")
+}
+
+/// A message formatted into a fixed stack buffer (no allocation; cut when full).
+pub struct Msg {
+    buf: [u8; MAX_MESSAGE],
+    len: usize,
+}
+
+impl Default for Msg {
+    fn default() -> Self {
+        Msg { buf: [0; MAX_MESSAGE], len: 0 }
+    }
+}
+
+impl Msg {
+    pub fn as_str(&self) -> &str {
+        std::str::from_utf8(&self.buf[..self.len]).unwrap_or("")
+    }
+}
+
+impl std::fmt::Write for Msg {
+    fn write_str(&mut self, s: &str) -> std::fmt::Result {
+        let n = copy_text(&mut self.buf[self.len..], s);
+        self.len += n;
+        Ok(())
+    }
+}
+
+/// Formats into a `Msg`.
+#[macro_export]
+macro_rules! msg {
+    ($($t:tt)*) => {{
+        let mut m = $crate::ipc::Msg::default();
+        let _ = std::fmt::Write::write_fmt(&mut m, format_args!($($t)*));
+        m
+    }};
+}
+
+/// CLOCK_MONOTONIC in nanoseconds.
+pub fn now_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+pub fn action_from_u32(v: u32) -> Option<Action> {
+    Action::from_index(v as usize)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Services.
+
+pub type Node = iceoryx2::node::Node<ipc::Service>;
+pub type FramesService = PubSubFactory<ipc::Service, [u8], FrameHeader>;
+pub type FramesPublisher = iceoryx2::port::publisher::Publisher<ipc::Service, [u8], FrameHeader>;
+pub type FramesSubscriber = iceoryx2::port::subscriber::Subscriber<ipc::Service, [u8], FrameHeader>;
+pub type ActionsService = PubSubFactory<ipc::Service, ActionMsg, ()>;
+pub type StatusService = PubSubFactory<ipc::Service, StatusMsg, ()>;
+pub type InstructionService = ReqResFactory<ipc::Service, InstructionRequest, (), InstructionResponse, ()>;
+pub type SimService = ReqResFactory<ipc::Service, SimRequest, (), SimResponse, ()>;
+
+/// The names of one robot's services.
+#[derive(Clone, Debug)]
+pub struct Names {
+    pub robot: String,
+}
+
+impl Names {
+    pub fn new(robot: &str) -> Result<Names> {
+        if robot.is_empty() || robot.len() > 128 || !robot.bytes().all(|b| b.is_ascii_alphanumeric() || b"-_./".contains(&b)) {
+            bail!("robot name {robot:?}: use 1 to 128 characters of [A-Za-z0-9-_./]");
+        }
+        Ok(Names { robot: robot.to_string() })
+    }
+
+    fn service(&self, what: &str) -> Result<ServiceName> {
+        let s = format!("{}/{what}", self.robot);
+        ServiceName::new(&s).map_err(|e| anyhow!("service name {s:?}: {e:?}"))
+    }
+}
+
+fn err<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> anyhow::Error + '_ {
+    move |e| anyhow!("{what}: {e:?}")
+}
+
+/// A node that turns SIGINT/SIGTERM into a `wait` error (iceoryx2's signal handling).
+pub fn node(name: &str) -> Result<Node> {
+    // iceoryx2 warns that it runs with its built-in defaults (no config file): that is intended.
+    set_log_level_from_env_or(LogLevel::Error);
+    let name = NodeName::new(name).map_err(err("node name"))?;
+    let node = NodeBuilder::new()
+        .name(&name)
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<ipc::Service>()
+        .map_err(err("cannot create the iceoryx2 node"))?;
+    // Resources of crashed processes (a killed camera or daemon) would otherwise stay
+    // registered with the services.
+    node.try_cleanup_dead_nodes();
+    Ok(node)
+}
+
+pub fn frames_service(node: &Node, names: &Names) -> Result<FramesService> {
+    node.service_builder(&names.service("frames")?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<FrameHeader>()
+        .subscriber_max_buffer_size(FRAMES_BUFFER)
+        .open_or_create()
+        .map_err(err("frames service"))
+}
+
+pub fn actions_service(node: &Node, names: &Names) -> Result<ActionsService> {
+    node.service_builder(&names.service("actions")?)
+        .publish_subscribe::<ActionMsg>()
+        .subscriber_max_buffer_size(ACTIONS_BUFFER)
+        .open_or_create()
+        .map_err(err("actions service"))
+}
+
+pub fn status_service(node: &Node, names: &Names) -> Result<StatusService> {
+    node.service_builder(&names.service("status")?)
+        .publish_subscribe::<StatusMsg>()
+        .subscriber_max_buffer_size(STATUS_BUFFER)
+        .open_or_create()
+        .map_err(err("status service"))
+}
+
+pub fn instruction_service(node: &Node, names: &Names) -> Result<InstructionService> {
+    node.service_builder(&names.service("instruction")?)
+        .request_response::<InstructionRequest, InstructionResponse>()
+        .open_or_create()
+        .map_err(err("instruction service"))
+}
+
+pub fn sim_service(node: &Node, names: &Names) -> Result<SimService> {
+    node.service_builder(&names.service("sim")?)
+        .request_response::<SimRequest, SimResponse>()
+        .open_or_create()
+        .map_err(err("sim service"))
+}
+
+/// A frames publisher for frame sets of `width × height`.
+pub fn frames_publisher(service: &FramesService, width: u32, height: u32) -> Result<FramesPublisher> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(4 * width as usize * height as usize * 3)
+        .create()
+        .map_err(err("frames publisher"))
+}
+
+/// Publishes one frame set (4 views, FRONT, LEFT, BACK, RIGHT) with a fresh timestamp.
+pub fn publish_frames(publisher: &FramesPublisher, sequence: u64, heading: u32, width: u32, height: u32, frames: &[u8]) -> Result<FrameHeader> {
+    let mut sample = publisher.loan_slice_uninit(frames.len()).map_err(err("cannot loan a frame sample"))?;
+    let header = FrameHeader { sequence, timestamp_ns: now_ns(), layout_version: LAYOUT_VERSION, heading, width, height };
+    *sample.user_header_mut() = header;
+    let sample = sample.write_from_slice(frames);
+    sample.send().map_err(err("cannot send frames"))?;
+    Ok(header)
+}
+
+/// Publishes one frame set with a given header, as is (tests use it to send bad ones).
+pub fn publish_frames_with(publisher: &FramesPublisher, header: FrameHeader, frames: &[u8]) -> Result<()> {
+    let mut sample = publisher.loan_slice_uninit(frames.len()).map_err(err("cannot loan a frame sample"))?;
+    *sample.user_header_mut() = header;
+    sample.write_from_slice(frames).send().map_err(err("cannot send frames"))?;
+    Ok(())
+}
+
+/// Sends one request and waits for its response.
+pub fn call<Req, Res>(
+    node: &Node,
+    client: &iceoryx2::port::client::Client<ipc::Service, Req, (), Res, ()>,
+    req: Req,
+    timeout: Duration,
+) -> Result<Res>
+where
+    Req: std::fmt::Debug + ZeroCopySend + Copy,
+    Res: std::fmt::Debug + ZeroCopySend + Copy,
+{
+    let pending = client.send_copy(req).map_err(err("cannot send the request"))?;
+    let t0 = Instant::now();
+    loop {
+        if let Some(r) = pending.receive().map_err(err("cannot receive the response"))? {
+            return Ok(*r.payload());
+        }
+        if t0.elapsed() > timeout {
+            bail!("no response within {timeout:?}");
+        }
+        node.wait(Duration::from_micros(200)).map_err(err("interrupted"))?;
+    }
+}
+
+/// Waits until a request-response service has a server (the daemon or the sim is up).
+pub fn wait_for_server(node: &Node, service: &ReqResFactory<ipc::Service, impl std::fmt::Debug + ZeroCopySend, (), impl std::fmt::Debug + ZeroCopySend, ()>, timeout: Duration, what: &str) -> Result<()> {
+    let t0 = Instant::now();
+    while service.dynamic_config().number_of_servers() == 0 {
+        if t0.elapsed() > timeout {
+            bail!("{what} did not come up within {timeout:?}");
+        }
+        node.wait(Duration::from_millis(5)).map_err(err("interrupted"))?;
+    }
+    Ok(())
+}
+
+/// The operator's side of a robot: instruction client, status and actions subscribers, and
+/// optionally a camera (frames publisher). Tests, `drive` and the benchmark use it.
+pub struct Operator {
+    pub node: Node,
+    pub names: Names,
+    pub instruction: InstructionService,
+    pub client: iceoryx2::port::client::Client<ipc::Service, InstructionRequest, (), InstructionResponse, ()>,
+    pub status: iceoryx2::port::subscriber::Subscriber<ipc::Service, StatusMsg, ()>,
+    pub actions: iceoryx2::port::subscriber::Subscriber<ipc::Service, ActionMsg, ()>,
+    pub frames: FramesService,
+}
+
+impl Operator {
+    pub fn new(robot: &str, node_name: &str) -> Result<Operator> {
+        let names = Names::new(robot)?;
+        let node = node(node_name)?;
+        let instruction = instruction_service(&node, &names)?;
+        let client = instruction.client_builder().create().map_err(err("instruction client"))?;
+        let status = status_service(&node, &names)?.subscriber_builder().create().map_err(err("status subscriber"))?;
+        let actions = actions_service(&node, &names)?.subscriber_builder().create().map_err(err("actions subscriber"))?;
+        let frames = frames_service(&node, &names)?;
+        Ok(Operator { node, names, instruction, client, status, actions, frames })
+    }
+
+    pub fn wait_for_daemon(&self, timeout: Duration) -> Result<()> {
+        wait_for_server(&self.node, &self.instruction, timeout, "the daemon")
+    }
+
+    pub fn request(&self, req: InstructionRequest, timeout: Duration) -> Result<InstructionResponse> {
+        call(&self.node, &self.client, req, timeout)
+    }
+
+    pub fn start(&self, text: &str, start: Option<Pose>, timeout: Duration) -> Result<InstructionResponse> {
+        self.request(InstructionRequest::start(text.as_bytes(), start), timeout)
+    }
+
+    /// Every status event received so far.
+    pub fn drain_status(&self, out: &mut Vec<StatusMsg>) -> Result<()> {
+        while let Some(s) = self.status.receive().map_err(err("status receive"))? {
+            out.push(*s.payload());
+        }
+        Ok(())
+    }
+
+    pub fn drain_actions(&self, out: &mut Vec<ActionMsg>) -> Result<()> {
+        while let Some(a) = self.actions.receive().map_err(err("actions receive"))? {
+            out.push(*a.payload());
+        }
+        Ok(())
+    }
+
+    /// Waits for a status event matching `pred`, keeping every event seen in `seen`.
+    pub fn wait_status(&self, seen: &mut Vec<StatusMsg>, timeout: Duration, pred: impl Fn(&StatusMsg) -> bool) -> Result<StatusMsg> {
+        self.wait_status_from(seen, 0, timeout, pred)
+    }
+
+    /// Like `wait_status`, looking only at `seen[from..]`.
+    pub fn wait_status_from(&self, seen: &mut Vec<StatusMsg>, from: usize, timeout: Duration, pred: impl Fn(&StatusMsg) -> bool) -> Result<StatusMsg> {
+        let t0 = Instant::now();
+        let mut checked = from;
+        loop {
+            self.drain_status(seen)?;
+            if let Some(s) = seen[checked..].iter().find(|s| pred(s)) {
+                return Ok(*s);
+            }
+            checked = seen.len();
+            if t0.elapsed() > timeout {
+                let mut m = String::new();
+                for s in seen.iter().rev().take(5) {
+                    let _ = write!(m, " [{:?} code {} id {}: {}]", s.kind(), s.code, s.instruction_id, s.message());
+                }
+                bail!("no matching status event within {timeout:?}; last events:{m}");
+            }
+            self.node.wait(Duration::from_micros(500)).map_err(err("interrupted"))?;
+        }
+    }
+}
+
+pub fn pose_of(x: i32, y: i32, heading: u32) -> Pose {
+    Pose::new(x, y, heading as u16)
+}
+
+/// An error for iceoryx2 results, with context.
+pub fn ctx<T, E: std::fmt::Debug>(r: std::result::Result<T, E>, what: &str) -> Result<T> {
+    r.map_err(|e| anyhow!("{what}: {e:?}")).context("iceoryx2")
+}

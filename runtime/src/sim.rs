@@ -1,0 +1,126 @@
+//! `runtime sim`: a simulated robot (camera + base in one process). For its pose it renders the
+//! four views with the renderer, publishes them on `P/frames` with a sequence number, applies
+//! every action it receives on `P/actions`, and answers where it is on `P/sim` (which also
+//! teleports it, for `drive`).
+//!
+//! It follows the daemon's lock-step protocol: while no instruction runs it publishes at the
+//! camera rate (`--period-ms`); when one is accepted it makes sure a frame set captured after the
+//! acceptance exists, then publishes exactly one new frame set after each action it applied.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Result};
+
+use crate::ipc::{self, *};
+use crate::sail::Map;
+use crate::world::{self, Action, Pose};
+
+#[derive(Clone, Debug)]
+pub struct SimOptions {
+    pub robot: String,
+    pub size: u32,
+    pub start: Option<Pose>,
+    /// Camera period while no instruction runs (0: publish only when needed).
+    pub period: Duration,
+    /// Publish at most this many frame sets, then stay silent (a camera that hangs; tests).
+    pub max_frames: Option<u64>,
+}
+
+pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
+    let names = Names::new(&opts.robot)?;
+    let node = ipc::node(&format!("sailnav-sim-{}", std::process::id()))?;
+    let publisher = frames_publisher(&frames_service(&node, &names)?, opts.size, opts.size)?;
+    let actions = ctx(actions_service(&node, &names)?.subscriber_builder().create(), "actions subscriber")?;
+    let status = ctx(status_service(&node, &names)?.subscriber_builder().create(), "status subscriber")?;
+    let server = ctx(sim_service(&node, &names)?.server_builder().create(), "sim server")?;
+    let mut pose = match opts.start {
+        Some(p) => p,
+        None => {
+            let n = &map.nodes[0];
+            Pose::new(n.x, n.y, 0)
+        }
+    };
+    if map.node_at(pose.x, pose.y).is_none() {
+        bail!("start {pose} is not a node of map {}", map.name);
+    }
+    let mut cache: HashMap<Pose, Vec<u8>> = HashMap::new();
+    let mut render = |p: Pose| -> Vec<u8> {
+        cache
+            .entry(p)
+            .or_insert_with(|| {
+                let views = crate::render::render_pose(map, p, opts.size);
+                views.concat()
+            })
+            .clone()
+    };
+    let mut seq = 0u64;
+    let mut last_pub_ns = 0u64;
+    let mut last_pub = Instant::now() - Duration::from_secs(3600);
+    let mut busy = false;
+    let mut publish_now = true;
+    let (mut published, mut applied, mut blocked) = (0u64, 0u64, 0u64);
+    eprintln!("sim: robot {:?}, map {}, {}x{} frames, at {pose}", opts.robot, map.name, opts.size, opts.size);
+    while node.wait(Duration::from_micros(100)).is_ok() {
+        while let Some(req) = ctx(server.receive(), "sim receive")? {
+            let r = *req.payload();
+            let mut ok = 1;
+            if r.op == SIM_TELEPORT {
+                let p = pose_of(r.x, r.y, r.heading);
+                if map.node_at(p.x, p.y).is_some() && world::HEADINGS.contains(&p.heading) {
+                    pose = p;
+                    busy = false;
+                    publish_now = true;
+                } else {
+                    ok = 0;
+                }
+            }
+            let resp = SimResponse { ok, x: pose.x, y: pose.y, heading: pose.heading as u32, frames_published: published, actions_applied: applied, blocked_moves: blocked };
+            let _ = req.send_copy(resp);
+        }
+        while let Some(s) = ctx(status.receive(), "status receive")? {
+            match s.kind() {
+                Some(StatusKind::Accepted) => {
+                    busy = true;
+                    // Lock-step: one frame set captured after the acceptance, unless the camera
+                    // already published one.
+                    if last_pub_ns <= s.timestamp_ns {
+                        publish_now = true;
+                    }
+                }
+                Some(StatusKind::Finished | StatusKind::Dropped | StatusKind::Shutdown) => busy = false,
+                _ => {}
+            }
+        }
+        while let Some(a) = ctx(actions.receive(), "actions receive")? {
+            let Some(action) = action_from_u32(a.action) else { continue };
+            applied += 1;
+            match world::step(map, pose, action) {
+                Ok(p) => pose = p,
+                Err(_) => blocked += 1,
+            }
+            if action != Action::Stop && a.last == 0 {
+                publish_now = true;
+            } else {
+                busy = false;
+            }
+        }
+        if !busy && !opts.period.is_zero() && last_pub.elapsed() >= opts.period {
+            publish_now = true;
+        }
+        if publish_now && opts.max_frames.is_some_and(|m| published >= m) {
+            publish_now = false;
+        }
+        if publish_now {
+            publish_now = false;
+            let frames = render(pose);
+            seq += 1;
+            let h = publish_frames(&publisher, seq, pose.heading as u32, opts.size, opts.size, &frames)?;
+            last_pub_ns = h.timestamp_ns;
+            last_pub = Instant::now();
+            published += 1;
+        }
+    }
+    eprintln!("sim: shutting down; {published} frame sets published, {applied} actions applied ({blocked} blocked moves)");
+    Ok(())
+}

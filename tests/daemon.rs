@@ -1,0 +1,427 @@
+//! Multi-process end-to-end tests of `runtime daemon` over iceoryx2: the daemon (and `runtime
+//! sim`) run as separate processes (CARGO_BIN_EXE_runtime); the test process is the operator and,
+//! where a test needs a camera it controls, the camera. Every test has its own robot prefix
+//! (pid + counter), so tests run in parallel without seeing each other; children get SIGTERM
+//! (then SIGKILL) when the test ends, pass or fail. No timing assertions: timeouts are generous.
+//!
+//! The model is the committed language-only `models/lo-grid` on map grid (fast, always there):
+//! it never looks at frames, but the daemon checks and answers frame sets exactly the same way.
+//! `vg_daemon_with_atlas_drives_the_sim` also runs a visually grounded model when one exists.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+use iceoryx2::service::port_factory::PortFactory as _;
+use sailnav::drive::Proc;
+use sailnav::ipc::*;
+use sailnav::sail::{load_map, sail_dir};
+use sailnav::world::Pose;
+
+static COUNTER: AtomicUsize = AtomicUsize::new(0);
+const T: Duration = Duration::from_secs(60);
+const SIZE: u32 = 16;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn exe() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_runtime"))
+}
+
+fn robot(test: &str) -> String {
+    format!("sailnav-test-{}-{}-{test}", std::process::id(), COUNTER.fetch_add(1, Ordering::SeqCst))
+}
+
+fn sail() -> String {
+    let d = sail_dir(None);
+    if d.is_absolute() { d } else { std::env::current_dir().unwrap().join(d) }.display().to_string()
+}
+
+fn log_path(robot: &str, what: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join("sailnav-daemon-tests");
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(format!("{robot}-{what}.log"))
+}
+
+struct Daemon {
+    proc: Proc,
+    log: PathBuf,
+}
+
+fn daemon(robot: &str, model: &str, map: &str, extra: &[&str]) -> Daemon {
+    let model = root().join(model).display().to_string();
+    let mut args: Vec<String> = vec!["--sail".into(), sail(), "daemon".into(), "--model".into(), model, "--map".into(), map.into(), "--robot".into(), robot.into(), "--size".into(), SIZE.to_string()];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let n = COUNTER.fetch_add(1, Ordering::SeqCst);
+    let log = log_path(robot, &format!("daemon{n}"));
+    Daemon { proc: Proc::spawn_exe(&exe(), "daemon", &args, Some(&log)).unwrap(), log }
+}
+
+fn sim(robot: &str, map: &str, extra: &[&str]) -> Proc {
+    let mut args: Vec<String> = vec!["--sail".into(), sail(), "sim".into(), "--map".into(), map.into(), "--robot".into(), robot.into()];
+    if !extra.contains(&"--size") {
+        args.extend(["--size".into(), SIZE.to_string()]);
+    }
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let n = COUNTER.fetch_add(1, Ordering::SeqCst);
+    Proc::spawn_exe(&exe(), "sim", &args, Some(&log_path(robot, &format!("sim{n}")))).unwrap()
+}
+
+fn operator(robot: &str) -> Operator {
+    Operator::new(robot, &format!("sailnav-test-op-{}-{}", std::process::id(), COUNTER.fetch_add(1, Ordering::SeqCst))).unwrap()
+}
+
+/// Waits for the READY event of a daemon started after `after_ns`.
+fn wait_ready(op: &Operator, d: &mut Daemon, seen: &mut Vec<StatusMsg>, after_ns: u64) {
+    let r = op.wait_status(seen, Duration::from_secs(120), |s| s.kind() == Some(StatusKind::Ready) && s.timestamp_ns >= after_ns);
+    if let Err(e) = r {
+        panic!("daemon not ready: {e:#}; alive {}; log:\n{}", d.proc.alive(), std::fs::read_to_string(&d.log).unwrap_or_default());
+    }
+}
+
+/// A start pose and an instruction of map grid.
+fn grid_episode() -> (String, Pose) {
+    let sail = sailnav::sail::Sail::load(&sail_dir(None)).unwrap();
+    let ep = &sailnav::dataset::gold(&sail).episodes[0][0];
+    (ep.text.clone(), ep.start)
+}
+
+fn frames(fill: u8) -> Vec<u8> {
+    vec![fill; 4 * SIZE as usize * SIZE as usize * 3]
+}
+
+fn header(seq: u64) -> FrameHeader {
+    FrameHeader { sequence: seq, timestamp_ns: now_ns(), layout_version: LAYOUT_VERSION, heading: HEADING_UNKNOWN, width: SIZE, height: SIZE }
+}
+
+fn wait_action(op: &Operator, acts: &mut Vec<ActionMsg>, seq: u64) -> ActionMsg {
+    let t0 = Instant::now();
+    loop {
+        op.drain_actions(acts).unwrap();
+        if let Some(a) = acts.iter().find(|a| a.frame_sequence == seq) {
+            return *a;
+        }
+        assert!(t0.elapsed() < T, "no action for frame set {seq}");
+        std::thread::sleep(Duration::from_micros(200));
+    }
+}
+
+fn wait_rejection(op: &Operator, seen: &mut Vec<StatusMsg>, seq: u64, why: Refusal) -> StatusMsg {
+    let from = seen.len();
+    let s = op.wait_status_from(seen, from, T, |s| s.kind() == Some(StatusKind::FrameRejected) && s.frame_sequence == seq).unwrap();
+    assert_eq!(Refusal::from_u32(s.code), Some(why), "frame set {seq}: {}", s.message());
+    s
+}
+
+/// Every action answers a distinct frame set, and the answered frame sets are exactly `valid`.
+fn assert_one_action_per_valid_frame(acts: &[ActionMsg], id: u64, valid: &[u64]) {
+    let mut seqs: Vec<u64> = acts.iter().filter(|a| a.instruction_id == id).map(|a| a.frame_sequence).collect();
+    let n = seqs.len();
+    seqs.sort_unstable();
+    seqs.dedup();
+    assert_eq!(n, seqs.len(), "an action was emitted twice for one frame set: {acts:?}");
+    let mut v = valid.to_vec();
+    v.sort_unstable();
+    assert_eq!(seqs, v, "actions do not answer exactly the valid frame sets");
+}
+
+#[test]
+fn sim_and_daemon_run_an_instruction_to_the_end() {
+    let r = robot("e2e");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let t0 = now_ns();
+    let mut d = daemon(&r, "models/lo-grid", "grid", &[]);
+    wait_ready(&op, &mut d, &mut seen, t0);
+    let ready = seen.iter().find(|s| s.kind() == Some(StatusKind::Ready)).unwrap();
+    assert_eq!(ready.code, MODE_RECEDING_HORIZON, "{}", ready.message());
+    let (text, start) = grid_episode();
+    let s = sim(&r, "grid", &["--start", &format!("{},{},{}", start.x, start.y, start.heading)]);
+    let simc = ctx(sim_service(&op.node, &op.names).unwrap().client_builder().create(), "sim client").unwrap();
+    wait_for_server(&op.node, &sim_service(&op.node, &op.names).unwrap(), T, "sim").unwrap();
+    let resp = op.start(&text, Some(start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let id = resp.instruction_id;
+    let end = op.wait_status(&mut seen, Duration::from_secs(120), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
+    assert_eq!(end.kind(), Some(StatusKind::Finished), "{}", end.message());
+    let mut acts = Vec::new();
+    let t = Instant::now();
+    loop {
+        op.drain_actions(&mut acts).unwrap();
+        if acts.iter().any(|a| a.last == 1) || t.elapsed() > T {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let mine: Vec<ActionMsg> = acts.iter().filter(|a| a.instruction_id == id).copied().collect();
+    assert_eq!(mine.len() as u64, end.counters.actions);
+    assert_eq!(end.counters.frames_valid, end.counters.actions, "{:?}", end.counters);
+    assert!(mine.iter().enumerate().all(|(i, a)| a.step == i as u32 + 1));
+    let seqs: Vec<u64> = mine.iter().map(|a| a.frame_sequence).collect();
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    // The sim applied them all and is where the daemon thinks.
+    let last = mine.last().unwrap();
+    let t = Instant::now();
+    loop {
+        let w = call(&op.node, &simc, SimRequest { op: SIM_WHERE, ..Default::default() }, T).unwrap();
+        if w.actions_applied >= mine.len() as u64 {
+            assert_eq!((w.x, w.y, w.heading), (last.x, last.y, last.heading));
+            break;
+        }
+        assert!(t.elapsed() < T, "the sim applied {} of {} actions", w.actions_applied, mine.len());
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    drop(s);
+    assert!(d.proc.terminate(Duration::from_secs(20)).is_some_and(|s| s.success()), "daemon did not exit cleanly on SIGTERM");
+    let sd = op.wait_status(&mut seen, T, |s| s.kind() == Some(StatusKind::Shutdown)).unwrap();
+    assert_eq!(sd.counters.instructions_finished, 1);
+}
+
+#[test]
+fn camera_death_mid_instruction_drops_it_and_the_daemon_keeps_serving() {
+    let r = robot("camdeath");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let t0 = now_ns();
+    // A long frame timeout: the drop must come from noticing the dead camera process.
+    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--frame-timeout-ms", "600000"]);
+    wait_ready(&op, &mut d, &mut seen, t0);
+    let (text, start) = grid_episode();
+    let pose = format!("{},{},{}", start.x, start.y, start.heading);
+    // A camera that hangs after 2 frame sets (idle frames count too: period 0 = none).
+    let mut cam = sim(&r, "grid", &["--start", &pose, "--period-ms", "0", "--max-frames", "2"]);
+    wait_for_server(&op.node, &sim_service(&op.node, &op.names).unwrap(), T, "sim").unwrap();
+    // The sim publishes its first frame set at start, before the instruction: stale or idle.
+    let resp = op.start(&text, Some(start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let id = resp.instruction_id;
+    let mut acts = Vec::new();
+    let t = Instant::now();
+    while !acts.iter().any(|a: &ActionMsg| a.instruction_id == id) {
+        op.drain_actions(&mut acts).unwrap();
+        assert!(t.elapsed() < T, "no action before the camera hung");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    cam.signal(libc::SIGKILL);
+    let _ = cam.child.wait();
+    let end = op.wait_status(&mut seen, Duration::from_secs(60), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
+    assert_eq!(end.kind(), Some(StatusKind::Dropped), "{}", end.message());
+    assert_eq!(end.code, DROP_CAMERA_GONE, "{}", end.message());
+    // Still serving: a new camera, a new instruction, to the end.
+    let _cam2 = sim(&r, "grid", &["--start", &pose]);
+    let t = Instant::now();
+    while op.frames.dynamic_config().number_of_publishers() == 0 {
+        assert!(t.elapsed() < T);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let resp = op.start(&text, Some(start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let id2 = resp.instruction_id;
+    assert!(id2 > id);
+    let end = op.wait_status(&mut seen, Duration::from_secs(120), |s| s.instruction_id == id2 && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
+    assert_eq!(end.kind(), Some(StatusKind::Finished), "{}", end.message());
+    assert!(d.proc.alive());
+}
+
+#[test]
+fn daemon_restarts_while_the_camera_keeps_publishing() {
+    let r = robot("restart");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let (text, start) = grid_episode();
+    // The camera publishes every 20 ms whenever no instruction runs, whatever the daemon does.
+    let _cam = sim(&r, "grid", &["--start", &format!("{},{},{}", start.x, start.y, start.heading), "--period-ms", "20"]);
+    let simsvc = sim_service(&op.node, &op.names).unwrap();
+    let simc = ctx(simsvc.client_builder().create(), "sim client").unwrap();
+    wait_for_server(&op.node, &simsvc, T, "sim").unwrap();
+    let published = || call(&op.node, &simc, SimRequest { op: SIM_WHERE, ..Default::default() }, T).unwrap().frames_published;
+    let teleport = || {
+        let r = call(&op.node, &simc, SimRequest { op: SIM_TELEPORT, x: start.x, y: start.y, heading: start.heading as u32 }, T).unwrap();
+        assert_eq!(r.ok, 1);
+    };
+    for round in 0..3 {
+        let t0 = now_ns();
+        let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet"]);
+        wait_ready(&op, &mut d, &mut seen, t0);
+        teleport();
+        let resp = op.start(&text, Some(start), T).unwrap();
+        assert_eq!(resp.accepted, 1, "round {round}: {}", resp.message());
+        let id = resp.instruction_id;
+        assert_eq!(id, 1, "a fresh daemon numbers instructions from 1");
+        let end = op.wait_status(&mut seen, Duration::from_secs(120), |s| s.instruction_id == id && s.timestamp_ns >= t0 && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
+        assert_eq!(end.kind(), Some(StatusKind::Finished), "round {round}: {}", end.message());
+        assert_eq!(end.counters.frames_valid, end.counters.actions);
+        let before = published();
+        if round == 0 {
+            // Clean stop.
+            assert!(d.proc.terminate(Duration::from_secs(20)).is_some_and(|s| s.success()));
+        } else {
+            // Crash.
+            d.proc.signal(libc::SIGKILL);
+            let _ = d.proc.child.wait();
+        }
+        // The camera keeps publishing into the daemon-less service.
+        let t = Instant::now();
+        while published() < before + 3 {
+            assert!(t.elapsed() < T, "the camera stopped publishing");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+}
+
+#[test]
+fn bad_frame_sets_are_rejected_with_a_reason_and_counted() {
+    let r = robot("badframes");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let t0 = now_ns();
+    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--max-frame-age-ms", "2000"]);
+    wait_ready(&op, &mut d, &mut seen, t0);
+    let camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
+    let (text, start) = grid_episode();
+    let good = frames(100);
+    let mut acts = Vec::new();
+    let mut valid = Vec::new();
+
+    // Before any instruction: a well-formed frame set is ignored (idle), not answered.
+    publish_frames_with(&camera, header(1), &good).unwrap();
+    let before_accept = header(0).timestamp_ns;
+    let resp = op.start(&text, Some(start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let id = resp.instruction_id;
+
+    // Captured before the instruction was accepted.
+    publish_frames_with(&camera, FrameHeader { timestamp_ns: before_accept, ..header(2) }, &good).unwrap();
+    wait_rejection(&op, &mut seen, 2, Refusal::Stale);
+    // Wrong size: header says 8x8, and a payload of the wrong length.
+    publish_frames_with(&camera, FrameHeader { width: 8, height: 8, ..header(3) }, &vec![0; 4 * 8 * 8 * 3]).unwrap();
+    wait_rejection(&op, &mut seen, 3, Refusal::Size);
+    publish_frames_with(&camera, header(4), &good[..good.len() - 1]).unwrap();
+    wait_rejection(&op, &mut seen, 4, Refusal::Size);
+    // Valid.
+    let ts5 = now_ns();
+    publish_frames_with(&camera, FrameHeader { timestamp_ns: ts5, ..header(5) }, &good).unwrap();
+    valid.push(5);
+    let a = wait_action(&op, &mut acts, 5);
+    assert_eq!((a.instruction_id, a.step), (id, 1));
+    // Repeated and old sequence numbers (fresh timestamps).
+    publish_frames_with(&camera, header(5), &good).unwrap();
+    wait_rejection(&op, &mut seen, 5, Refusal::Sequence);
+    publish_frames_with(&camera, header(2), &good).unwrap();
+    wait_rejection(&op, &mut seen, 2, Refusal::Sequence);
+    // Stale: captured before the last action was published, and too old.
+    publish_frames_with(&camera, FrameHeader { timestamp_ns: ts5, ..header(6) }, &good).unwrap();
+    wait_rejection(&op, &mut seen, 6, Refusal::Stale);
+    publish_frames_with(&camera, FrameHeader { timestamp_ns: now_ns() - 10_000_000_000, ..header(7) }, &good).unwrap();
+    wait_rejection(&op, &mut seen, 7, Refusal::Stale);
+    // Other layout version, impossible heading.
+    publish_frames_with(&camera, FrameHeader { layout_version: 99, ..header(8) }, &good).unwrap();
+    wait_rejection(&op, &mut seen, 8, Refusal::Layout);
+    publish_frames_with(&camera, FrameHeader { heading: 45, ..header(9) }, &good).unwrap();
+    wait_rejection(&op, &mut seen, 9, Refusal::Heading);
+    // Then lock-step to the end, a duplicate after every valid frame set: each valid one gets
+    // exactly one action, the duplicates none.
+    let mut seq = 10;
+    loop {
+        publish_frames_with(&camera, header(seq), &good).unwrap();
+        valid.push(seq);
+        let a = wait_action(&op, &mut acts, seq);
+        publish_frames_with(&camera, header(seq), &good).unwrap();
+        wait_rejection(&op, &mut seen, seq, Refusal::Sequence);
+        seq += 1;
+        if a.last == 1 {
+            break;
+        }
+    }
+    let end = op.wait_status(&mut seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Finished)).unwrap();
+    // After the end: a valid frame set is idle again.
+    publish_frames_with(&camera, header(seq), &good).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    op.drain_actions(&mut acts).unwrap();
+    assert_one_action_per_valid_frame(&acts, id, &valid);
+    assert!(acts.iter().all(|a| a.instruction_id == id));
+    let c = end.counters;
+    let dups = valid.len() as u64 - 1;
+    assert_eq!(c.rejected_stale, 3, "{c:?}");
+    assert_eq!(c.rejected_size, 2, "{c:?}");
+    assert_eq!(c.rejected_sequence, 2 + dups, "{c:?}");
+    assert_eq!(c.rejected_layout, 1, "{c:?}");
+    assert_eq!(c.rejected_heading, 1, "{c:?}");
+    assert_eq!(c.frames_valid, valid.len() as u64, "{c:?}");
+    assert_eq!(c.actions, valid.len() as u64, "{c:?}");
+    assert_eq!(c.frames_idle, 1, "{c:?}");
+}
+
+#[test]
+fn bad_instructions_are_rejected_in_the_response() {
+    let r = robot("badtext");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let t0 = now_ns();
+    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet"]);
+    wait_ready(&op, &mut d, &mut seen, t0);
+    let (text, start) = grid_episode();
+    let expect = |req: InstructionRequest, why: Reject| {
+        let resp = op.request(req, T).unwrap();
+        assert_eq!((resp.accepted, resp.reject()), (0, Some(why)), "{}", resp.message());
+        assert!(!resp.message().is_empty());
+    };
+    expect(InstructionRequest::start(b"", Some(start)), Reject::Empty);
+    expect(InstructionRequest::start(b"  ,.;! ", Some(start)), Reject::Empty);
+    expect(InstructionRequest::start("go ".repeat(65).as_bytes(), Some(start)), Reject::TooLong);
+    let mut long = InstructionRequest::start(b"go", Some(start));
+    long.text_len = MAX_TEXT as u32 + 1;
+    expect(long, Reject::TooLong);
+    expect(InstructionRequest::start(b"go to the \xff\xfe sofa", Some(start)), Reject::NotUtf8);
+    expect(InstructionRequest::start(b"go\x07 forward", Some(start)), Reject::ControlCharacter);
+    expect(InstructionRequest::start(text.as_bytes(), None), Reject::BadStart);
+    expect(InstructionRequest::start(text.as_bytes(), Some(Pose::new(-5, -5, 0))), Reject::BadStart);
+    expect(InstructionRequest::start(text.as_bytes(), Some(Pose::new(start.x, start.y, 45))), Reject::BadStart);
+    expect(InstructionRequest { op: 77, ..InstructionRequest::start(text.as_bytes(), Some(start)) }, Reject::BadOp);
+    expect(InstructionRequest::cancel(), Reject::NotRunning);
+    // No camera: the first instruction stays running; a second one is rejected, not queued.
+    let resp = op.start(&text, Some(start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    expect(InstructionRequest::start(text.as_bytes(), Some(start)), Reject::Busy);
+    let c = op.request(InstructionRequest::cancel(), T).unwrap();
+    assert_eq!((c.accepted, c.instruction_id), (1, resp.instruction_id));
+    let dropped = op.wait_status(&mut seen, T, |s| s.instruction_id == resp.instruction_id && s.kind() == Some(StatusKind::Dropped)).unwrap();
+    assert_eq!(dropped.code, DROP_CANCELLED);
+    // Serving again.
+    let again = op.start(&text, Some(start), T).unwrap();
+    assert_eq!(again.accepted, 1, "{}", again.message());
+    assert_eq!(dropped.counters.instructions_rejected, 12, "{:?}", dropped.counters);
+}
+
+#[test]
+fn vg_daemon_with_atlas_drives_the_sim() {
+    // Visually grounded: frames through the backbone, atlas for imagined poses. Runs on
+    // whichever vg fold model exists (they are trained separately); says so when none does.
+    let Some((model, map)) = ["jelly", "grid", "l"].iter().find_map(|m| {
+        let p = format!("models/vg-{m}");
+        root().join(&p).join("manifest.json").exists().then(|| (p, m.to_string()))
+    }) else {
+        eprintln!("vg_daemon_with_atlas_drives_the_sim: no models/vg-* yet; skipped");
+        return;
+    };
+    let size = sailnav::model::Manifest::load(&root().join(&model)).unwrap().image.unwrap().height.to_string();
+    let r = robot("vg");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let t0 = now_ns();
+    let mut d = daemon(&r, &model, &map, &["--quiet", "--beam", "3"]);
+    wait_ready(&op, &mut d, &mut seen, t0);
+    let sail = sailnav::sail::Sail::load(&sail_dir(None)).unwrap();
+    let m = sailnav::sail::MAP_NAMES.iter().position(|n| *n == map).unwrap();
+    let ep = sailnav::dataset::gold(&sail).episodes[m][0].clone();
+    let _cam = sim(&r, &map, &["--start", &format!("{},{},{}", ep.start.x, ep.start.y, ep.start.heading), "--size", &size]);
+    wait_for_server(&op.node, &sim_service(&op.node, &op.names).unwrap(), T, "sim").unwrap();
+    let resp = op.start(&ep.text, Some(ep.start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let end = op.wait_status(&mut seen, Duration::from_secs(300), |s| s.instruction_id == resp.instruction_id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
+    assert_eq!(end.kind(), Some(StatusKind::Finished), "{}", end.message());
+    assert_eq!(end.counters.frames_valid, end.counters.actions);
+    let _ = load_map;
+}
