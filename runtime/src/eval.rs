@@ -74,7 +74,27 @@ pub struct EvalReport {
     pub round_p50_ms: f64,
     pub round_p99_ms: f64,
     pub wall_s: f64,
+    /// What export/ reported for the same split and beam width (training.json), percent.
+    pub reference_success: Option<f64>,
     pub episodes: Vec<EpisodeResult>,
+}
+
+/// The test/dev success export/ recorded in the model's training.json for this beam width
+/// (it records K = 1 and K = 10).
+fn reference_success(dir: &Path, split: Split, beam: usize) -> Option<f64> {
+    let text = std::fs::read_to_string(dir.join("training.json")).ok()?;
+    let t: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let split = match split {
+        Split::Test => "test",
+        Split::Dev => "dev",
+        Split::Train => return None,
+    };
+    let decoding = match beam {
+        1 => "greedy",
+        10 => "beam",
+        _ => return None,
+    };
+    t["results"][format!("{split}_{decoding}")]["success"].as_f64().map(|v| 100.0 * v)
 }
 
 /// Episodes of one split of the fold that holds out `heldout`, in file order.
@@ -184,6 +204,7 @@ pub fn eval_model(sail: &Sail, opts: &EvalOptions) -> Result<EvalReport> {
         round_p50_ms: percentile(&rounds, 0.5),
         round_p99_ms: percentile(&rounds, 0.99),
         wall_s: t_start.elapsed().as_secs_f64(),
+        reference_success: if opts.limit.is_none() { reference_success(&opts.model, opts.split, opts.beam) } else { None },
         episodes: results,
     })
 }
@@ -224,6 +245,14 @@ pub fn table(reports: &[EvalReport]) -> String {
             paper,
             pos
         ));
+        let refcell = |m: &str| rows.iter().find(|r| r.heldout == m).and_then(|r| r.reference_success);
+        s.push_str(&format!("{:<20} {:>8} {:>8} {:>8}\n", "  export/ reported", fmt(refcell("grid")), fmt(refcell("jelly")), fmt(refcell("l"))));
     }
+    let differ: Vec<String> = reports
+        .iter()
+        .filter_map(|r| r.reference_success.map(|x| (r, x)))
+        .map(|(r, x)| format!("{} {}", r.model, ((r.success - x).abs() * r.episodes_run as f64 / 100.0).round()))
+        .collect();
+    s.push_str(&format!("episodes whose success differs from export/ (net, per model): {}\n", differ.join(", ")));
     s
 }

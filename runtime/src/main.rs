@@ -220,6 +220,9 @@ fn run(cli: Cli) -> Result<()> {
                     "{} on {} {:?} ({} episodes, beam {}): success {:.2} %, position only {:.2} %; round p50 {:.2} ms, p99 {:.2} ms; {:.1} s",
                     r.model, r.heldout, r.split, r.episodes_run, r.beam, r.success, r.position_success, r.round_p50_ms, r.round_p99_ms, r.wall_s
                 );
+                if let Some(x) = r.reference_success {
+                    println!("export/ reported {x:.2} % for the same split and beam width");
+                }
                 vec![r]
             };
             if let Some(path) = json {
