@@ -71,10 +71,31 @@ def dev_table(recs):
     return lines
 
 
+def all_runs(train_dir):
+    """Every navigation run under build/train (shipped or not): the configurations tried."""
+    lines = ["### All navigation runs tried (build/train; success %, position + heading)", "",
+             "| run | dropout / word / feature | best epoch | dev greedy | dev beam | test greedy | test beam |",
+             "|---|---|---|---|---|---|---|"]
+    for p in sorted(Path(train_dir).glob("*/results.json")):
+        r = json.loads(p.read_text())
+        c, res = r["config"], r["results"]
+        lines.append(f"| {p.parent.name} | {c['dropout']} / {c['word_dropout']} / {c.get('feat_dropout', 0.0)} | "
+                     f"{r['best_epoch']} | " + " | ".join(pct(res[k]["success"]) for k in
+                                                         ("dev_greedy", "dev_beam", "test_greedy", "test_beam"))
+                     + " |")
+    return lines + [""]
+
+
 def main(models=data.ROOT / "models", out=data.ROOT / "export" / "RESULTS.md", preamble=None):
     recs = load(models)
     head = Path(out).read_text().split("<!-- table -->")[0] if Path(out).exists() else "# Results\n\n"
     body = ["<!-- table -->", ""] + table(recs) + dev_table(recs)
+    train_dir = data.ROOT / "build" / "train"
+    if any(train_dir.glob("*/results.json")):
+        body += all_runs(train_dir)
+    elif Path(out).exists() and "### All navigation runs" in Path(out).read_text():
+        old = Path(out).read_text()
+        body += [old[old.index("### All navigation runs"):].rstrip("\n"), ""]
     Path(out).write_text(head + "\n".join(body))
 
 
