@@ -88,6 +88,24 @@ fn grid_episode() -> (String, Pose) {
     (ep.text.clone(), ep.start)
 }
 
+/// A grid episode on which lo-grid's greedy decode takes at least `min` actions (the daemon runs
+/// with `--beam 1` where a test needs the instruction to last: greedy on the robot is exactly the
+/// offline greedy decode).
+fn long_grid_episode(min: usize) -> (String, Pose) {
+    use sailnav::beam::World;
+    let sail = sailnav::sail::Sail::load(&sail_dir(None)).unwrap();
+    let model = sailnav::model::Model::load(&root().join("models/lo-grid"), 1).unwrap();
+    let mut nav = sailnav::navigator::Navigator::new(model).unwrap();
+    let map = sail.map("grid").unwrap();
+    for ep in &sailnav::dataset::gold(&sail).episodes[0] {
+        let d = nav.decode(&ep.text, ep.start, World::Known(map), &mut sailnav::eval::Blind).unwrap();
+        if d.actions.len() >= min {
+            return (ep.text.clone(), ep.start);
+        }
+    }
+    panic!("no grid episode takes {min} greedy actions");
+}
+
 fn frames(fill: u8) -> Vec<u8> {
     vec![fill; 4 * SIZE as usize * SIZE as usize * 3]
 }
@@ -186,9 +204,9 @@ fn camera_death_mid_instruction_drops_it_and_the_daemon_keeps_serving() {
     let mut seen = Vec::new();
     let t0 = now_ns();
     // A long frame timeout: the drop must come from noticing the dead camera process.
-    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--frame-timeout-ms", "600000"]);
+    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--beam", "1", "--frame-timeout-ms", "600000"]);
     wait_ready(&op, &mut d, &mut seen, t0);
-    let (text, start) = grid_episode();
+    let (text, start) = long_grid_episode(4);
     let pose = format!("{},{},{}", start.x, start.y, start.heading);
     // A camera that hangs after 2 frame sets (idle frames count too: period 0 = none).
     let mut cam = sim(&r, "grid", &["--start", &pose, "--period-ms", "0", "--max-frames", "2"]);
@@ -204,6 +222,7 @@ fn camera_death_mid_instruction_drops_it_and_the_daemon_keeps_serving() {
         assert!(t.elapsed() < T, "no action before the camera hung");
         std::thread::sleep(Duration::from_millis(1));
     }
+    assert!(acts.iter().all(|a| a.last == 0), "the instruction ended before the camera hung");
     cam.signal(libc::SIGKILL);
     let _ = cam.child.wait();
     let end = op.wait_status(&mut seen, Duration::from_secs(60), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
@@ -277,15 +296,16 @@ fn bad_frame_sets_are_rejected_with_a_reason_and_counted() {
     let op = operator(&r);
     let mut seen = Vec::new();
     let t0 = now_ns();
-    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--max-frame-age-ms", "2000"]);
+    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--beam", "1", "--max-frame-age-ms", "2000"]);
     wait_ready(&op, &mut d, &mut seen, t0);
     let camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
-    let (text, start) = grid_episode();
+    let (text, start) = long_grid_episode(4);
     let good = frames(100);
     let mut acts = Vec::new();
     let mut valid = Vec::new();
 
-    // Before any instruction: a well-formed frame set is ignored (idle), not answered.
+    // Before any instruction: a well-formed frame set is ignored (idle), not answered (or, if the
+    // daemon sees it only after the instruction request, stale).
     publish_frames_with(&camera, header(1), &good).unwrap();
     let before_accept = header(0).timestamp_ns;
     let resp = op.start(&text, Some(start), T).unwrap();
@@ -305,7 +325,7 @@ fn bad_frame_sets_are_rejected_with_a_reason_and_counted() {
     publish_frames_with(&camera, FrameHeader { timestamp_ns: ts5, ..header(5) }, &good).unwrap();
     valid.push(5);
     let a = wait_action(&op, &mut acts, 5);
-    assert_eq!((a.instruction_id, a.step), (id, 1));
+    assert_eq!((a.instruction_id, a.step, a.last), (id, 1, 0));
     // Repeated and old sequence numbers (fresh timestamps).
     publish_frames_with(&camera, header(5), &good).unwrap();
     wait_rejection(&op, &mut seen, 5, Refusal::Sequence);
@@ -343,15 +363,17 @@ fn bad_frame_sets_are_rejected_with_a_reason_and_counted() {
     assert_one_action_per_valid_frame(&acts, id, &valid);
     assert!(acts.iter().all(|a| a.instruction_id == id));
     let c = end.counters;
-    let dups = valid.len() as u64 - 1;
-    assert_eq!(c.rejected_stale, 3, "{c:?}");
+    // Duplicates of the lock-step phase, less the last one (rejected after FINISHED was sent).
+    let dups = valid.len() as u64 - 2;
+    // Frame set 1 is idle if the daemon took it before the instruction request, else stale.
+    assert_eq!(c.rejected_stale + c.frames_idle, 4, "{c:?}");
+    assert!(c.frames_idle <= 1, "{c:?}");
     assert_eq!(c.rejected_size, 2, "{c:?}");
     assert_eq!(c.rejected_sequence, 2 + dups, "{c:?}");
     assert_eq!(c.rejected_layout, 1, "{c:?}");
     assert_eq!(c.rejected_heading, 1, "{c:?}");
     assert_eq!(c.frames_valid, valid.len() as u64, "{c:?}");
     assert_eq!(c.actions, valid.len() as u64, "{c:?}");
-    assert_eq!(c.frames_idle, 1, "{c:?}");
 }
 
 #[test]

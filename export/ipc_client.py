@@ -1,0 +1,324 @@
+"""A Python client of the Rust daemon (`runtime daemon`) over iceoryx2 (Python package iceoryx2==0.10.0,
+matching the Rust crate 0.10).
+
+The ctypes structures mirror runtime/src/ipc.rs byte for byte (README, "IPC wire format"); the type
+names are the Rust `#[type_name(...)]`s, so the services open with identical type details.
+
+    from export.ipc_client import Robot
+    robot = Robot("sailnav")
+    resp = robot.start("go forward to the sofa", start=(18, 19, 90))   # accepted or rejected
+    seq = robot.publish_frames(frames, heading=90)   # 4 x H x W x 3 uint8 (FRONT, LEFT, BACK, RIGHT)
+    action = robot.wait_action(seq)                  # exactly one per valid frame set
+
+Command line (publishes PNGs rendered by `runtime render --map M --out DIR --size N` and follows the
+daemon's actions through the map, lock-step):
+
+    python -m export.ipc_client --robot sailnav --frames DIR --start 18,19,90 "go forward to the sofa"
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import sys
+import time
+from pathlib import Path
+
+import iceoryx2 as iox2
+import numpy as np
+
+LAYOUT_VERSION = 1
+HEADING_UNKNOWN = 0xFFFFFFFF
+MAX_TEXT = 1024
+MAX_MESSAGE = 256
+ACTIONS = ["MOVE", "LEFT", "RIGHT", "STOP"]
+OP_START, OP_CANCEL = 1, 2
+REJECT = ["NONE", "EMPTY", "TOO_LONG", "NOT_UTF8", "CONTROL_CHARACTER", "BUSY", "BAD_START", "BAD_OP", "NOT_RUNNING", "ERROR"]
+STATUS = {1: "READY", 2: "ACCEPTED", 3: "FINISHED", 4: "DROPPED", 5: "FRAME_REJECTED", 6: "SHUTDOWN", 7: "INSTRUCTION_REJECTED"}
+REFUSAL = {1: "SIZE", 2: "LAYOUT", 3: "SEQUENCE", 4: "STALE", 5: "HEADING"}
+FRAMES_BUFFER, ACTIONS_BUFFER, STATUS_BUFFER = 8, 32, 256
+
+
+def now_ns() -> int:
+    """CLOCK_MONOTONIC ns: the clock of every timestamp on the wire."""
+    return time.clock_gettime_ns(time.CLOCK_MONOTONIC)
+
+
+class FrameHeader(ctypes.Structure):
+    _fields_ = [
+        ("sequence", ctypes.c_uint64),
+        ("timestamp_ns", ctypes.c_uint64),
+        ("layout_version", ctypes.c_uint32),
+        ("heading", ctypes.c_uint32),
+        ("width", ctypes.c_uint32),
+        ("height", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "SailnavFrameHeader"
+
+
+class ActionMsg(ctypes.Structure):
+    _fields_ = [
+        ("instruction_id", ctypes.c_uint64),
+        ("frame_sequence", ctypes.c_uint64),
+        ("latency_ns", ctypes.c_uint64),
+        ("handoff_ns", ctypes.c_uint64),
+        ("step", ctypes.c_uint32),
+        ("action", ctypes.c_uint32),
+        ("x", ctypes.c_int32),
+        ("y", ctypes.c_int32),
+        ("heading", ctypes.c_uint32),
+        ("last", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "SailnavAction"
+
+
+class InstructionRequest(ctypes.Structure):
+    _fields_ = [
+        ("op", ctypes.c_uint32),
+        ("text_len", ctypes.c_uint32),
+        ("has_start", ctypes.c_uint32),
+        ("start_x", ctypes.c_int32),
+        ("start_y", ctypes.c_int32),
+        ("start_heading", ctypes.c_uint32),
+        ("text", ctypes.c_uint8 * MAX_TEXT),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "SailnavInstructionRequest"
+
+
+class InstructionResponse(ctypes.Structure):
+    _fields_ = [
+        ("instruction_id", ctypes.c_uint64),
+        ("accepted", ctypes.c_uint32),
+        ("reason", ctypes.c_uint32),
+        ("message_len", ctypes.c_uint32),
+        ("message", ctypes.c_uint8 * MAX_MESSAGE),
+        ("_reserved", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "SailnavInstructionResponse"
+
+
+COUNTER_NAMES = [
+    "frames_received", "frames_valid", "frames_idle", "rejected_size", "rejected_layout", "rejected_sequence",
+    "rejected_stale", "rejected_heading", "sequence_gaps", "actions", "instructions_accepted",
+    "instructions_rejected", "instructions_finished", "instructions_dropped", "heading_mismatches", "_reserved",
+]
+
+
+class Counters(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_uint64) for n in COUNTER_NAMES]
+
+    @staticmethod
+    def type_name() -> str:
+        return "SailnavCounters"
+
+
+class StatusMsg(ctypes.Structure):
+    _fields_ = [
+        ("timestamp_ns", ctypes.c_uint64),
+        ("instruction_id", ctypes.c_uint64),
+        ("frame_sequence", ctypes.c_uint64),
+        ("kind", ctypes.c_uint32),
+        ("code", ctypes.c_uint32),
+        ("counters", Counters),
+        ("message_len", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+        ("message", ctypes.c_uint8 * MAX_MESSAGE),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "SailnavStatus"
+
+
+for _t, _n in [(FrameHeader, 32), (ActionMsg, 56), (InstructionRequest, 1048), (InstructionResponse, 280), (Counters, 128), (StatusMsg, 424)]:
+    assert ctypes.sizeof(_t) == _n, (_t.__name__, ctypes.sizeof(_t), _n)
+
+
+def _text(buf, n: int) -> str:
+    return bytes(buf[: min(n, len(buf))]).decode("utf-8", "replace")
+
+
+class Robot:
+    """Operator + camera of one robot prefix: instruction client, frames publisher, actions and status subscribers."""
+
+    def __init__(self, robot: str = "sailnav", width: int = 64, height: int = 64):
+        self.robot, self.width, self.height = robot, width, height
+        self.node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+
+        def name(what):
+            return iox2.ServiceName.new(f"{robot}/{what}")
+
+        frames = (
+            self.node.service_builder(name("frames"))
+            .publish_subscribe(iox2.Slice[ctypes.c_uint8])
+            .user_header(FrameHeader)
+            .subscriber_max_buffer_size(FRAMES_BUFFER)
+            .open_or_create()
+        )
+        self.frames = frames.publisher_builder().initial_max_slice_len(4 * width * height * 3).create()
+        actions = (
+            self.node.service_builder(name("actions")).publish_subscribe(ActionMsg).subscriber_max_buffer_size(ACTIONS_BUFFER).open_or_create()
+        )
+        self.actions = actions.subscriber_builder().create()
+        status = self.node.service_builder(name("status")).publish_subscribe(StatusMsg).subscriber_max_buffer_size(STATUS_BUFFER).open_or_create()
+        self.status = status.subscriber_builder().create()
+        self.instruction_service = (
+            self.node.service_builder(name("instruction")).request_response(InstructionRequest, InstructionResponse).open_or_create()
+        )
+        self.client = self.instruction_service.client_builder().create()
+        self.sequence = 0
+        self.received_actions: list[dict] = []
+        self.events: list[dict] = []
+
+    # -- instructions --------------------------------------------------------------------------
+    def request(self, req: InstructionRequest, timeout: float = 30.0) -> dict:
+        pending = self.client.send_copy(req)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            r = pending.receive()
+            if r is not None:
+                c = r.payload().contents
+                reason = REJECT[c.reason] if c.reason < len(REJECT) else str(c.reason)
+                return {"instruction_id": c.instruction_id, "accepted": bool(c.accepted), "reason": reason, "message": _text(c.message, c.message_len)}
+            time.sleep(0.0002)
+        raise TimeoutError(f"no response from the daemon of robot {self.robot!r} within {timeout} s")
+
+    def start(self, text: str | bytes, start: tuple[int, int, int] | None = None, timeout: float = 30.0) -> dict:
+        raw = text.encode("utf-8") if isinstance(text, str) else bytes(text)
+        req = InstructionRequest(op=OP_START, text_len=min(len(raw), MAX_TEXT))
+        ctypes.memmove(req.text, raw, req.text_len)
+        if start is not None:
+            req.has_start, (req.start_x, req.start_y, req.start_heading) = 1, start
+        return self.request(req, timeout)
+
+    def cancel(self, timeout: float = 30.0) -> dict:
+        return self.request(InstructionRequest(op=OP_CANCEL), timeout)
+
+    def wait_for_daemon(self, timeout: float = 120.0) -> None:
+        """Waits for a READY event (a daemon started after this client subscribed) or an instruction server."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            self.drain_status()
+            if any(e["kind"] == "READY" for e in self.events):
+                return
+            time.sleep(0.005)
+        raise TimeoutError(f"no daemon on robot {self.robot!r}")
+
+    # -- camera --------------------------------------------------------------------------------
+    def publish_frames(self, frames: np.ndarray | bytes, heading: int = HEADING_UNKNOWN, sequence: int | None = None,
+                       timestamp_ns: int | None = None, width: int | None = None, height: int | None = None) -> int:
+        """Publishes one frame set (4 x H x W x 3 uint8, views FRONT, LEFT, BACK, RIGHT); returns its sequence number.
+        Capture the frames after the instruction is accepted and after each action: earlier ones are stale."""
+        data = np.ascontiguousarray(frames, dtype=np.uint8).tobytes() if not isinstance(frames, bytes) else frames
+        if sequence is None:
+            self.sequence += 1
+            sequence = self.sequence
+        sample = self.frames.loan_slice_uninit(len(data))
+        h = sample.user_header().contents
+        h.sequence, h.layout_version, h.heading = sequence, LAYOUT_VERSION, heading
+        h.width, h.height = width or self.width, height or self.height
+        h.timestamp_ns = timestamp_ns if timestamp_ns is not None else now_ns()
+        ctypes.memmove(sample.payload().as_ptr(), data, len(data))
+        sample.assume_init().send()
+        return sequence
+
+    # -- actions and status --------------------------------------------------------------------
+    def drain_actions(self) -> list[dict]:
+        while True:
+            s = self.actions.receive()
+            if s is None:
+                return self.received_actions
+            a = s.payload().contents
+            self.received_actions.append({f: getattr(a, f) for f, _ in ActionMsg._fields_} | {"name": ACTIONS[a.action]})
+
+    def wait_action(self, sequence: int, timeout: float = 60.0) -> dict:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            for a in self.drain_actions():
+                if a["frame_sequence"] == sequence:
+                    return a
+            time.sleep(0.0002)
+        raise TimeoutError(f"no action for frame set {sequence}")
+
+    def drain_status(self) -> list[dict]:
+        while True:
+            s = self.status.receive()
+            if s is None:
+                return self.events
+            m = s.payload().contents
+            kind = STATUS.get(m.kind, str(m.kind))
+            self.events.append({
+                "kind": kind, "code": REFUSAL.get(m.code, m.code) if kind == "FRAME_REJECTED" else m.code,
+                "instruction_id": m.instruction_id, "frame_sequence": m.frame_sequence, "timestamp_ns": m.timestamp_ns,
+                "message": _text(m.message, m.message_len),
+                "counters": {n: getattr(m.counters, n) for n in COUNTER_NAMES if not n.startswith("_")},
+            })
+
+
+def load_frame_set(folder: Path, x: int, y: int, heading: int, size: int) -> np.ndarray:
+    """The four views of a pose from `runtime render` PNGs ({x}_{y}_{dir}.png)."""
+    from PIL import Image
+
+    views = []
+    for d in (heading % 360, (heading + 270) % 360, (heading + 180) % 360, (heading + 90) % 360):
+        img = np.asarray(Image.open(folder / f"{x}_{y}_{d}.png").convert("RGB"), dtype=np.uint8)
+        assert img.shape == (size, size, 3), f"{folder}/{x}_{y}_{d}.png is {img.shape}, expected {size}x{size}"
+        views.append(img)
+    return np.stack(views)
+
+
+def follow(robot: Robot, text: str, start: tuple[int, int, int], frames_dir: Path, world: dict | None = None, timeout: float = 120.0) -> dict:
+    """Runs one instruction lock-step with PNG frames: publish the view of the pose, read the action, move, repeat.
+    `world` (a build/data/<map>.world.json dict) is used to apply MOVE along edges; without it MOVE follows the heading."""
+    resp = robot.start(text, start)
+    if not resp["accepted"]:
+        return {"response": resp, "actions": [], "final": start}
+    x, y, h = start
+    actions = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        seq = robot.publish_frames(load_frame_set(frames_dir, x, y, h, robot.width), heading=h)
+        a = robot.wait_action(seq, timeout)
+        actions.append(a["name"])
+        if a["name"] == "MOVE":
+            dx, dy = {0: (0, -1), 90: (1, 0), 180: (0, 1), 270: (-1, 0)}[h]
+            x, y = x + dx, y + dy
+        elif a["name"] == "LEFT":
+            h = (h + 270) % 360
+        elif a["name"] == "RIGHT":
+            h = (h + 90) % 360
+        if a["last"]:
+            break
+    return {"response": resp, "actions": actions, "final": (x, y, h)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("text")
+    p.add_argument("--robot", default="sailnav")
+    p.add_argument("--frames", type=Path, required=True, help="folder written by `runtime render --map M --out DIR --size N`")
+    p.add_argument("--start", required=True, help="x,y,heading")
+    args = p.parse_args(argv)
+    size = json.loads((args.frames / "labels.json").read_text())["size"]
+    robot = Robot(args.robot, size, size)
+    start = tuple(int(v) for v in args.start.split(","))
+    out = follow(robot, args.text, start, args.frames)
+    print(json.dumps(out))
+    return 0 if out["response"]["accepted"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

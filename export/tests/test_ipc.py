@@ -1,0 +1,87 @@
+"""The Python client against the Rust daemon: starts ./target/release/runtime daemon (its own robot prefix),
+publishes PNG frame sets rendered by `runtime render`, and drives one instruction to its end."""
+
+import os
+import subprocess
+import time
+
+import pytest
+
+from export import data
+
+pytest.importorskip("iceoryx2")
+from export import ipc_client  # noqa: E402
+
+SIZE = 16
+
+
+@pytest.fixture()
+def daemon(tmp_path):
+    exe = data.runtime_bin()
+    if not exe.exists():
+        pytest.skip("no ./target/release/runtime (cargo build --release first)")
+    robot = f"sailnav-pytest-{os.getpid()}-{time.monotonic_ns()}"
+    frames = tmp_path / "frames"
+    subprocess.run([str(exe), "render", "--map", "grid", "--out", str(frames), "--size", str(SIZE)], check=True, capture_output=True, cwd=data.ROOT)
+    client = ipc_client.Robot(robot, SIZE, SIZE)  # subscribe first: the daemon's READY event is not missed
+    log = open(tmp_path / "daemon.log", "w")
+    proc = subprocess.Popen(
+        [str(exe), "daemon", "--model", "models/lo-grid", "--map", "grid", "--robot", robot, "--size", str(SIZE), "--beam", "1"],
+        cwd=data.ROOT, stdout=subprocess.DEVNULL, stderr=log,
+    )
+    try:
+        client.wait_for_daemon(timeout=120)
+        yield client, frames, proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
+
+
+def test_python_client_drives_one_instruction(daemon):
+    client, frames, proc = daemon
+    text, start = "go forward two segments to the end of the hall and turn left", (3, 5, 180)
+    if (data.data_dir() / "grid.episodes.json").exists():
+        ep = data.load_episodes()["grid"][0]
+        text, start = ep["text"], (ep["start"]["x"], ep["start"]["y"], ep["start"]["heading"])
+
+    # Bad instructions are refused in the response.
+    assert client.start("", start)["reason"] == "EMPTY"
+    assert client.start(b"go \xff\xfe", start)["reason"] == "NOT_UTF8"
+    assert client.start(text, None)["reason"] == "BAD_START"
+
+    out = ipc_client.follow(client, text, start, frames, timeout=120)
+    assert out["response"]["accepted"], out
+    acts = [a for a in client.drain_actions() if a["instruction_id"] == out["response"]["instruction_id"]]
+    assert len(acts) == len(out["actions"]) >= 1
+    assert len({a["frame_sequence"] for a in acts}) == len(acts), "two actions for one frame set"
+    assert acts[-1]["last"] == 1
+    # The client's own dead reckoning agrees with the daemon's pose.
+    assert (acts[-1]["x"], acts[-1]["y"], acts[-1]["heading"]) == tuple(out["final"])
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 30:
+        done = [e for e in client.drain_status() if e["kind"] == "FINISHED" and e["instruction_id"] == out["response"]["instruction_id"]]
+        if done:
+            break
+        time.sleep(0.01)
+    assert done, client.events
+    c = done[0]["counters"]
+    assert c["frames_valid"] == c["actions"] == len(acts)
+
+    # A repeated sequence number is refused with a reason.
+    r = client.start(text, start)
+    assert r["accepted"]
+    seq = client.publish_frames(ipc_client.load_frame_set(frames, *start, SIZE), heading=start[2])
+    client.wait_action(seq)
+    client.publish_frames(ipc_client.load_frame_set(frames, *start, SIZE), heading=start[2], sequence=seq)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 30:
+        rej = [e for e in client.drain_status() if e["kind"] == "FRAME_REJECTED" and e["frame_sequence"] == seq]
+        if rej:
+            break
+        time.sleep(0.01)
+    assert rej and rej[0]["code"] == "SEQUENCE", client.events[-5:]
+    assert proc.poll() is None
