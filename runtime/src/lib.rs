@@ -22,3 +22,4 @@ pub mod ipc;
 pub mod daemon;
 pub mod sim;
 pub mod drive;
+pub mod bench;

@@ -9,6 +9,11 @@ use sailnav::eval;
 use sailnav::sail::{sail_dir, Sail};
 use sailnav::world::Split;
 
+mod counting_alloc;
+
+#[global_allocator]
+static ALLOC: counting_alloc::Counting = counting_alloc::Counting;
+
 #[derive(Parser)]
 #[command(name = "runtime", about = "sailnav: follow route instructions from camera frames")]
 struct Cli {
@@ -178,6 +183,39 @@ enum Job {
         #[arg(long, default_value = sailnav::ipc::DEFAULT_ROBOT)]
         robot: String,
     },
+    /// Per-step latency by stage, allocations and peak RSS on real episodes, as on the robot.
+    Bench {
+        /// The robot's step loop (live frames + atlas with a beam); the default mode.
+        #[arg(long)]
+        latency: bool,
+        /// Preprocessing + backbone alone, four frames per call (e.g. build/bench-resnet152).
+        #[arg(long)]
+        backbone_only: bool,
+        /// Model folder (default: models/vg-jelly, else the first models/vg-*).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Beam width (default: the manifest's; 1 = greedy on live frames).
+        #[arg(long)]
+        beam: Option<usize>,
+        #[arg(long, default_value_t = 300)]
+        steps: usize,
+        #[arg(long, default_value_t = 20)]
+        warmup: usize,
+        /// Map whose test half to run (default: the manifest's held-out map).
+        #[arg(long)]
+        heldout: Option<String>,
+        /// Threads for tract's matrix products (default: the cores available).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Always run the backbone, even when the four views are the last run's.
+        #[arg(long)]
+        no_view_reuse: bool,
+        /// Measure through the daemon with the simulated camera in another process.
+        #[arg(long)]
+        ipc: bool,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Benchmark: render all node x direction frames of the three maps, multithreaded.
     BenchRender {
         #[arg(long, default_value_t = 224)]
@@ -193,8 +231,28 @@ fn main() {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    sailnav::probe::install(counting_alloc::counter);
     let dir = sail_dir(cli.sail.as_deref());
     match cli.job {
+        Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, ipc, json } => {
+            let sail = Sail::load(&dir)?;
+            let mut o = sailnav::bench::BenchOptions::new();
+            o.model = model;
+            o.beam = beam;
+            o.steps = steps;
+            o.warmup = warmup;
+            o.heldout = heldout;
+            o.threads = threads.unwrap_or(o.threads);
+            o.view_reuse = !no_view_reuse;
+            o.backbone_only = backbone_only;
+            o.ipc = ipc;
+            let r = sailnav::bench::bench_latency(&sail, &o)?;
+            print!("{}", sailnav::bench::format_report(&r));
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_vec_pretty(&r)?).with_context(|| format!("cannot write {}", path.display()))?;
+                println!("wrote {}", path.display());
+            }
+        }
         Job::Check => {
             let sail = Sail::load(&dir)?;
             let gold = sailnav::dataset::gold(&sail);

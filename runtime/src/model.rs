@@ -318,6 +318,38 @@ pub struct Model {
     pub decoder: Graph,
     /// Rows of the head and decoder plans: the beam width.
     pub batch: usize,
+    /// The last frame set the backbone ran on and its features (view reuse, `backbone_features`).
+    seen: Seen,
+}
+
+/// The four views of the last backbone run and their features, to reuse when the next frame set
+/// shows the same four images (a turn in place shows them in another order). Sized at load.
+struct Seen {
+    frames: Vec<u8>,
+    features: Vec<f32>,
+    valid: bool,
+    /// Off: always run the backbone (for benchmarks of the plain path).
+    enabled: bool,
+}
+
+/// What one `backbone_features` call did.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct BackboneCall {
+    /// u8 frames → normalised f32 input (and the view comparison).
+    pub preprocess: std::time::Duration,
+    /// The tract run and the copy of its output.
+    pub backbone: std::time::Duration,
+    /// Whether the backbone ran (false: all four views were the last run's, features reused).
+    pub ran: bool,
+    /// Allocations (count, bytes) inside the tract run, when a counter is installed (`probe`).
+    pub tract_allocs: (u64, u64),
+}
+
+/// Sets how many threads tract's matrix products (convolutions included: they are lowered to
+/// them) may use, process-wide. 1 = tract's default, single-threaded.
+pub fn set_threads(n: usize) {
+    use tract_linalg::multithread::{set_default_executor, Executor};
+    set_default_executor(if n <= 1 { Executor::SingleThread } else { Executor::multithread(n) });
 }
 
 impl Model {
@@ -349,7 +381,9 @@ impl Model {
             Kind::Vg => (graph("backbone")?, graph("head")?),
             Kind::Lo => (None, None),
         };
-        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, head, decoder, batch };
+        let views = manifest.image.as_ref().map_or(0, |i| 4 * i.height * i.width * 3);
+        let seen = Seen { frames: vec![0; views], features: vec![0.0; 4 * manifest.dims.feature], valid: false, enabled: true };
+        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, head, decoder, batch, seen };
         model.check_wiring(&mpath)?;
         Ok(model)
     }
@@ -401,19 +435,63 @@ impl Model {
 }
 
 impl Model {
+    /// Whether `backbone_features` may reuse the last run's features for identical views (on by
+    /// default; the features of identical bytes are the ones the backbone computed for them).
+    pub fn set_view_reuse(&mut self, on: bool) {
+        self.seen.enabled = on;
+        self.seen.valid = false;
+    }
+
     /// Runs the backbone on four frames (FRONT, LEFT, BACK, RIGHT; RGB bytes H × W × 3 each)
-    /// and writes the 4 × F features into `out`. Normalisation as the manifest says.
-    pub fn backbone_features(&mut self, frames: &[u8], out: &mut [f32]) -> Result<()> {
-        let img = self.manifest.image.clone().context("a language-only model has no backbone")?;
+    /// and writes the 4 × F features into `out`. Normalisation as the manifest says. When each
+    /// of the four views is byte-for-byte one of the last run's views (the same pose, or a turn
+    /// in place), the backbone does not run and those views' features are copied.
+    pub fn backbone_features(&mut self, frames: &[u8], out: &mut [f32]) -> Result<BackboneCall> {
+        let img = self.manifest.image.as_ref().context("a language-only model has no backbone")?;
         let bb = self.backbone.as_mut().context("a language-only model has no backbone")?;
         let (h, w) = (img.height, img.width);
         ensure!(frames.len() == 4 * h * w * 3, "frame set has {} bytes, the model needs 4 x {w} x {h} x 3 = {}", frames.len(), 4 * h * w * 3);
-        preprocess(frames, &img, bb.input_f32(0)?);
+        let f = self.manifest.dims.feature;
+        ensure!(out.len() == 4 * f, "feature buffer of {} for 4 x {f} features", out.len());
+        let mut call = BackboneCall::default();
+        let t0 = std::time::Instant::now();
+        let seen = &mut self.seen;
+        if seen.enabled && seen.valid {
+            let n = h * w * 3;
+            let mut from = [0usize; 4];
+            let all = (0..4).all(|v| match (0..4).find(|&s| frames[v * n..(v + 1) * n] == seen.frames[s * n..(s + 1) * n]) {
+                Some(s) => {
+                    from[v] = s;
+                    true
+                }
+                None => false,
+            });
+            if all {
+                for (v, &s) in from.iter().enumerate() {
+                    out[v * f..(v + 1) * f].copy_from_slice(&seen.features[s * f..(s + 1) * f]);
+                }
+                call.preprocess = t0.elapsed();
+                return Ok(call);
+            }
+        }
+        preprocess(frames, img, bb.input_f32(0)?);
+        let t1 = std::time::Instant::now();
+        call.preprocess = t1 - t0;
+        let (a0, b0) = crate::probe::allocs();
         bb.run()?;
-        let f = bb.output_f32(0)?;
-        ensure!(out.len() == f.len(), "feature buffer of {} for {} features", out.len(), f.len());
-        out.copy_from_slice(f);
-        Ok(())
+        let (a1, b1) = crate::probe::allocs();
+        call.tract_allocs = (a1 - a0, b1 - b0);
+        let feats = bb.output_f32(0)?;
+        ensure!(out.len() == feats.len(), "feature buffer of {} for {} features", out.len(), feats.len());
+        out.copy_from_slice(feats);
+        call.ran = true;
+        if seen.enabled {
+            seen.frames.copy_from_slice(frames);
+            seen.features.copy_from_slice(feats);
+            seen.valid = true;
+        }
+        call.backbone = t1.elapsed();
+        Ok(call)
     }
 }
 

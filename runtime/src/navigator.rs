@@ -16,12 +16,16 @@ use crate::world::{Action, Pose};
 #[derive(Clone, Copy, Debug, Default)]
 pub struct StepStats {
     pub observe: Duration,
+    /// Frames → normalised backbone input (and the comparison with the last run's views).
+    pub preprocess: Duration,
     pub backbone: Duration,
     pub head: Duration,
     pub decoder: Duration,
     pub total: Duration,
     /// Backbone runs (distinct poses whose frames were seen this round).
     pub backbone_runs: u32,
+    /// Frame sets whose four views were the last backbone run's (features reused, no run).
+    pub backbone_reused: u32,
     /// Allocations (count, bytes) inside tract calls, when a counter is installed (`probe`).
     pub tract_allocs: (u64, u64),
 }
@@ -103,9 +107,17 @@ impl Scorer for Scoring<'_> {
                         core.stats.observe += t0.elapsed();
                         match obs {
                             Observation::Frames(frames) => {
+                                let call = model.backbone_features(frames, dst)?;
                                 let stats = &mut core.stats;
-                                tract_call(&mut stats.backbone, &mut stats.tract_allocs, || model.backbone_features(frames, dst))?;
-                                core.stats.backbone_runs += 1;
+                                stats.preprocess += call.preprocess;
+                                stats.backbone += call.backbone;
+                                stats.tract_allocs.0 += call.tract_allocs.0;
+                                stats.tract_allocs.1 += call.tract_allocs.1;
+                                if call.ran {
+                                    stats.backbone_runs += 1;
+                                } else {
+                                    stats.backbone_reused += 1;
+                                }
                             }
                             Observation::Features(x) => {
                                 ensure!(x.len() == f4, "observation has {} features, the model needs {f4}", x.len());
