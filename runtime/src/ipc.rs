@@ -358,6 +358,12 @@ const _: () = assert!(std::mem::size_of::<Counters>() == 128);
 const _: () = assert!(std::mem::size_of::<StatusMsg>() == 424);
 const _: () = assert!(std::mem::size_of::<SimRequest>() == 16);
 const _: () = assert!(std::mem::size_of::<SimResponse>() == 40);
+const _: () = assert!(std::mem::offset_of!(FrameHeader, width) == 24);
+const _: () = assert!(std::mem::offset_of!(ActionMsg, step) == 32 && std::mem::offset_of!(ActionMsg, last) == 52);
+const _: () = assert!(std::mem::offset_of!(InstructionRequest, text) == 24);
+const _: () = assert!(std::mem::offset_of!(InstructionResponse, message) == 20 && std::mem::offset_of!(InstructionResponse, _reserved) == 276);
+const _: () = assert!(std::mem::offset_of!(StatusMsg, counters) == 32 && std::mem::offset_of!(StatusMsg, message_len) == 160 && std::mem::offset_of!(StatusMsg, message) == 168);
+const _: () = assert!(std::mem::offset_of!(SimResponse, frames_published) == 16 && std::mem::offset_of!(SimResponse, blocked_moves) == 32);
 
 /// Copies as much of `s` as fits, cut at a character boundary; returns the bytes written.
 pub fn copy_text(dst: &mut [u8], s: &str) -> usize {
