@@ -245,7 +245,7 @@ fn model_info(model: &Model) -> (String, String) {
 
 pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     if opts.ipc {
-        bail!("--ipc needs the daemon (not built yet)");
+        bail!("--ipc is not implemented in bench yet: the daemon and sim exist (`runtime drive` reports the step latency and frame handoff p50/p99 through separate processes), but per-stage figures across processes need the daemon to publish its StepStats");
     }
     if opts.steps == 0 {
         bail!("--steps must be at least 1");

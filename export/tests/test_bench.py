@@ -1,0 +1,70 @@
+"""export/bench.py prints the same fields as `runtime bench --json` (schema sailnav-bench/1), with sane numbers
+(positive, p50 <= p90 <= p99 <= max); not how fast they are. Small --steps."""
+import json
+
+import pytest
+
+from export import bench, data
+
+MODELS = data.ROOT / "models"
+
+
+def vg_model():
+    dirs = sorted(p for p in MODELS.glob("vg-*") if (p / "manifest.json").exists())
+    if not dirs:
+        pytest.skip("no vg model in models/")
+    return dirs[0]
+
+
+def check(r, steps, mode):
+    assert r["schema"] == bench.SCHEMA
+    for k in ["engine", "model", "model_dir", "backbone", "backbone_weights", "mode", "observation", "heldout",
+              "split"]:
+        assert isinstance(r[k], str), k
+    assert r["mode"] == mode and r["steps"] == steps and r["threads"] >= 1 and len(r["image"]) == 2
+    assert set(r["stages"]) == set(bench.STAGES)
+    for k, s in r["stages"].items():
+        assert set(s) == {"p50_ms", "p90_ms", "p99_ms", "max_ms", "mean_ms"}, k
+        assert 0 <= s["p50_ms"] <= s["p90_ms"] <= s["p99_ms"] <= s["max_ms"], (k, s)
+    assert r["stages"]["total"]["p50_ms"] > 0 and r["stages"]["backbone"]["p50_ms"] > 0
+    assert r["steps_per_s"] > 0 and r["peak_rss_mib"] > 1 and r["machine"]["cores"] >= 1
+    assert r["allocations"]["counted"] is False
+    for k in ["rounds_per_step", "backbone_runs_per_step", "backbone_reused_per_step", "view_reuse", "actions",
+              "episodes", "warmup_steps", "beam"]:
+        assert k in r, k
+
+
+@pytest.mark.parametrize("engine", ["ort", "torch"])
+def test_step_fields(engine):
+    r = bench.run_bench(vg_model(), engine, beam=2, steps=6, warmup=1, threads=1)
+    check(r, 6, "step")
+    assert r["stages"]["decoder"]["p50_ms"] > 0 and r["rounds_per_step"] >= 1
+    assert r["backbone_runs_per_step"] == 1.0
+    assert sum(len(a) for a in r["actions"]) == 7
+    json.dumps(r)
+
+
+def test_backbone_only_fields():
+    r = bench.run_bench(vg_model(), "ort", steps=4, warmup=1, threads=1, backbone_only=True)
+    check(r, 4, "backbone-only")
+
+
+def test_same_keys_as_runtime():
+    binary = data.runtime_bin()
+    if not binary.exists():
+        pytest.skip("runtime binary not built")
+    rt = bench.run_runtime(vg_model(), 2, 4, 1, 1, False)
+    py = bench.run_bench(vg_model(), "ort", beam=2, steps=4, warmup=1, threads=1)
+    assert set(rt) == set(py)
+    assert set(rt["stages"]) == set(py["stages"]) and set(rt["allocations"]) == set(py["allocations"])
+    assert rt["rounds_per_step"] > 0
+
+
+def test_macs_counter_on_known_graph():
+    m = vg_model()
+    man = json.loads((m / "manifest.json").read_text())
+    f = man["dims"]["feature"]
+    # head: 4F -> 500 -> 100 per row
+    assert bench.graph_macs(m / "head.onnx", 1) == 4 * f * 500 + 500 * 100
+    assert bench.graph_macs(m / "head.onnx", 3) == 3 * (4 * f * 500 + 500 * 100)
+    assert bench.graph_macs(m / "backbone.onnx") > 0

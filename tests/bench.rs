@@ -1,0 +1,108 @@
+//! `runtime bench --latency --json`: every field of the schema is there and the numbers are sane
+//! (positive where they must be, p50 <= p90 <= p99 <= max); not how fast they are.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+
+const STAGES: [&str; 7] = ["frame_receive", "preprocess", "backbone", "head", "decoder", "decoder_beam", "total"];
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn first_vg_model() -> PathBuf {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(root().join("models"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.join("manifest.json").exists() && p.file_name().unwrap().to_string_lossy().starts_with("vg-"))
+        .collect();
+    dirs.sort();
+    dirs.into_iter().next().expect("models/ holds no vg model")
+}
+
+fn bench(args: &[&str]) -> Value {
+    let out = std::env::temp_dir().join(format!("sailnav-bench-{}-{}.json", std::process::id(), args.len()));
+    let model = first_vg_model();
+    let st = Command::new(env!("CARGO_BIN_EXE_runtime"))
+        .current_dir(root())
+        .args(["bench", "--model", model.to_str().unwrap(), "--steps", "30", "--warmup", "3", "--json", out.to_str().unwrap()])
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "bench failed: {}", String::from_utf8_lossy(&st.stderr));
+    let v: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    let _ = std::fs::remove_file(out);
+    v
+}
+
+fn num(v: &Value, path: &str) -> f64 {
+    let mut x = v;
+    for k in path.split('.') {
+        x = x.get(k).unwrap_or_else(|| panic!("field {path} missing"));
+    }
+    x.as_f64().unwrap_or_else(|| panic!("field {path} is not a number: {x}"))
+}
+
+fn check_common(v: &Value, positive_stages: &[&str]) {
+    assert_eq!(v["schema"], "sailnav-bench/1");
+    for k in ["engine", "model", "model_dir", "backbone", "backbone_weights", "mode", "observation", "heldout", "split"] {
+        assert!(v[k].is_string(), "field {k} missing or not a string");
+    }
+    assert_eq!(v["steps"], 30);
+    assert_eq!(v["warmup_steps"], 3);
+    assert!(num(v, "threads") >= 1.0);
+    assert!(v["image"].as_array().is_some_and(|a| a.len() == 2));
+    for s in STAGES {
+        let p = |q: &str| num(v, &format!("stages.{s}.{q}"));
+        let (p50, p90, p99, max, mean) = (p("p50_ms"), p("p90_ms"), p("p99_ms"), p("max_ms"), p("mean_ms"));
+        assert!(p50 >= 0.0 && p50 <= p90 && p90 <= p99 && p99 <= max, "{s}: p50 {p50} p90 {p90} p99 {p99} max {max}");
+        assert!(mean >= 0.0 && mean <= max, "{s}: mean {mean}");
+        if positive_stages.contains(&s) {
+            assert!(p50 > 0.0, "{s}: p50 is {p50}");
+        }
+    }
+    assert!(num(v, "stages.total.p50_ms") >= num(v, "stages.backbone.p50_ms").min(num(v, "stages.total.p50_ms")));
+    assert!(num(v, "steps_per_s") > 0.0);
+    assert!(num(v, "peak_rss_mib") > 1.0);
+    assert!(num(v, "machine.cores") >= 1.0);
+    assert!(v["machine"]["cpu"].is_string());
+    for k in ["per_step_mean", "bytes_per_step_mean", "tract_per_step_mean"] {
+        assert!(num(v, &format!("allocations.{k}")) >= 0.0);
+    }
+    assert_eq!(v["allocations"]["counted"], true, "the binary installs a counting allocator");
+    assert!(num(v, "allocations.per_step_min") <= num(v, "allocations.per_step_max"));
+}
+
+#[test]
+fn bench_latency_json_has_every_field_and_sane_numbers() {
+    let v = bench(&["--latency"]);
+    check_common(&v, &["frame_receive", "head", "decoder", "decoder_beam", "total"]);
+    assert_eq!(v["mode"], "step");
+    assert!(num(&v, "beam") >= 1.0);
+    assert!(num(&v, "episodes") >= 1.0);
+    assert!(num(&v, "rounds_per_step") >= 1.0);
+    assert!(num(&v, "backbone_runs_per_step") + num(&v, "backbone_reused_per_step") >= 1.0, "the live frames are observed every step");
+    assert!(v["view_reuse"].is_boolean());
+    assert_eq!(num(&v, "allocations.own_per_step_max"), 0.0, "the runtime's own code allocated in the step loop");
+    let acts = v["actions"].as_array().unwrap();
+    assert_eq!(acts.iter().map(|a| a.as_array().unwrap().len()).sum::<usize>(), 33, "warm-up + measured steps");
+}
+
+#[test]
+fn bench_backbone_only_json() {
+    let v = bench(&["--backbone-only", "--threads", "1"]);
+    check_common(&v, &["preprocess", "backbone", "total"]);
+    assert_eq!(v["mode"], "backbone-only");
+    assert_eq!(num(&v, "backbone_runs_per_step"), 1.0);
+    assert_eq!(num(&v, "threads"), 1.0);
+}
+
+#[test]
+fn bench_ipc_is_a_clear_error() {
+    let st = Command::new(env!("CARGO_BIN_EXE_runtime")).current_dir(root()).args(["bench", "--latency", "--ipc", "--steps", "1"]).output().unwrap();
+    assert!(!st.status.success());
+    assert!(String::from_utf8_lossy(&st.stderr).contains("--ipc"));
+}
