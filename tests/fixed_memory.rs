@@ -17,6 +17,7 @@ use sailnav::world::Pose;
 struct Counting;
 static COUNT: AtomicU64 = AtomicU64::new(0);
 static BYTES: AtomicU64 = AtomicU64::new(0);
+static FREED: AtomicU64 = AtomicU64::new(0);
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
@@ -25,10 +26,12 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.alloc(l) }
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        FREED.fetch_add(l.size() as u64, Relaxed);
         unsafe { System.dealloc(p, l) }
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
         COUNT.fetch_add(1, Relaxed);
+        FREED.fetch_add(l.size() as u64, Relaxed);
         BYTES.fetch_add(n as u64, Relaxed);
         unsafe { System.realloc(p, l, n) }
     }
@@ -41,17 +44,26 @@ fn counter() -> (u64, u64) {
     (COUNT.load(Relaxed), BYTES.load(Relaxed))
 }
 
+/// Bytes allocated and not yet freed.
+fn live_bytes() -> i64 {
+    BYTES.load(Relaxed) as i64 - FREED.load(Relaxed) as i64
+}
+
 const STEPS: usize = 10_000;
 const WARMUP: usize = 50;
 
 /// Runs `STEPS` rounds, restarting the instruction whenever the beam is done, and returns per
-/// round (total allocations, tract's allocations).
+/// round (total allocations, tract's allocations). Checks that the heap does not grow.
 fn run(nav: &mut Navigator, world: World, obs: &mut dyn Observer, start: Pose) -> Vec<(u64, u64)> {
     let texts = ["go forward to the chair and turn left", "turn right and walk down the brick hall to the lamp", "face the easel"];
     let mut out = Vec::with_capacity(STEPS);
     let mut k = 0;
     nav.begin(texts[0], start).unwrap();
+    let mut live_after_warmup = 0;
     while out.len() < STEPS {
+        if out.len() == WARMUP {
+            live_after_warmup = live_bytes();
+        }
         let (a0, _) = counter();
         let done = nav.round(world, obs).unwrap();
         let (a1, _) = counter();
@@ -61,6 +73,9 @@ fn run(nav: &mut Navigator, world: World, obs: &mut dyn Observer, start: Pose) -
             nav.begin(texts[k % texts.len()], start).unwrap();
         }
     }
+    let grown = live_bytes() - live_after_warmup;
+    eprintln!("  heap in use grew by {grown} bytes over {} rounds", STEPS - WARMUP);
+    assert!(grown < 64 * 1024, "the heap grew by {grown} bytes over {STEPS} rounds");
     out
 }
 
@@ -77,11 +92,14 @@ fn report(label: &str, rounds: &[(u64, u64)]) {
         total.iter().sum::<u64>() as f64 / total.len() as f64
     );
     assert_eq!(max_own, 0, "{label}: the runtime's own code allocated in the step loop");
+    // tract's allocations per round are constant up to a few from its thread pool: they must
+    // not trend upwards.
     let n = steady.len() / 4;
-    let first: u64 = total[..n].iter().sum();
-    let last: u64 = total[total.len() - n..].iter().sum();
-    assert!(last <= first, "{label}: allocations per round grow: first quarter {first}, last quarter {last}");
-    assert!(total.iter().max() == total.iter().min(), "{label}: allocations per round vary: {:?}", (total.iter().min(), total.iter().max()));
+    let first = total[..n].iter().sum::<u64>() as f64 / n as f64;
+    let last = total[total.len() - n..].iter().sum::<u64>() as f64 / n as f64;
+    assert!(last <= first * 1.01 + 1.0, "{label}: allocations per round grow: first quarter {first:.1}, last quarter {last:.1}");
+    let (min, max) = (*total.iter().min().unwrap(), *total.iter().max().unwrap());
+    assert!(max - min <= 16, "{label}: allocations per round vary from {min} to {max}");
 }
 
 fn first_model(kind: Kind) -> Option<std::path::PathBuf> {
@@ -110,7 +128,12 @@ fn steady_state_loop_allocates_nothing_of_its_own() {
     let size = nav.model.image().unwrap().width as u32;
     let views = sailnav::render::render_pose(map, start, size);
     let mut live = Live { frames: views.concat() };
-    report("vg greedy, live frames", &run(&mut nav, World::Unknown, &mut live, start));
+    // The same frames every step would be reused without a backbone run: measure the worst
+    // case, the backbone on every step, and then the reusing path.
+    nav.model.set_view_reuse(false);
+    report("vg greedy, live frames, backbone every step", &run(&mut nav, World::Unknown, &mut live, start));
+    nav.model.set_view_reuse(true);
+    report("vg greedy, live frames, views reused", &run(&mut nav, World::Unknown, &mut live, start));
 
     // Beam of 10 over the atlas: the paper's offline decoding.
     let mut nav = Navigator::new(Model::load(&vg, 10).unwrap()).unwrap();
