@@ -228,7 +228,8 @@ pub fn eval_all(sail: &Sail, models: &Path, beam: usize, progress: bool) -> Resu
 /// Table 1 of the paper beside ours.
 pub fn table(reports: &[EvalReport]) -> String {
     let mut s = String::new();
-    s.push_str(&format!("{:<20} {:>8} {:>8} {:>8} {:>8} {:>8}   {:>10}\n", "model (test, beam)", "grid", "jelly", "l", "average", "paper", "pos. only"));
+    let k = reports.first().map_or(0, |r| r.beam);
+    s.push_str(&format!("{:<20} {:>8} {:>8} {:>8} {:>8} {:>8}   {:>10}\n", format!("test success, K={k}"), "grid", "jelly", "l", "average", "paper", "pos. only"));
     for (kind, label, paper) in [("lo", "language only", PAPER_LANGUAGE_ONLY), ("vg", "visually grounded", PAPER_VISUALLY_GROUNDED)] {
         let rows: Vec<&EvalReport> = reports.iter().filter(|r| r.kind == kind).collect();
         let cell = |m: &str| rows.iter().find(|r| r.heldout == m).map(|r| r.success);
