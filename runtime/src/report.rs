@@ -19,7 +19,7 @@ pub fn draw_episode(dir: &Path, nav: &mut Navigator, map: &Map, observer: &mut d
     let gold = replay(map, r.start, &r.gold)?;
     let predicted = replay(map, r.start, &r.actions)?;
     let png = dir.join(format!("{stem}.png"));
-    crate::draw::draw_map(map, Some(&gold), Some(&predicted), 24).save(&png).with_context(|| format!("cannot write {}", png.display()))?;
+    crate::draw::draw_map(map, Some(&gold), Some(&predicted), 40).save(&png).with_context(|| format!("cannot write {}", png.display()))?;
     // The attention of the answer's own steps, recomputed along its actions.
     let forced = nav.force(&r.text, r.start, &r.actions, World::Known(map), observer)?;
     let words = tokenize(&r.text);
@@ -28,7 +28,7 @@ pub fn draw_episode(dir: &Path, nav: &mut Navigator, map: &Map, observer: &mut d
     writeln!(html, "<!doctype html><meta charset=utf-8><title>{stem}</title><body style=\"font-family:sans-serif\">")?;
     writeln!(html, "<h2>{} {} — {verdict}</h2><p>{}</p>", r.map, r.id, escape(&r.text))?;
     writeln!(html, "<p>gold: {} <br>ours: {} (log-prob {:.3})</p>", join(&r.gold), join(&r.actions), r.score)?;
-    writeln!(html, "<img src=\"{stem}.png\" style=\"image-rendering:pixelated;width:480px\"><p>gold route in green, ours in red</p>")?;
+    writeln!(html, "<img src=\"{stem}.png\" style=\"image-rendering:pixelated;width:480px\"><p>gold route in red, ours in blue</p>")?;
     writeln!(html, "<table style=\"border-collapse:collapse\"><tr><th>step</th>")?;
     for w in &words {
         write!(html, "<th style=\"padding:2px 4px\">{}</th>", escape(w))?;
