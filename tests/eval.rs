@@ -1,0 +1,49 @@
+//! `runtime eval` as a library job: the protocol's numbers agree with what export/ recorded for
+//! the same model, and `--draw` writes a picture and an attention page per episode.
+
+use std::path::{Path, PathBuf};
+
+use sailnav::eval::{eval_model, EvalOptions};
+use sailnav::sail::{sail_dir, Sail};
+use sailnav::world::{position_success, success, Split};
+
+fn model(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models").join(name)
+}
+
+#[test]
+fn eval_reproduces_the_success_export_recorded() {
+    let sail = Sail::load(&sail_dir(None)).unwrap();
+    for (name, beam) in [("lo-l", 10), ("vg-l", 1)] {
+        let opts = EvalOptions { model: model(name), split: Split::Test, beam, heldout: None, limit: None, draw: None, progress: false };
+        let r = eval_model(&sail, &opts).unwrap();
+        assert_eq!(r.episodes_run, 535, "{name}: the test half of l has 535 episodes");
+        let recorded = r.reference_success.expect("training.json records test success for K = 1 and 10");
+        // At most 0.5 % of episodes may differ from floating-point near-ties.
+        assert!((r.success - recorded).abs() <= 0.5, "{name} K={beam}: {:.2} % here, {recorded:.2} % in export/", r.success);
+        for e in &r.episodes {
+            assert_eq!(e.success, success(e.final_pose, e.goal));
+            assert_eq!(e.position_success, position_success(e.final_pose, e.goal));
+            assert!(e.actions.len() <= 30 && !e.actions.is_empty());
+            assert_eq!(e.finished, e.actions.last() == Some(&sailnav::world::Action::Stop));
+        }
+    }
+}
+
+#[test]
+fn draw_writes_a_picture_and_an_attention_page_per_episode() {
+    let sail = Sail::load(&sail_dir(None)).unwrap();
+    let dir = std::env::temp_dir().join(format!("sailnav-draw-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let opts = EvalOptions { model: model("vg-jelly"), split: Split::Dev, beam: 10, heldout: None, limit: Some(2), draw: Some(dir.clone()), progress: false };
+    let r = eval_model(&sail, &opts).unwrap();
+    for e in &r.episodes {
+        let png = image::open(dir.join(format!("{}-{}.png", e.map, e.id))).unwrap();
+        assert!(png.width() > 100 && png.height() > 100);
+        let html = std::fs::read_to_string(dir.join(format!("{}-{}.html", e.map, e.id))).unwrap();
+        // One attention row per action of the answer, over the instruction's words.
+        assert_eq!(html.matches("<tr><td>").count(), e.actions.len());
+        assert!(html.contains(&e.text));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
