@@ -245,7 +245,7 @@ fn model_info(model: &Model) -> (String, String) {
 
 pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     if opts.ipc {
-        bail!("--ipc is not implemented in bench yet: the daemon and sim exist (`runtime drive` reports the step latency and frame handoff p50/p99 through separate processes), but per-stage figures across processes need the daemon to publish its StepStats");
+        bail!("--ipc runs through bench_ipc (separate processes), not bench_latency");
     }
     if opts.steps == 0 {
         bail!("--steps must be at least 1");
@@ -432,4 +432,65 @@ pub fn format_report(r: &BenchReport) -> String {
     }
     s.push_str(&format!("peak RSS {:.1} MiB; {} ({} cores)\n", r.peak_rss_mib, r.machine.cpu, r.machine.cores));
     s
+}
+
+/// `bench --latency --ipc`: the robot's loop across processes, as `runtime drive` runs it: `sim`
+/// renders and publishes the four views, `daemon` takes them from shared memory and answers. The
+/// daemon stamps every action with its step latency (frame set taken → action published) and
+/// the handoff (capture → the daemon has it); per-stage splits stay in-process (`bench_latency`).
+#[derive(Clone, Debug, Serialize)]
+pub struct IpcBenchReport {
+    pub schema: &'static str,
+    pub model: String,
+    pub beam: usize,
+    pub heldout: String,
+    pub episodes: usize,
+    pub steps: usize,
+    pub step_p50_ms: f64,
+    pub step_p99_ms: f64,
+    pub handoff_p50_us: f64,
+    pub handoff_p99_us: f64,
+    pub success: f64,
+    pub wall_s: f64,
+}
+
+pub fn bench_ipc(sail_dir: &Path, opts: &BenchOptions) -> Result<IpcBenchReport> {
+    let dir = match &opts.model {
+        Some(m) => m.clone(),
+        None => default_model(&opts.models_dir)?,
+    };
+    let manifest = crate::model::Manifest::load(&dir)?;
+    let heldout = match (&opts.heldout, &manifest.heldout) {
+        (Some(h), _) | (None, Some(h)) => check_map_name(h)?.to_string(),
+        (None, None) => bail!("{} names no held-out map; pass --heldout MAP", dir.display()),
+    };
+    // Test-half episodes average about four actions: --steps N runs about N / 4 of them.
+    let d = crate::drive::DriveOptions {
+        sail: sail_dir.to_path_buf(),
+        model: dir,
+        map: heldout.clone(),
+        split: Split::Test,
+        beam: opts.beam,
+        atlas: None,
+        heldout: Some(heldout.clone()),
+        limit: Some((opts.steps / 4).max(1)),
+        robot: None,
+        logs: PathBuf::from("build/bench-ipc"),
+        progress: true,
+    };
+    let r = crate::drive::drive(&d)?;
+    Ok(IpcBenchReport {
+        schema: "sailnav-bench-ipc/1",
+        model: r.model,
+        beam: r.beam,
+        heldout,
+        episodes: r.episodes_run,
+        steps: r.episodes.iter().map(|e| e.actions.len()).sum(),
+        step_p50_ms: r.step_p50_ms,
+        step_p99_ms: r.step_p99_ms,
+        handoff_p50_us: r.handoff_p50_us,
+        handoff_p99_us: r.handoff_p99_us,
+        success: r.success,
+        wall_s: r.wall_s,
+    })
 }

@@ -246,6 +246,18 @@ fn run(cli: Cli) -> Result<()> {
             o.view_reuse = !no_view_reuse;
             o.backbone_only = backbone_only;
             o.ipc = ipc;
+            if ipc {
+                let r = sailnav::bench::bench_ipc(&dir, &o)?;
+                println!(
+                    "{} through sim + daemon (beam {}, {} episodes, {} steps): step p50 {:.2} ms, p99 {:.2} ms; handoff p50 {:.1} us, p99 {:.1} us",
+                    r.model, r.beam, r.episodes, r.steps, r.step_p50_ms, r.step_p99_ms, r.handoff_p50_us, r.handoff_p99_us
+                );
+                if let Some(path) = json {
+                    std::fs::write(&path, serde_json::to_vec_pretty(&r)?).with_context(|| format!("cannot write {}", path.display()))?;
+                    println!("wrote {}", path.display());
+                }
+                return Ok(());
+            }
             let r = sailnav::bench::bench_latency(&sail, &o)?;
             print!("{}", sailnav::bench::format_report(&r));
             if let Some(path) = json {
