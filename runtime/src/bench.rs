@@ -56,7 +56,9 @@ impl BenchOptions {
             steps: 300,
             warmup: 20,
             heldout: None,
-            threads: default_threads(),
+            // One thread: on an idle machine the compact model's products are too small to
+            // gain from a second core (2.98 vs 3.99 ms per step); ResNet-sized backbones do gain.
+            threads: 1,
             view_reuse: true,
             backbone_only: false,
             ipc: false,

@@ -204,7 +204,7 @@ enum Job {
         /// Map whose test half to run (default: the manifest's held-out map).
         #[arg(long)]
         heldout: Option<String>,
-        /// Threads for tract's matrix products (default: the cores available).
+        /// Threads for tract's matrix products (default 1; more helps ResNet-sized backbones).
         #[arg(long)]
         threads: Option<usize>,
         /// Always run the backbone, even when the four views are the last run's.

@@ -307,16 +307,24 @@ impl Graph {
     }
 }
 
-/// A loaded model: manifest, vocabulary and planned graphs for one batch size.
+/// A loaded model: manifest, vocabulary and planned graphs.
+///
+/// The head and decoder are planned once per rung of a small ladder of batch sizes (1, 2, 4, 8,
+/// up to the beam width): a round scores only its unfinished hypotheses, and the smallest plan
+/// that holds them does the least work. All plans are made at load.
 pub struct Model {
     pub dir: PathBuf,
     pub manifest: Manifest,
     pub vocab: Vocab,
     pub encoder: Graph,
     pub backbone: Option<Graph>,
-    pub head: Option<Graph>,
-    pub decoder: Graph,
-    /// Rows of the head and decoder plans: the beam width.
+    /// One per rung of `batches` (empty for a language-only model).
+    pub heads: Vec<Graph>,
+    /// One per rung of `batches`.
+    pub decoders: Vec<Graph>,
+    /// Rows of each rung's plans, ascending; the last is the beam width.
+    pub batches: Vec<usize>,
+    /// The beam width: rows of the widest plans.
     pub batch: usize,
     /// The last frame set the backbone ran on and its features (view reuse, `backbone_features`).
     seen: Seen,
@@ -369,21 +377,23 @@ impl Model {
         if vocab.pad != manifest.tokenizer.pad_id || vocab.unk != manifest.tokenizer.unk_id {
             return Err(bad(&mpath, "tokenizer.pad_id/unk_id", "does not match vocab.json"));
         }
-        let graph = |name: &str| -> Result<Option<Graph>> {
+        let graph = |name: &str, rows: usize| -> Result<Option<Graph>> {
             match manifest.graphs.get(name) {
-                Some(spec) => Ok(Some(Graph::load(dir, &mpath, name, spec, batch)?)),
+                Some(spec) => Ok(Some(Graph::load(dir, &mpath, name, spec, rows)?)),
                 None => Ok(None),
             }
         };
-        let encoder = graph("encoder")?.expect("checked by Manifest::check");
-        let decoder = graph("decoder")?.expect("checked by Manifest::check");
-        let (backbone, head) = match manifest.kind {
-            Kind::Vg => (graph("backbone")?, graph("head")?),
-            Kind::Lo => (None, None),
+        let mut batches: Vec<usize> = [1, 2, 4, 8].into_iter().filter(|&b| b < batch).collect();
+        batches.push(batch);
+        let encoder = graph("encoder", 1)?.expect("checked by Manifest::check");
+        let decoders = batches.iter().map(|&b| Ok(graph("decoder", b)?.expect("checked by Manifest::check"))).collect::<Result<Vec<_>>>()?;
+        let (backbone, heads) = match manifest.kind {
+            Kind::Vg => (graph("backbone", 1)?, batches.iter().map(|&b| Ok(graph("head", b)?.expect("checked by Manifest::check"))).collect::<Result<Vec<_>>>()?),
+            Kind::Lo => (None, Vec::new()),
         };
         let views = manifest.image.as_ref().map_or(0, |i| 4 * i.height * i.width * 3);
         let seen = Seen { frames: vec![0; views], features: vec![0.0; 4 * manifest.dims.feature], valid: false, enabled: true };
-        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, head, decoder, batch, seen };
+        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, heads, decoders, batches, batch, seen };
         model.check_wiring(&mpath)?;
         Ok(model)
     }
@@ -404,9 +414,9 @@ impl Model {
         if m.kind == Kind::Vg {
             dec.extend(["v", "heading"]);
             need(self.backbone.as_ref().unwrap(), &["images", "features"])?;
-            need(self.head.as_ref().unwrap(), &["u", "v"])?;
+            need(&self.heads[0], &["u", "v"])?;
         }
-        need(&self.decoder, &dec)?;
+        need(&self.decoders[0], &dec)?;
         let tokens = self.encoder.inputs[0].shape();
         if tokens != [1, m.max_tokens] {
             bail!(bad(mpath, "graphs.encoder.inputs.tokens", format!("shape {tokens:?}, expected [1, max_tokens = {}]", m.max_tokens)));
@@ -422,6 +432,11 @@ impl Model {
 
     pub fn kind(&self) -> Kind {
         self.manifest.kind
+    }
+
+    /// The rung whose plans hold `rows` rows with the fewest to spare.
+    pub fn rung(&self, rows: usize) -> usize {
+        self.batches.iter().position(|&b| b >= rows).unwrap_or(self.batches.len() - 1)
     }
 
     pub fn image(&self) -> Option<&ImageSpec> {

@@ -92,6 +92,7 @@ impl Scorer for Scoring<'_> {
             }
         }
         let n = core.rows.len();
+        let rung = model.rung(n);
         if model.kind() == Kind::Vg {
             core.cache.clear();
             for r in 0..n {
@@ -127,16 +128,15 @@ impl Scorer for Scoring<'_> {
                         s
                     }
                 };
-                let head = model.head.as_mut().expect("vg model has a head");
-                head.input_f32(0)?[r * f4..(r + 1) * f4].copy_from_slice(&core.feats[slot * f4..(slot + 1) * f4]);
+                model.heads[rung].input_f32(0)?[r * f4..(r + 1) * f4].copy_from_slice(&core.feats[slot * f4..(slot + 1) * f4]);
             }
-            let head = model.head.as_mut().expect("vg model has a head");
+            let head = &mut model.heads[rung];
             let stats = &mut core.stats;
             tract_call(&mut stats.head, &mut stats.tract_allocs, || head.run())?;
             let v = head.output_f32(0)?;
-            model.decoder.input_f32(core.ix.v.unwrap())?[..n * dv].copy_from_slice(&v[..n * dv]);
+            model.decoders[rung].input_f32(core.ix.v.unwrap())?[..n * dv].copy_from_slice(&v[..n * dv]);
         }
-        let dec = &mut model.decoder;
+        let dec = &mut model.decoders[rung];
         if let Some(ix) = core.ix.heading {
             let buf = dec.input_f32(ix)?;
             for (r, &i) in core.rows.iter().enumerate() {
@@ -224,7 +224,7 @@ impl Navigator {
     /// A navigator with a beam as wide as the model's plans (`Model::load(dir, width)`).
     pub fn new(model: Model) -> Result<Navigator> {
         let m = &model.manifest;
-        let dec = &model.decoder;
+        let dec = &model.decoders[0];
         let vg = m.kind == Kind::Vg;
         let ix = DecoderInputs {
             states: dec.input_index("states")?,
@@ -284,11 +284,12 @@ impl Navigator {
         let n = self.model.vocab.encode_into(text, enc.input_i64(0)?)?;
         enc.run()?;
         let (si, hi, ci) = (enc.output_index("states")?, enc.output_index("h0")?, enc.output_index("c0")?);
-        let dec = &mut self.model.decoder;
-        dec.input_f32(self.core.ix.states)?.copy_from_slice(enc.output_f32(si)?);
-        let mask = dec.input_f32(self.core.ix.mask)?;
-        mask.fill(0.0);
-        mask[..n].fill(1.0);
+        for dec in &mut self.model.decoders {
+            dec.input_f32(self.core.ix.states)?.copy_from_slice(enc.output_f32(si)?);
+            let mask = dec.input_f32(self.core.ix.mask)?;
+            mask.fill(0.0);
+            mask[..n].fill(1.0);
+        }
         let hd = self.core.hd;
         self.core.h[..hd].copy_from_slice(enc.output_f32(hi)?);
         self.core.c[..hd].copy_from_slice(enc.output_f32(ci)?);
