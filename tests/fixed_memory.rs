@@ -2,52 +2,19 @@
 //! runtime's own code allocates nothing in the steady-state loop and that total allocations per
 //! step (tract's included) do not grow.
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::Path;
-use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
 
 use sailnav::atlas::Atlas;
 use sailnav::beam::World;
 use sailnav::model::{Kind, Model};
 use sailnav::navigator::Navigator;
 use sailnav::observe::{Live, Observer};
+use sailnav::probe::{counted as counter, live_bytes};
 use sailnav::sail::{sail_dir, Sail};
 use sailnav::world::Pose;
 
-struct Counting;
-static COUNT: AtomicU64 = AtomicU64::new(0);
-static BYTES: AtomicU64 = AtomicU64::new(0);
-static FREED: AtomicU64 = AtomicU64::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        COUNT.fetch_add(1, Relaxed);
-        BYTES.fetch_add(l.size() as u64, Relaxed);
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        FREED.fetch_add(l.size() as u64, Relaxed);
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        COUNT.fetch_add(1, Relaxed);
-        FREED.fetch_add(l.size() as u64, Relaxed);
-        BYTES.fetch_add(n as u64, Relaxed);
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
 #[global_allocator]
-static A: Counting = Counting;
-
-fn counter() -> (u64, u64) {
-    (COUNT.load(Relaxed), BYTES.load(Relaxed))
-}
-
-/// Bytes allocated and not yet freed.
-fn live_bytes() -> i64 {
-    BYTES.load(Relaxed) as i64 - FREED.load(Relaxed) as i64
-}
+static A: sailnav::probe::Counting = sailnav::probe::Counting;
 
 const STEPS: usize = 10_000;
 const WARMUP: usize = 50;
@@ -117,7 +84,7 @@ fn first_model(kind: Kind) -> Option<std::path::PathBuf> {
 
 #[test]
 fn steady_state_loop_allocates_nothing_of_its_own() {
-    sailnav::probe::install(counter);
+    sailnav::probe::install();
     let sail = Sail::load(&sail_dir(None)).unwrap();
     let map = sail.map("jelly").unwrap();
     let start = Pose::new(18, 19, 90);

@@ -9,10 +9,9 @@ use sailnav::eval;
 use sailnav::sail::{sail_dir, Sail};
 use sailnav::world::Split;
 
-mod counting_alloc;
 
 #[global_allocator]
-static ALLOC: counting_alloc::Counting = counting_alloc::Counting;
+static ALLOC: sailnav::probe::Counting = sailnav::probe::Counting;
 
 #[derive(Parser)]
 #[command(name = "runtime", about = "sailnav: follow route instructions from camera frames")]
@@ -231,7 +230,7 @@ fn main() {
 }
 
 fn run(cli: Cli) -> Result<()> {
-    sailnav::probe::install(counting_alloc::counter);
+    sailnav::probe::install();
     let dir = sail_dir(cli.sail.as_deref());
     match cli.job {
         Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, ipc, json } => {
