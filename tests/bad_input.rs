@@ -17,7 +17,7 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 const GOOD_MAP: &str = r#"<?xml version="1.0"?>
-<map name="Grid">
+<map name="Tiny">
   <nodes>
     <node x="1" y="1" item="sofa"></node>
     <node x="2" y="1" item=""></node>
