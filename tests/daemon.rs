@@ -403,7 +403,10 @@ fn bad_instructions_are_rejected_in_the_response() {
     expect(InstructionRequest::start(text.as_bytes(), Some(Pose::new(start.x, start.y, 45))), Reject::BadStart);
     expect(InstructionRequest { op: 77, ..InstructionRequest::start(text.as_bytes(), Some(start)) }, Reject::BadOp);
     expect(InstructionRequest::cancel(), Reject::NotRunning);
-    // No camera: the first instruction stays running; a second one is rejected, not queued.
+    // A camera that is there but sends nothing: the first instruction stays running (with no
+    // frames publisher at all the daemon would drop it as "camera gone" within 100 ms, and the
+    // next request could race that); a second one is rejected, not queued.
+    let _silent_camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
     let resp = op.start(&text, Some(start), T).unwrap();
     assert_eq!(resp.accepted, 1, "{}", resp.message());
     expect(InstructionRequest::start(text.as_bytes(), Some(start)), Reject::Busy);
