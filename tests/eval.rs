@@ -47,3 +47,34 @@ fn draw_writes_a_picture_and_an_attention_page_per_episode() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn the_three_frame_observers_agree() {
+    use sailnav::observe::{Observation, Observer, PngFolder, Rendered};
+    let sail = Sail::load(&sail_dir(None)).unwrap();
+    let map = sail.map("l").unwrap();
+    let dir = std::env::temp_dir().join(format!("sailnav-png-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    sailnav::render::render_map_job(map, &dir, 64, 0, 0).unwrap();
+    let mut png = PngFolder::new(&dir, 64);
+    let mut rendered = Rendered::new(map, 64);
+    let mut model = sailnav::model::Model::load(&model("vg-l"), 1).unwrap();
+    let mut atlas = sailnav::atlas::Atlas::build(&mut model, map).unwrap();
+    let f4 = 4 * model.feature_width();
+    for n in map.nodes.iter().step_by(7) {
+        for h in [0, 90, 180, 270] {
+            let pose = sailnav::world::Pose::new(n.x, n.y, h);
+            let (Observation::Frames(a), Observation::Frames(b)) = (png.observe(pose).unwrap(), rendered.observe(pose).unwrap()) else { panic!("frames expected") };
+            assert!(a == b, "PNG files and the renderer disagree at {pose}");
+            let mut feats = vec![0.0; f4];
+            model.backbone_features(a, &mut feats).unwrap();
+            let Observation::Features(x) = atlas.observe(pose).unwrap() else { panic!("features expected") };
+            assert_eq!(x, feats.as_slice(), "the atlas disagrees with the backbone at {pose}");
+        }
+    }
+    // A pose off the map is an error naming it, not a panic.
+    let off = sailnav::world::Pose::new(-3, -3, 0);
+    assert!(format!("{:#}", png.observe(off).err().unwrap()).contains("-3_-3_0.png"));
+    assert!(format!("{:#}", atlas.observe(off).err().unwrap()).contains("(-3, -3, 0)"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
