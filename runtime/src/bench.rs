@@ -16,12 +16,12 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use crate::atlas::Atlas;
+use crate::atlas::{Atlas, LiveWithAtlas};
 use crate::beam::World;
 use crate::eval::split_episodes;
 use crate::model::{Kind, Model};
 use crate::navigator::Navigator;
-use crate::observe::{view_directions, Observation, Observer};
+use crate::observe::view_directions;
 use crate::sail::{check_map_name, Sail};
 use crate::world::{Pose, Split, HEADINGS};
 
@@ -220,25 +220,6 @@ impl Frames {
     }
 }
 
-/// The robot's observer: live frames at its pose, the atlas elsewhere. Allocates nothing.
-struct Robot<'a> {
-    pose: Pose,
-    frames: &'a [u8],
-    atlas: Option<&'a mut Atlas>,
-}
-
-impl Observer for Robot<'_> {
-    fn observe(&mut self, pose: Pose) -> Result<Observation<'_>> {
-        if pose == self.pose {
-            return Ok(Observation::Frames(self.frames));
-        }
-        match self.atlas.as_deref_mut() {
-            Some(a) => a.observe(pose),
-            None => bail!("pose {pose} is not the robot's ({}) and there is no atlas", self.pose),
-        }
-    }
-}
-
 fn model_info(model: &Model) -> (String, String) {
     let b = model.manifest.backbone.as_ref();
     let s = |k: &str| b.and_then(|b| b.get(k)).and_then(|v| v.as_str()).unwrap_or("").to_string();
@@ -322,7 +303,7 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
                 let t0 = Instant::now();
                 frames.receive(pose, &mut live)?;
                 let t_recv = t0.elapsed();
-                let mut robot = Robot { pose, frames: &live, atlas: atlas.as_mut() };
+                let mut robot = LiveWithAtlas { pose, frames: &live, atlas: atlas.as_mut() };
                 let action = nav.step(world, &mut robot)?;
                 let wall = t0.elapsed();
                 let a1 = crate::probe::allocs();
