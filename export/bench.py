@@ -104,9 +104,10 @@ class TorchEngine:
         arch = (manifest.get("backbone") or {}).get("arch", "compact")
         if ref.exists():
             ck = torch.load(ref, map_location="cpu", weights_only=False)
-            nav = Navigator(ck["kind"], len(ck["vocab"]), ck["feat_dim"])
+            nav = Navigator(ck["kind"], len(ck["vocab"]), ck["feat_dim"], heading=ck.get("heading", True),
+                            late=ck.get("late", False))
             nav.load_state_dict(ck["model"])
-            bb = make_backbone(ck.get("arch", "compact"))
+            bb = make_backbone(ck.get("arch", "compact"), ck.get("head_sizes"))
             bb.load_state_dict(ck["backbone"])
         else:  # random-weight latency models (export.export --random): same architecture, fresh random weights
             torch.manual_seed(0)
@@ -116,7 +117,7 @@ class TorchEngine:
         self.bb = fold_batchnorm(bb.eval()) if arch != "compact" else bb.eval()
         self.enc = EncoderGraph(nav.encoder).eval()
         self.hd = nav.head.eval()
-        self.dec = DecoderGraphVG(nav.decoder).eval()
+        self.dec = DecoderGraphVG(nav.decoder, nav.use_heading).eval()
 
     def _run(self, f, *xs):
         with self.torch.no_grad():

@@ -144,7 +144,7 @@ def export_folder(out, name, kind, model, vocab, backbone=None, arch="compact", 
             diffs["head"] = max(diffs["head"], parity(head, out / "head.onnx",
                                                       {"u": rng.standard_normal((b2, 4 * feat_dim)).astype(np.float32)}))
 
-    dec = (DecoderGraphVG if kind == "vg" else DecoderGraphLO)(model.decoder).eval()
+    dec = (DecoderGraphVG(model.decoder, model.use_heading) if kind == "vg" else DecoderGraphLO(model.decoder)).eval()
     def dec_feeds(b):
         f = {"states": states.numpy(), "mask": mask}
         if kind == "vg":
@@ -229,17 +229,18 @@ def export_random(kind, out, arch="compact", size=64, seed=0, resnet_checkpoint=
 def export_checkpoint(ckpt_path, out):
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     vocab = data.Vocab(ck["vocab"])
-    model = Navigator(ck["kind"], len(vocab), ck["feat_dim"])
+    model = Navigator(ck["kind"], len(vocab), ck["feat_dim"], heading=ck.get("heading", True),
+                      late=ck.get("late", False))
     model.load_state_dict(ck["model"])
     backbone = None
     if ck["kind"] == "vg":
-        backbone = make_backbone(ck["arch"])
+        backbone = make_backbone(ck["arch"], ck.get("head_sizes"))
         backbone.load_state_dict(ck["backbone"])
     training = {k: v for k, v in ck["training"].items() if k != "history"}
     training["history"] = [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in h.items()}
                            for h in ck["training"].get("history", [])]
     reference = {k: ck[k] for k in ("name", "kind", "heldout", "vocab", "feat_dim", "model", "arch", "backbone",
-                                    "image") if k in ck}
+                                    "image", "heading", "late", "head_sizes") if k in ck}
     return export_folder(out, ck["name"], ck["kind"], model, vocab, backbone, ck.get("arch", "compact"),
                          ck.get("image"), ck["heldout"], ck.get("backbone_weights", ""), training,
                          reference=reference)

@@ -42,12 +42,12 @@ def pick_episodes(eps):
 def load_reference(model_dir):
     ck = torch.load(Path(model_dir) / "reference.pt", map_location="cpu", weights_only=False)
     vocab = data.Vocab(ck["vocab"])
-    model = Navigator(ck["kind"], len(vocab), ck["feat_dim"])
+    model = Navigator(ck["kind"], len(vocab), ck["feat_dim"], heading=ck.get("heading", True), late=ck.get("late", False))
     model.load_state_dict(ck["model"])
     model.eval()
     backbone = None
     if ck["kind"] == "vg":
-        backbone = make_backbone(ck.get("arch", "compact"))
+        backbone = make_backbone(ck.get("arch", "compact"), ck.get("head_sizes"))
         backbone.load_state_dict(ck["backbone"])
         backbone.eval()
     return ck, model, vocab, backbone

@@ -75,12 +75,15 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    def __init__(self, in_dim, hidden=DEC_HIDDEN, states=2 * ENC_HIDDEN, dropout=0.0):
+    def __init__(self, in_dim, hidden=DEC_HIDDEN, states=2 * ENC_HIDDEN, dropout=0.0, late=False):
         super().__init__()
         self.ih = nn.Linear(in_dim, 4 * hidden)
         self.hh = nn.Linear(hidden, 4 * hidden, bias=False)
         self.w_c = nn.Linear(states + hidden, hidden, bias=False)
         self.w_o = nn.Linear(hidden, N_ACTIONS)
+        # late fusion (Mei et al. 2016 feed the world state to the output too): the input x also
+        # scores the actions directly, gated by the attended language so words choose what counts.
+        self.late = nn.Linear(in_dim, N_ACTIONS * hidden, bias=False) if late else None
         self.drop = nn.Dropout(dropout)
         with torch.no_grad():
             self.ih.bias[hidden:2 * hidden] += 1.0
@@ -95,7 +98,11 @@ class Decoder(nn.Module):
         att = torch.softmax(scores, dim=-1)
         ctx = torch.matmul(att.unsqueeze(1), states).squeeze(1)           # [B,200]
         h_hat = torch.tanh(self.w_c(torch.cat([ctx, h_t], dim=-1)))
-        log_probs = torch.log_softmax(self.w_o(self.drop(h_hat)), dim=-1)
+        logits = self.w_o(self.drop(h_hat))
+        if self.late is not None:  # bilinear: x · W · ĥ per action
+            g = self.late(x).reshape(x.shape[0], N_ACTIONS, -1)
+            logits = logits + torch.matmul(g, self.drop(h_hat).unsqueeze(2)).squeeze(2) / math.sqrt(g.shape[-1])
+        log_probs = torch.log_softmax(logits, dim=-1)
         return log_probs, h_hat, c_t, att
 
 
@@ -112,12 +119,15 @@ class Head(nn.Module):
 class Navigator(nn.Module):
     """kind 'vg' (visually grounded) or 'lo' (language only). Backbone is separate (frozen)."""
 
-    def __init__(self, kind, vocab_size, feat_dim=0, dropout=0.0, feat_dropout=0.0):
+    def __init__(self, kind, vocab_size, feat_dim=0, dropout=0.0, feat_dropout=0.0, heading=True, late=False):
         super().__init__()
         self.kind, self.feat_dim = kind, feat_dim
+        # heading=False: the absolute heading is dropped (it names nothing an instruction says, and with v
+        # it identifies the pose); the graph keeps its `heading` input, multiplied by 0.
+        self.use_heading = heading
         self.encoder = Encoder(vocab_size)
         in_dim = VISUAL + 4 + 4 if kind == "vg" else 4
-        self.decoder = Decoder(in_dim, dropout=dropout)
+        self.decoder = Decoder(in_dim, dropout=dropout, late=late and kind == "vg")
         self.head = Head(feat_dim) if kind == "vg" else None
         self.drop = nn.Dropout(dropout)
         self.feat_drop = nn.Dropout(feat_dropout)  # on the backbone features u (training only)
@@ -125,7 +135,7 @@ class Navigator(nn.Module):
     def decoder_input(self, u, heading, prev_action):
         if self.kind == "vg":
             v = self.drop(self.head(self.feat_drop(u)))
-            return torch.cat([v, heading, prev_action], dim=-1)
+            return torch.cat([v, heading if self.use_heading else heading * 0.0, prev_action], dim=-1)
         return prev_action
 
     def teacher_forcing(self, tokens, mask, u, heading, prev_action):
@@ -156,6 +166,26 @@ class CompactCNN(nn.Module):
 
     def forward(self, images):
         return self.features(images).mean(dim=(2, 3))
+
+
+class Perception(nn.Module):
+    """A backbone whose features are scene-label posteriors: the compact CNN, one linear classifier per label head,
+    softmax per head, concatenated. Each feature column names a class (floor blue ahead, sofa in view, ...), so
+    training can swap entities in the features exactly as in the words, and features mean the same on every map."""
+
+    def __init__(self, head_sizes, channels=(16, 32, 64, 128, 128)):
+        super().__init__()
+        self.cnn = CompactCNN(channels)
+        self.heads = nn.ModuleList([nn.Linear(self.cnn.out_dim, n) for n in head_sizes])
+        self.head_sizes = list(head_sizes)
+        self.out_dim = sum(head_sizes)
+
+    def logits(self, images):
+        f = self.cnn(images)
+        return [h(f) for h in self.heads]
+
+    def forward(self, images):
+        return torch.cat([torch.softmax(z, dim=-1) for z in self.logits(images)], dim=-1)
 
 
 class BasicBlock(nn.Module):
@@ -267,7 +297,9 @@ def _fuse(conv, bn):
     return fused
 
 
-def make_backbone(arch):
+def make_backbone(arch, head_sizes=None):
+    if arch == "perception":
+        return Perception(head_sizes)
     return CompactCNN() if arch == "compact" else ResNet(arch)
 
 
@@ -284,11 +316,12 @@ class EncoderGraph(nn.Module):
 
 
 class DecoderGraphVG(nn.Module):
-    def __init__(self, decoder):
+    def __init__(self, decoder, use_heading=True):
         super().__init__()
-        self.decoder = decoder
+        self.decoder, self.use_heading = decoder, use_heading
 
     def forward(self, states, mask, v, heading, prev_action, h, c):
+        heading = heading if self.use_heading else heading * 0.0
         return self.decoder(states, mask, torch.cat([v, heading, prev_action], dim=-1), h, c)
 
 

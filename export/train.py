@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from . import data
 from .beam import beam_search
 from .data import MAX_STEPS, MAX_TOKENS, MOVE, STOP
-from .model import CompactCNN, Navigator
+from .model import CompactCNN, Navigator, Perception
 
 TRAIN_DIR = data.ROOT / "build" / "train"
 
@@ -45,8 +45,8 @@ def git_commit():
 class Features:
     """Backbone features per (map, node, absolute direction): table[map] [n_nodes, 4, F] (dir order 0,90,180,270)."""
 
-    def __init__(self, table, worlds):
-        self.table, self.worlds = table, worlds
+    def __init__(self, table, worlds, columns=None):
+        self.table, self.worlds, self.columns = table, worlds, columns
 
     def obs(self, m, pose):
         x, y, h = pose
@@ -86,7 +86,7 @@ class Agent:
         if self.model.kind == "vg":
             u = torch.from_numpy(np.stack([self.feats.obs(m, p) for p in poses]))
             hd = torch.from_numpy(np.stack([one_hot(p[2] // 90) for p in poses]))
-            x = torch.cat([self.model.head(u), hd, pa], -1)
+            x = self.model.decoder_input(u, hd, pa)
         else:
             x = pa
         lp, h, c, _ = self.model.decoder(states, mask, x, torch.stack(hs), torch.stack(cs))
@@ -134,7 +134,8 @@ def encode_batch(vocab, eps, word_dropout=0.0, rng=None):
     return tok, (tok != 0).float()
 
 
-def step_batch(eps, worlds, feats, kind):
+def step_batch(eps, worlds, feats, kind, blind=()):
+    """blind: indices of sequences whose features are zeroed (modality dropout)."""
     L = max(len(e["gold"]) for e in eps)
     B = len(eps)
     pa = np.zeros((B, L, 4), np.float32)
@@ -148,7 +149,7 @@ def step_batch(eps, worlds, feats, kind):
             if t > 0:
                 pa[b, t, e["gold"][t - 1]] = 1
             hd[b, t, p[2] // 90] = 1
-            if u is not None:
+            if u is not None and b not in blind:
                 u[b, t] = feats.obs(e["map"], p)
     return (torch.from_numpy(u) if u is not None else None), torch.from_numpy(hd), torch.from_numpy(pa), \
         torch.from_numpy(tgt)
@@ -169,7 +170,7 @@ def batched_greedy(model, vocab, worlds, feats, eps):
         if model.kind == "vg":
             u = torch.from_numpy(np.stack([feats.obs(e["map"], p) for e, p in zip(eps, poses)]))
             hd = torch.from_numpy(np.stack([one_hot(p[2] // 90) for p in poses]))
-            x = torch.cat([model.head(u), hd, prev], -1)
+            x = model.decoder_input(u, hd, prev)
         else:
             x = prev
         lp, h, c, _ = model.decoder(states, mask, x, h, c)
@@ -193,21 +194,136 @@ def batched_greedy(model, vocab, worlds, feats, eps):
 
 # ---------------------------------------------------------------- navigation training
 
-def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None):
+def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=0.0, modality_dropout=0.0):
+    """swap: share of batches trained on a random entity swap (features and words); modality_dropout: share of
+    sequences trained with the features zeroed, so the model also learns to follow the words alone."""
+    if feats is not None and swap > 0 and rng.random() < swap:
+        sw = EntitySwap(rng)
+        feats = sw.features(feats)
+        eps = [dict(e, text=sw.text(e["text"], rng)) for e in eps]
+    blind = set(np.flatnonzero(rng.random(len(eps)) < modality_dropout).tolist()) if feats is not None and modality_dropout > 0 else ()
     tok, mask = encode_batch(vocab, eps, word_dropout, rng)
-    u, hd, pa, tgt = step_batch(eps, worlds, feats, model.kind)
+    u, hd, pa, tgt = step_batch(eps, worlds, feats, model.kind, blind)
     lp = model.teacher_forcing(tok, mask, u, hd, pa)
     return F.nll_loss(lp.reshape(-1, 4), tgt.reshape(-1), ignore_index=-100)
 
 
-def load_features(heldout, worlds):
+def load_features(heldout, worlds, features="cnn"):
+    """cnn: the fold's frozen backbone features (train backbone); oracle: the renderer's ground-truth labels, one-hot
+    per head and view (an upper bound for training experiments, never shipped)."""
+    if features == "oracle":
+        return oracle_features(worlds)
+    if features == "perception":  # one backbone for every fold, trained on generated worlds only
+        p = TRAIN_DIR / "perception-features.npz"
+        if not p.exists():
+            raise SystemExit(f"{p} is missing: run `python -m export.train perception` first")
+        z = np.load(p)
+        return Features({m: z[m] for m in data.MAPS}, worlds, columns=label_columns(PERCEPTION_HEADS))
     p = TRAIN_DIR / f"features-{heldout}.npz"
+    if not p.exists():
+        raise SystemExit(f"{p} is missing: run `python -m export.train backbone --heldout {heldout}` first")
     z = np.load(p)
-    return Features({m: z[m] for m in data.MAPS}, worlds)
+    return Features({m: z[m] for m in data.MAPS}, worlds, columns=None)
+
+
+def oracle_features(worlds):
+    cols = label_columns()
+    table = {}
+    for m in data.MAPS:
+        w = worlds[m]
+        t = np.zeros((len(w.nodes), 4, len(cols)), np.float32)
+        for v in data.load_labels(data.ensure_frames(m))["views"]:
+            off = 0
+            for h in LABEL_HEADS:
+                t[w.node_index[tuple(v["node"])], v["direction"] // 90, off + label_index(h, v["label"][h])] = 1.0
+                off += len(label_classes(h))
+        table[m] = t
+    return Features(table, worlds, columns=cols)
+
+
+# ---------------------------------------------------------------- entity swap (augmentation)
+
+# word -> (kind, entity): how people name SAIL's entities (data.py's vocabulary notes, checked on the train texts)
+LEXICON = {}
+for _kind, _ent, _words in [
+        ("item", "sofa", "sofa sofas bench benches couch"), ("item", "chair", "chair chairs"),
+        ("item", "easel", "easel easels"), ("item", "hatrack", "hatrack hatracks hat coat rack coatrack"),
+        ("item", "lamp", "lamp lamps"), ("item", "barstool", "barstool barstools stool stools"),
+        ("floor", "blue", "blue bvlue"), ("floor", "brick", "brick bricks red"),
+        ("floor", "concrete", "concrete cement gray grey"), ("floor", "flower", "flower flowers flowered pink pnk rose roses"),
+        ("floor", "grass", "grass grassy green"), ("floor", "gravel", "gravel stone stones rock rocks black"),
+        ("floor", "wood", "wood wooden brown"), ("floor", "yellow", "yellow octagon octagons honeycomb hexagonal"),
+        ("wall", "butterfly", "butterfly butterflies butterflys"), ("wall", "fish", "fish"),
+        ("wall", "tower", "tower towers eiffel")]:
+    for _w in _words.split():
+        LEXICON[_w] = (_kind, _ent)
+# the words written when an entity is swapped in (the commonest names)
+SAY = {("item", "sofa"): ["sofa", "bench"], ("item", "chair"): ["chair"], ("item", "easel"): ["easel"],
+       ("item", "hatrack"): ["hatrack", "coat rack"], ("item", "lamp"): ["lamp"], ("item", "barstool"): ["stool", "barstool"],
+       ("floor", "blue"): ["blue", "blue tiled"], ("floor", "brick"): ["brick", "red brick"],
+       ("floor", "concrete"): ["concrete", "grey", "cement"], ("floor", "flower"): ["pink", "flowered", "rose"],
+       ("floor", "grass"): ["green", "grass", "grassy"], ("floor", "gravel"): ["stone", "gravel", "black"],
+       ("floor", "wood"): ["wooden", "wood", "brown"], ("floor", "yellow"): ["yellow", "octagon"],
+       ("wall", "butterfly"): ["butterfly", "butterflies"], ("wall", "fish"): ["fish"], ("wall", "tower"): ["tower", "eiffel tower"]}
+
+
+def label_columns(heads=None):
+    """(head, kind, entity) of every column of a per-view label one-hot or posterior (heads order, default
+    LABEL_HEADS); kind and entity are None for columns no swap touches."""
+    cols = []
+    for h in heads or LABEL_HEADS:
+        kind = "floor" if h.startswith("floor") else "wall" if h == "wall_ahead" else "item" if h.startswith("item") else None
+        cols += [(h, kind, c) if kind and isinstance(c, str) and c else (h, None, None) for c in label_classes(h)]
+    return cols
+
+
+class EntitySwap:
+    """A random re-dressing of the training maps: items, floors and paintings permuted within their kind, applied
+    alike to label-class features (columns) and to the instruction's words, so a route no longer names itself
+    and the words must be matched to what is seen."""
+
+    def __init__(self, rng):
+        self.perm = {k: dict(zip(v, rng.permutation(v).tolist())) for k, v in
+                     (("item", ITEMS[1:]), ("floor", FLOORS), ("wall", WALLS))}
+
+    def features(self, feats):
+        if feats.columns is None:
+            raise ValueError("entity swap needs label-class features (oracle, or backbone label posteriors)")
+        where = {c: j for j, c in enumerate(feats.columns)}
+        idx = np.array([where[(h, k, self.perm[k][e])] if k else j for j, (h, k, e) in enumerate(feats.columns)])
+        table = {}
+        for m, t in feats.table.items():
+            t2 = np.empty_like(t)
+            t2[..., idx] = t  # column j's evidence now speaks for entity perm(j)
+            table[m] = t2
+        return Features(table, feats.worlds, feats.columns)
+
+    def text(self, text, rng):
+        """A run of words of one kind names one entity, the last word's ("red brick", "hat rack", "green octagon");
+        a colour before an item word describes the item ("black easel") and stays."""
+        toks = data.tokenize(text)
+        out, i = [], 0
+        while i < len(toks):
+            key = LEXICON.get(toks[i])
+            if key is None:
+                out.append(toks[i]); i += 1
+                continue
+            j = i
+            while j + 1 < len(toks) and LEXICON.get(toks[j + 1], (None,))[0] == key[0]:
+                j += 1
+            kind, ent = LEXICON[toks[j]]
+            if kind == "floor" and j + 1 < len(toks) and LEXICON.get(toks[j + 1], (None,))[0] == "item":
+                out += toks[i:j + 1]
+            else:
+                say = SAY[(kind, self.perm[kind][ent])]
+                out.append(say[int(rng.integers(len(say)))])
+            i = j + 1
+        return " ".join(out)
 
 
 def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=0.0, word_dropout=0.0,
-              name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0):
+              name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
+              features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False):
     set_seed(seed)
     name = name or f"{kind}-{heldout}"
     out = Path(out_dir) / name
@@ -221,9 +337,10 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     vocab = data.Vocab.build(e["text"] for e in train)
     for e in train + dev + test:
         vocab.encode(e["text"])  # asserts 1..64 tokens
-    feats = load_features(heldout, worlds) if kind == "vg" else None
+    feats = load_features(heldout, worlds, features) if kind == "vg" else None
     feat_dim = feats.table[data.MAPS[0]].shape[-1] if feats else 0
-    model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout)
+    model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout, heading=heading,
+                      late=late)
     opt = torch.optim.Adam(model.parameters())
     rng = np.random.default_rng(seed)
     state = {"epoch": 0, "best_dev": -1.0, "best_epoch": 0, "history": [], "wall": 0.0}
@@ -239,6 +356,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
             print(msg, flush=True)
     cfg = dict(kind=kind, heldout=heldout, epochs=epochs, patience=patience, batch=batch, seed=seed,
                dropout=dropout, word_dropout=word_dropout, feat_dropout=feat_dropout, n_train=len(train), n_dev=len(dev), n_test=len(test))
+    if kind == "vg":
+        cfg.update(features=features, swap=swap, modality_dropout=modality_dropout, heading=heading, late=late)
     if state["epoch"] == 0:
         say(f"# {name} {json.dumps(cfg)}")
     while state["epoch"] < epochs and state["epoch"] - state["best_epoch"] < patience:
@@ -248,7 +367,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         tot, nb = 0.0, 0
         for i in range(0, len(order), batch):
             eps = [train[j] for j in order[i:i + batch]]
-            loss = nav_loss(model, vocab, worlds, feats, eps, word_dropout, rng)
+            loss = nav_loss(model, vocab, worlds, feats, eps, word_dropout, rng, swap, modality_dropout)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -291,9 +410,18 @@ def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, b
     }
     if backbone_rec:
         training["backbone"] = backbone_rec
+    if cfg.get("features") == "oracle":  # an upper bound, never a model the robot runs: no final checkpoint
+        (out / "results.json").write_text(json.dumps(training, indent=1))
+        return training
     ck = {"name": f"{kind}-{heldout}", "kind": kind, "heldout": heldout, "vocab": vocab.words,
-          "feat_dim": model.feat_dim, "model": model.state_dict(), "training": training}
-    if kind == "vg":
+          "feat_dim": model.feat_dim, "model": model.state_dict(), "training": training,
+          "heading": model.use_heading, "late": model.decoder.late is not None}
+    if kind == "vg" and cfg.get("features") == "perception":
+        bb = torch.load(TRAIN_DIR / "perception.pt", weights_only=False)
+        ck.update(arch="perception", backbone=bb["model"], image=bb["image"], backbone_weights=bb["weights"],
+                  head_sizes=bb["head_sizes"])
+        training["backbone"] = bb["record"]
+    elif kind == "vg":
         bb = torch.load(TRAIN_DIR / f"backbone-{heldout}.pt", weights_only=False)
         ck.update(arch="compact", backbone=bb["model"], image=bb["image"], backbone_weights=bb["weights"])
         training["backbone"] = bb["record"]
@@ -312,6 +440,12 @@ ITEMS = ["", "barstool", "chair", "easel", "hatrack", "lamp", "sofa"]
 MAX_WALL_STEPS = 4
 
 
+# the perception backbone's heads: per view what that view can show (item_visible, not item_here: an item stands
+# against one wall and only the view facing it shows it)
+PERCEPTION_HEADS = ["floor_ahead", "wall_ahead", "item_visible", "item_ahead", "floor_ahead2", "item_ahead2",
+                    "continues", "open_left", "open_right", "steps_to_wall"]
+
+
 def label_classes(head):
     """Class list per head; index 0 = null (absent) where the label can be null."""
     if head in ("floor_ahead", "floor_ahead2"):
@@ -320,7 +454,7 @@ def label_classes(head):
         return [None] + WALLS
     if head in ("item_ahead", "item_ahead2"):
         return [None] + ITEMS
-    if head == "item_here":
+    if head in ("item_here", "item_visible"):
         return ITEMS
     if head in ("continues", "open_left", "open_right"):
         return [False, True]
@@ -330,17 +464,17 @@ def label_classes(head):
 def label_index(head, value):
     if head == "steps_to_wall":
         return min(int(value), MAX_WALL_STEPS)
-    if head in ("item_here", "item_ahead", "item_ahead2") and value == "empty":
+    if head in ("item_here", "item_visible", "item_ahead", "item_ahead2") and value == "empty":
         value = ""
     if isinstance(value, str):
         value = value.lower()
     return label_classes(head).index(value)
 
 
-def load_frames(d):
+def load_frames(d, heads=LABEL_HEADS):
     lab = data.load_labels(d)
     imgs = np.stack([data.load_png(Path(d) / v["file"]) for v in lab["views"]])
-    ys = np.array([[label_index(h, v["label"][h]) for h in LABEL_HEADS] for v in lab["views"]], np.int64)
+    ys = np.array([[label_index(h, v["label"][h]) for h in heads] for v in lab["views"]], np.int64)
     return imgs, ys, lab
 
 
@@ -420,9 +554,88 @@ def pretrain_backbone(heldout, augment=1500, epochs=20, seed=0, batch=64):
     return record
 
 
+WORLDS_DIR = data.ROOT / "build" / "worlds"
+
+
+def ensure_worlds(seed, count, views, d=None):
+    d = Path(d) if d else WORLDS_DIR / f"s{seed}-n{count}-v{views}"
+    if not (d / "labels.json").exists():
+        subprocess.run([str(data.runtime_bin()), "worlds", "--seed", str(seed), "--count", str(count), "--views",
+                        str(views), "--size", "64", "--out", str(d)], check=True, cwd=data.ROOT)
+    return d
+
+
+def recognition(net, x, y, heads, mean, std):
+    """Per head: accuracy and the trivial baseline (always the commonest class of these frames)."""
+    with torch.no_grad():
+        z = net.logits(torch.from_numpy(normalise(x, mean, std)))
+    out = {}
+    for k, h in enumerate(heads):
+        acc = float((z[k].argmax(-1).numpy() == y[:, k]).mean())
+        base = float(np.bincount(y[:, k]).max() / len(y))
+        out[h] = {"accuracy": round(acc, 4), "baseline": round(base, 4)}
+    return out
+
+
+def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-3):
+    """The perception backbone (model.Perception) on generated worlds only: no SAIL map in any training step, so one
+    backbone serves every fold and its features err alike on training and held-out maps. Writes
+    build/train/perception.pt and the SAIL maps' posterior tables (perception-features.npz)."""
+    set_seed(seed)
+    t0 = time.time()
+    d = ensure_worlds(seed + 1, count, views)
+    X, Y, _ = load_frames(d, PERCEPTION_HEADS)
+    mean = (X.reshape(-1, 3).mean(0) / 255.0).round(4).tolist()
+    std = (X.reshape(-1, 3).astype(np.float32).std(0) / 255.0).round(4).tolist()
+    Xn, Yt = torch.from_numpy(normalise(X, mean, std)), torch.from_numpy(Y)
+    sizes = [len(label_classes(h)) for h in PERCEPTION_HEADS]
+    net = Perception(sizes)
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
+    g = torch.Generator().manual_seed(seed)
+    log = TRAIN_DIR / "perception.log"
+    n = len(Xn)
+    for ep in range(epochs):
+        net.train()
+        perm = torch.randperm(n, generator=g)
+        tot = 0.0
+        for i in range(0, n, batch):
+            idx = perm[i:i + batch]
+            loss = sum(F.cross_entropy(z, Yt[idx, k]) for k, z in enumerate(net.logits(Xn[idx])))
+            opt.zero_grad(); loss.backward(); opt.step()
+            tot += loss.item() * len(idx)
+        sched.step()
+        with open(log, "a") as fh:
+            fh.write(f"epoch {ep + 1} loss {tot / n:.4f} ({time.time() - t0:.0f}s)\n")
+        print(f"perception epoch {ep + 1}/{epochs} loss {tot / n:.4f} ({time.time() - t0:.0f}s)", flush=True)
+    net.eval()
+    # recognition on the SAIL maps' node frames: every map is unseen by this backbone
+    worlds = data.load_worlds()
+    table, sail = {}, {}
+    for m in data.MAPS:
+        x, y, lab = load_frames(data.ensure_frames(m), PERCEPTION_HEADS)
+        sail[m] = recognition(net, x, y, PERCEPTION_HEADS, mean, std)
+        with torch.no_grad():
+            f = net(torch.from_numpy(normalise(x, mean, std))).numpy()
+        w = worlds[m]
+        t = np.zeros((len(w.nodes), 4, f.shape[1]), np.float32)
+        for v, fv in zip(lab["views"], f):
+            t[w.node_index[tuple(v["node"])], v["direction"] // 90] = fv
+        table[m] = t
+    np.savez(TRAIN_DIR / "perception-features.npz", **table)
+    image = {"height": 64, "width": 64, "layout": "NCHW", "scale": 1.0 / 255.0, "mean": mean, "std": std}
+    record = {"arch": "perception", "heads": PERCEPTION_HEADS, "head_sizes": sizes, "worlds": str(d.name),
+              "frames": int(n), "epochs": epochs, "seed": seed, "sail_node_frame_recognition": sail,
+              "wall_time_seconds": round(time.time() - t0, 1)}
+    weights = f"trained on {count} generated worlds ({n} frames), no SAIL map; frozen"
+    torch.save({"model": net.state_dict(), "image": image, "record": record, "weights": weights,
+                "head_sizes": sizes}, TRAIN_DIR / "perception.pt")
+    return record
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["backbone", "nav"])
+    ap.add_argument("what", choices=["backbone", "perception", "nav"])
     ap.add_argument("--kind", choices=["vg", "lo"], default="vg")
     ap.add_argument("--heldout", choices=data.MAPS, required=True)
     ap.add_argument("--epochs", type=int, default=100)
@@ -432,18 +645,28 @@ def main():
     ap.add_argument("--dropout", type=float, default=0.0)
     ap.add_argument("--word-dropout", type=float, default=0.0)
     ap.add_argument("--feat-dropout", type=float, default=0.0)
+    ap.add_argument("--features", choices=["cnn", "oracle", "perception"], default="cnn")
+    ap.add_argument("--swap", type=float, default=0.0, help="share of batches trained on an entity swap")
+    ap.add_argument("--modality-dropout", type=float, default=0.0, help="share of sequences trained blind")
+    ap.add_argument("--no-heading", action="store_true", help="drop the absolute heading from the decoder input")
+    ap.add_argument("--late", action="store_true", help="the decoder input also scores the actions (bilinear with ĥ)")
     ap.add_argument("--name")
+    ap.add_argument("--out-dir", type=Path, default=TRAIN_DIR)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--augment", type=int, default=1500)
     ap.add_argument("--bb-epochs", type=int, default=20)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     TRAIN_DIR.mkdir(parents=True, exist_ok=True)
+    if a.what == "perception":
+        print(json.dumps(pretrain_perception(epochs=a.bb_epochs), indent=1))
+        return
     if a.what == "backbone":
         print(json.dumps(pretrain_backbone(a.heldout, a.augment, a.bb_epochs), indent=1))
         return
     r = train_nav(a.kind, a.heldout, a.epochs, a.patience, a.batch, a.seed, a.dropout, a.word_dropout, a.name,
-                  feat_dropout=a.feat_dropout)
+                  out_dir=a.out_dir, feat_dropout=a.feat_dropout, features=a.features, swap=a.swap,
+                  modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 

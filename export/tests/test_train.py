@@ -1,3 +1,4 @@
+import pytest
 import numpy as np
 import torch
 
@@ -28,3 +29,41 @@ def test_vg_smoke_steps_lower_loss(episodes):
         opt.zero_grad(); loss.backward(); opt.step()
         losses.append(loss.item())
     assert losses[1] < losses[0]
+
+
+def test_entity_swap_moves_feature_evidence_and_words_together():
+    worlds = {}
+    rng = np.random.default_rng(3)
+    cols = train.label_columns()
+    t = np.zeros((2, 4, len(cols)), np.float32)
+    sofa = cols.index(("item_here", "item", "sofa"))
+    t[0, 0, sofa] = 1.0
+    blue = cols.index(("floor_ahead2", "floor", "blue"))
+    t[1, 2, blue] = 1.0
+    sw = train.EntitySwap(rng)
+    f = sw.features(train.Features({"grid": t}, worlds, cols))
+    new_item, new_floor = sw.perm["item"]["sofa"], sw.perm["floor"]["blue"]
+    assert f.table["grid"][0, 0, cols.index(("item_here", "item", new_item))] == 1.0
+    assert f.table["grid"][1, 2, cols.index(("floor_ahead2", "floor", new_floor))] == 1.0
+    assert f.table["grid"].sum() == 2.0  # a permutation: nothing created or lost
+    words = data.tokenize(sw.text("walk past the sofa to the blue hall", rng))
+    assert "sofa" not in words or new_item == "sofa"
+    assert any(train.LEXICON.get(w) == ("item", new_item) for w in words)
+    assert any(train.LEXICON.get(w) == ("floor", new_floor) for w in words)
+    assert words[:3] == ["walk", "past", "the"] and words[-1] == "hall"
+
+
+def test_entity_swap_keeps_a_colour_that_describes_an_item_and_merges_multiword_names():
+    sw = train.EntitySwap(np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    words = data.tokenize(sw.text("the black easel on the red brick", rng))
+    assert words[:2] == ["the", "black"]  # "black easel": black describes the easel
+    assert train.LEXICON[words[2]] == ("item", sw.perm["item"]["easel"])
+    rest = words[words.index("on") + 2:]
+    assert {train.LEXICON[w] for w in rest} == {("floor", sw.perm["floor"]["brick"])}  # "red brick": one floor
+
+
+def test_entity_swap_refuses_features_without_named_columns():
+    sw = train.EntitySwap(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="label-class features"):
+        sw.features(train.Features({"grid": np.zeros((1, 4, 8), np.float32)}, {}))

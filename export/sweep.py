@@ -1,0 +1,140 @@
+"""Seeded sweeps: every configuration on every fold and seed, two runs at a time, one thread each, under nice.
+
+python -m export.sweep run oracle-swap-md oracle-nohead      # runs what is missing, resumes what was cut off
+python -m export.sweep table                                  # mean and spread per configuration from runs.jsonl
+
+Each run trains into build/runs/<config>-<fold>-s<seed>/ (train.log, last.pt, best.pt, results.json); a finished
+run appends one line to export/runs.jsonl (committed: the record of every run tried, winners and losers).
+Configurations are decided on mean dev beam success over folds and seeds, never on test.
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from . import data
+
+RUNS = data.ROOT / "build" / "runs"
+RECORD = Path(__file__).resolve().parent / "runs.jsonl"
+SEEDS = (1, 2, 3)
+SHIPPED = ["--dropout", "0.3", "--word-dropout", "0.1"]
+
+# name -> train.py arguments (after `nav`). Never edit a configuration that has runs: add a new name.
+CONFIGS = {
+    "lo": ["--kind", "lo", *SHIPPED],
+    "oracle": ["--kind", "vg", "--features", "oracle", *SHIPPED],
+    "oracle-swap-md": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1", "--modality-dropout", "0.3"],
+    "oracle-swap-md-nohead": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
+                              "--modality-dropout", "0.3", "--no-heading"],
+    "oracle-swap-md-nohead-late": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
+                                   "--modality-dropout", "0.3", "--no-heading", "--late"],
+    "oracle-swap-md5-nohead": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
+                               "--modality-dropout", "0.5", "--no-heading"],
+}
+
+
+def run_dir(config, fold, seed):
+    return RUNS / f"{config}-{fold}-s{seed}"
+
+
+def recorded():
+    if not RECORD.exists():
+        return {}
+    recs = [json.loads(line) for line in RECORD.read_text().splitlines() if line.strip()]
+    return {(r["config"], r["heldout"], r["seed"]): r for r in recs}
+
+
+def record(config, fold, seed):
+    res = json.loads((run_dir(config, fold, seed) / "results.json").read_text())
+    r = {"config": config, "heldout": fold, "seed": seed, "args": CONFIGS[config],
+         "best_epoch": res["best_epoch"], "epochs_run": res["epochs_run"], "wall_time_seconds": res["wall_time_seconds"],
+         "commit": res["commit"], "date": res["date"],
+         **{k: round(v["success"], 4) for k, v in res["results"].items()},
+         **{k + "_position": round(v["position_success"], 4) for k, v in res["results"].items()}}
+    with open(RECORD, "a") as f:
+        f.write(json.dumps(r) + "\n")
+    return r
+
+
+def command(config, fold, seed):
+    return ["nice", "-n", "10", sys.executable, "-m", "export.train", "nav", *CONFIGS[config], "--heldout", fold,
+            "--seed", str(seed), "--threads", "1", "--name", run_dir(config, fold, seed).name, "--out-dir", str(RUNS)]
+
+
+def run(configs, folds, seeds, parallel):
+    for c in configs:
+        if c not in CONFIGS:
+            raise SystemExit(f"unknown configuration {c!r}; known: {', '.join(CONFIGS)}")
+    done = recorded()
+    todo = [(c, f, s) for s in seeds for c in configs for f in folds if (c, f, s) not in done]  # seed-major
+    print(f"{len(todo)} runs to do ({len(done)} recorded)", flush=True)
+    RUNS.mkdir(parents=True, exist_ok=True)
+    live, t0, finished = [], time.time(), 0
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    while todo or live:
+        while todo and len(live) < parallel:
+            job = todo.pop(0)
+            d = run_dir(*job)
+            d.mkdir(parents=True, exist_ok=True)
+            out = open(d / "stdout.log", "a")
+            live.append((job, subprocess.Popen(command(*job), cwd=data.ROOT, stdout=out, stderr=subprocess.STDOUT, env=env)))
+        time.sleep(5)
+        for job, p in list(live):
+            if p.poll() is None:
+                continue
+            live.remove((job, p))
+            finished += 1
+            if p.returncode == 0:
+                r = record(*job)
+                print(f"[{finished}/{finished + len(todo) + len(live)}] {job}: dev beam {r['dev_beam']:.4f} "
+                      f"test beam {r['test_beam']:.4f} ({r['wall_time_seconds']:.0f}s, {time.time() - t0:.0f}s in all)",
+                      flush=True)
+            else:
+                print(f"{job} failed (exit {p.returncode}): see {run_dir(*job) / 'stdout.log'}", flush=True)
+
+
+def summary(recs=None):
+    """{config: {fold: {"dev": [..], "test": [..]}}} over recorded seeds (beam, position + heading)."""
+    recs = recs if recs is not None else list(recorded().values())
+    out = {}
+    for r in recs:
+        d = out.setdefault(r["config"], {}).setdefault(r["heldout"], {"dev": [], "test": [], "seeds": []})
+        d["dev"].append(r["dev_beam"]); d["test"].append(r["test_beam"]); d["seeds"].append(r["seed"])
+    return out
+
+
+def table():
+    lines = ["| configuration | seeds | dev beam (mean over folds) | test grid | test jelly | test l | **test avg** |",
+             "|---|---|---|---|---|---|---|"]
+    mean = lambda xs: sum(xs) / len(xs)
+    for c, folds in summary().items():
+        if not all(f in folds for f in data.MAPS):
+            continue
+        n = min(len(folds[f]["test"]) for f in data.MAPS)
+        dev = mean([mean(folds[f]["dev"]) for f in data.MAPS])
+        cells = [f"{100 * mean(folds[f]['test']):.2f} ({100 * min(folds[f]['test']):.1f}–{100 * max(folds[f]['test']):.1f})"
+                 for f in data.MAPS]
+        avg = mean([mean(folds[f]["test"]) for f in data.MAPS])
+        lines.append(f"| {c} | {n} | {100 * dev:.2f} | " + " | ".join(cells) + f" | **{100 * avg:.2f}** |")
+    return "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("what", choices=["run", "table"])
+    ap.add_argument("configs", nargs="*")
+    ap.add_argument("--folds", nargs="+", default=data.MAPS, choices=data.MAPS)
+    ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
+    ap.add_argument("--parallel", type=int, default=2)
+    a = ap.parse_args()
+    if a.what == "run":
+        run(a.configs, a.folds, a.seeds, a.parallel)
+    else:
+        print(table())
+
+
+if __name__ == "__main__":
+    main()
