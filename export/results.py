@@ -86,10 +86,20 @@ def all_runs(train_dir):
     return lines + [""]
 
 
+def sweeps():
+    """Seeded sweeps (export/sweep.py, export/runs.jsonl): mean test beam success per fold over seeds, with range."""
+    from . import sweep
+    if not sweep.RECORD.exists():
+        return []
+    return ["### Seeded sweeps (export/runs.jsonl; test beam K=10, mean over seeds, range in brackets)", "",
+            "Configurations are compared on mean dev beam success; each row's arguments are in export/sweep.py.", "",
+            sweep.table(), ""]
+
+
 def main(models=data.ROOT / "models", out=data.ROOT / "export" / "RESULTS.md", preamble=None):
     recs = load(models)
     head = Path(out).read_text().split("<!-- table -->")[0] if Path(out).exists() else "# Results\n\n"
-    body = ["<!-- table -->", ""] + table(recs) + dev_table(recs)
+    body = ["<!-- table -->", ""] + table(recs) + dev_table(recs) + sweeps()
     train_dir = data.ROOT / "build" / "train"
     if any(train_dir.glob("*/results.json")):
         body += all_runs(train_dir)

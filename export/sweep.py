@@ -33,6 +33,11 @@ CONFIGS = {
                                    "--modality-dropout", "0.3", "--no-heading", "--late"],
     "oracle-swap-md5-nohead": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
                                "--modality-dropout", "0.5", "--no-heading"],
+    # pixels: the perception backbone (generated worlds only) gives label posteriors, swapped like the oracle's labels
+    "px-swap-md-nohead": ["--kind", "vg", "--features", "perception", *SHIPPED, "--swap", "1",
+                          "--modality-dropout", "0.3", "--no-heading"],
+    "px-swap-md-nohead-late": ["--kind", "vg", "--features", "perception", *SHIPPED, "--swap", "1",
+                               "--modality-dropout", "0.3", "--no-heading", "--late"],
 }
 
 

@@ -28,3 +28,38 @@ def test_random_export_round_trip(tmp_path, episodes):
         assert dec["inputs"]["h"]["shape"] == ["B", 200] and dec["inputs"]["states"]["shape"] == [1, 64, 200]
         for fn, h in man["files"].items():
             assert export.sha256(out / fn) == h
+
+
+def test_perception_heading_free_late_fusion_model_exports_to_the_same_contract(tmp_path, episodes):
+    import numpy as np
+    import onnxruntime as ort
+    import torch
+    from export import data
+    from export.model import Navigator, Perception
+    torch.manual_seed(0)
+    vocab = data.Vocab.build(e["text"] for e in episodes["grid"][:50])
+    bb = Perception([9, 4, 7])
+    model = Navigator("vg", len(vocab), bb.out_dim, heading=False, late=True)
+    diffs = export.export_folder(tmp_path, "t", "vg", model, vocab, bb, "perception", export.default_image(),
+                                 training={"note": "test"})
+    assert all(d <= 1e-5 for g, d in diffs.items() if g != "encoder_synthetic_T64"), diffs
+    man = json.loads((tmp_path / "manifest.json").read_text())
+    assert man["dims"]["feature"] == 20 and man["backbone"]["arch"] == "perception"
+    assert "heading" in man["graphs"]["decoder"]["inputs"]  # the contract keeps the input
+    feats = ort.InferenceSession(str(tmp_path / "backbone.onnx")).run(None, {
+        "images": np.random.default_rng(0).standard_normal((4, 3, 64, 64)).astype(np.float32)})[0]
+    # posteriors: each head's block sums to 1
+    np.testing.assert_allclose(feats[:, :9].sum(1), 1, atol=1e-5)
+    np.testing.assert_allclose(feats[:, 13:].sum(1), 1, atol=1e-5)
+    sess = ort.InferenceSession(str(tmp_path / "decoder.onnx"))
+    rng = np.random.default_rng(1)
+    f = {"states": rng.standard_normal((1, 64, 200)).astype(np.float32),
+         "mask": np.r_[np.ones(5), np.zeros(59)].astype(np.float32)[None],
+         "v": rng.standard_normal((2, 100)).astype(np.float32), "heading": np.eye(4, dtype=np.float32)[[0, 1]],
+         "prev_action": np.eye(4, dtype=np.float32)[[2, 3]],
+         "h": rng.standard_normal((2, 200)).astype(np.float32), "c": rng.standard_normal((2, 200)).astype(np.float32)}
+    a = sess.run(None, f)[0]
+    b = sess.run(None, dict(f, heading=np.eye(4, dtype=np.float32)[[3, 2]]))[0]
+    np.testing.assert_array_equal(a, b)  # the heading does not reach the decision
+    c = sess.run(None, dict(f, v=f["v"] * 2))[0]
+    assert np.abs(a - c).max() > 1e-4  # v does
