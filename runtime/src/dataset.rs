@@ -9,11 +9,13 @@ use serde::Serialize;
 use crate::sail::{Map, Sail, MAP_NAMES};
 use crate::world::{replay, Episode, GoldError};
 
+/// A map as `<map>.world.json` holds it (and `runtime worlds`' worlds.json, per world): nodes
+/// with x, y, item; edges with a, b (indices into nodes), wall, floor.
 #[derive(Serialize)]
-struct WorldFile<'a> {
-    name: &'a str,
-    nodes: &'a [crate::sail::Node],
-    edges: &'a [crate::sail::Edge],
+pub(crate) struct WorldFile<'a> {
+    pub name: &'a str,
+    pub nodes: &'a [crate::sail::Node],
+    pub edges: &'a [crate::sail::Edge],
 }
 
 /// Gold episodes of every map, and the instances whose path cannot be replayed, with why.

@@ -15,6 +15,7 @@ pub mod atlas;
 pub mod navigator;
 pub mod probe;
 pub mod render;
+pub mod worlds;
 pub mod draw;
 pub mod eval;
 pub mod report;

@@ -87,6 +87,22 @@ enum Job {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Generate seeded SAIL-like worlds and render randomised views of them (PNG, labels.json
+    /// in `render`'s schema, worlds.json) for training a backbone on unseen maps.
+    Worlds {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Number of worlds.
+        #[arg(long, default_value_t = 100)]
+        count: usize,
+        /// Views per world.
+        #[arg(long, default_value_t = 40)]
+        views: usize,
+        #[arg(long, default_value_t = 64)]
+        size: u32,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Draw a top-down picture of a map, optionally with a route "[(x, y, h), ...]".
     Map {
         #[arg(long)]
@@ -315,6 +331,14 @@ fn run(cli: Cli) -> Result<()> {
             let map = sailnav::sail::load_map(&dir, &map)?;
             let n = sailnav::render::render_map_job(&map, &out, size, augment, seed)?;
             println!("wrote {n} frames of {} at {size}x{size} and labels.json to {}", map.name, out.display());
+        }
+        Job::Worlds { seed, count, views, size, out } => {
+            let o = sailnav::worlds::WorldsOptions { seed, count, views, size, out };
+            let r = sailnav::worlds::worlds_job(&o)?;
+            println!(
+                "wrote {} frames of {} generated worlds ({} nodes, {} edges) at {size}x{size}, labels.json and worlds.json to {} in {:.1} s ({:.1} frames/s)",
+                r.frames, r.worlds, r.nodes, r.edges, o.out.display(), r.seconds, r.frames as f64 / r.seconds
+            );
         }
         Job::Map { map, path, out } => {
             let map = sailnav::sail::load_map(&dir, &map)?;

@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::sail::Map;
+use crate::sail::{Item, Map};
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SceneLabel {
@@ -71,4 +71,67 @@ pub fn scene_label(map: &Map, x: i32, y: i32, direction: u16) -> SceneLabel {
         open_right: map.edge_ahead(x, y, (dir + 90) % 360).is_some(),
         steps_to_wall: steps,
     }
+}
+
+/// Smallest share of a frame's primary-ray samples an item must cover to count as visible.
+pub const ITEM_VISIBLE_MIN: f32 = 0.01;
+
+/// Which item kinds a rendered view's primary rays hit first (before floor, wall or sky).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ItemCoverage {
+    /// Samples per `Item` index; index 0 (`Item::Empty`) counts the samples that hit no item.
+    pub samples: [u32; Item::ALL.len()],
+    /// All samples of the frame (size² × supersampling²).
+    pub total: u32,
+    /// Per pixel, row-major: the `Item` index of the kind hit by most of the pixel's samples
+    /// where items cover at least half of them, else 0.
+    pub mask: Vec<u8>,
+}
+
+impl ItemCoverage {
+    pub fn new(size: u32) -> ItemCoverage {
+        ItemCoverage { samples: [0; Item::ALL.len()], total: 0, mask: vec![0; (size * size) as usize] }
+    }
+
+    /// Share of the frame's samples that hit `item` (0 for `Item::Empty`).
+    pub fn share(&self, item: Item) -> f32 {
+        if item == Item::Empty || self.total == 0 { 0.0 } else { self.samples[item.index()] as f32 / self.total as f32 }
+    }
+
+    /// The item kind covering the largest share of the frame (ties: the first in `Item::ALL`)
+    /// and that share; (`Item::Empty`, 0) where no ray hits an item.
+    pub fn largest(&self) -> (Item, f32) {
+        let mut best = (Item::Empty, 0u32);
+        for &it in &Item::ALL[1..] {
+            if self.samples[it.index()] > best.1 {
+                best = (it, self.samples[it.index()]);
+            }
+        }
+        (best.0, self.share(best.0))
+    }
+
+    /// The item a correct perception reports as seen: the largest if it covers at least
+    /// `ITEM_VISIBLE_MIN` of the frame, else `Item::Empty`.
+    pub fn visible(&self) -> Item {
+        let (it, share) = self.largest();
+        if share >= ITEM_VISIBLE_MIN { it } else { Item::Empty }
+    }
+}
+
+/// What `labels.json` holds per view: the scene label of the view's node and snapped direction,
+/// and what the frame itself shows of the items.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ViewLabel {
+    #[serde(flatten)]
+    pub scene: SceneLabel,
+    /// The item kind covering the largest share of the frame's pixels if that share is at least
+    /// 1 % ("" = none).
+    pub item_visible: String,
+    /// The largest share of the frame any one item kind covers, in 0..1 (also when below 1 %).
+    pub item_pixels: f32,
+}
+
+/// The label of a rendered view labelled with node (x, y) and `direction`.
+pub fn view_label(map: &Map, x: i32, y: i32, direction: u16, cover: &ItemCoverage) -> ViewLabel {
+    ViewLabel { scene: scene_label(map, x, y, direction), item_visible: cover.visible().name().to_string(), item_pixels: cover.largest().1 }
 }

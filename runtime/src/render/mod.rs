@@ -7,8 +7,9 @@
 //! seeded SplitMix64.
 
 mod label;
-mod math;
+pub(crate) mod math;
 mod objects;
+pub mod photometric;
 mod scene;
 pub mod textures;
 
@@ -20,7 +21,8 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rayon::prelude::*;
 use serde::Serialize;
 
-pub use label::{scene_label, snap_direction, SceneLabel};
+pub use label::{scene_label, snap_direction, view_label, ItemCoverage, SceneLabel, ViewLabel, ITEM_VISIBLE_MIN};
+pub use photometric::Photometric;
 pub use scene::{Scene, EYE_H, K as CELLS_PER_SEGMENT, WALL_H};
 
 use crate::sail::Map;
@@ -42,6 +44,17 @@ impl Scene {
     /// RGB bytes (size × size × 3, row-major) seen from continuous SAIL position (x, y) facing
     /// `yaw_deg` (0 = −y, 90 = +x).
     pub fn render(&self, x: f32, y: f32, yaw_deg: f32, size: u32) -> Vec<u8> {
+        self.render_inner(x, y, yaw_deg, size, None)
+    }
+
+    /// `render`'s bytes (identical) and which item kinds the primary rays hit first.
+    pub fn render_with_items(&self, x: f32, y: f32, yaw_deg: f32, size: u32) -> (Vec<u8>, ItemCoverage) {
+        let mut cover = ItemCoverage::new(size.max(1));
+        let rgb = self.render_inner(x, y, yaw_deg, size, Some(&mut cover));
+        (rgb, cover)
+    }
+
+    fn render_inner(&self, x: f32, y: f32, yaw_deg: f32, size: u32, mut cover: Option<&mut ItemCoverage>) -> Vec<u8> {
         let size = size.max(1);
         let (wx, wz) = self.world_pos(x, y);
         let o = v3(wx, EYE_H, wz);
@@ -62,6 +75,7 @@ impl Scene {
         for j in 0..size {
             for i in 0..size {
                 let mut acc = [0.0f32; 3];
+                let mut kinds = [0u32; crate::sail::Item::ALL.len()];
                 for sj in 0..ss {
                     for si in 0..ss {
                         let px = (i * ss + si) as f32 + 0.5;
@@ -69,15 +83,28 @@ impl Scene {
                         let sx = (px * pix - half) * 1.0;
                         let syy = half - py * pix;
                         let d = (f + right * sx + u * syy).norm();
-                        let c = self.trace(o, d, pix);
+                        let (c, hit) = self.trace_hit(o, d, pix);
                         acc[0] += c[0];
                         acc[1] += c[1];
                         acc[2] += c[2];
+                        kinds[hit.map_or(0, |oi| self.object_item(oi).index())] += 1;
                     }
                 }
                 let k = ((j * size + i) * 3) as usize;
                 for ch in 0..3 {
                     out[k + ch] = (acc[ch] * inv * 255.0 + 0.5).clamp(0.0, 255.0) as u8;
+                }
+                if let Some(cv) = cover.as_deref_mut() {
+                    for (a, b) in cv.samples.iter_mut().zip(kinds) {
+                        *a += b;
+                    }
+                    cv.total += ss * ss;
+                    let on_items = ss * ss - kinds[0];
+                    if 2 * on_items >= ss * ss {
+                        // The kind with most samples (ties: the first); on_items > 0 here.
+                        let best = (1..kinds.len()).fold(1, |b, q| if kinds[q] > kinds[b] { q } else { b });
+                        cv.mask[(j * size + i) as usize] = best as u8;
+                    }
                 }
             }
         }
@@ -104,22 +131,27 @@ pub fn render_node_direction(map: &Map, x: i32, y: i32, direction: u16, size: u3
     render_view(map, x as f32, y as f32, direction as f32, size)
 }
 
+/// One view of `labels.json` (`runtime render` and `runtime worlds`).
 #[derive(Serialize)]
-struct ViewRecord {
-    file: String,
-    x: f32,
-    y: f32,
-    yaw: f32,
-    node: [i32; 2],
-    direction: u16,
-    label: SceneLabel,
+pub(crate) struct ViewRecord {
+    pub file: String,
+    pub x: f32,
+    pub y: f32,
+    pub yaw: f32,
+    pub node: [i32; 2],
+    pub direction: u16,
+    pub label: ViewLabel,
+    /// The generated world the view is of (`runtime worlds` only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub world: Option<usize>,
 }
 
+/// `labels.json`, read by `export.data.load_labels`.
 #[derive(Serialize)]
-struct LabelsFile<'a> {
-    map: &'a str,
-    size: u32,
-    views: Vec<ViewRecord>,
+pub(crate) struct LabelsFile<'a> {
+    pub map: &'a str,
+    pub size: u32,
+    pub views: Vec<ViewRecord>,
 }
 
 struct ViewJob {
@@ -179,7 +211,7 @@ fn augment_jobs(map: &Map, count: usize, seed: u64) -> Vec<ViewJob> {
     jobs
 }
 
-fn progress(n: usize, what: &str) -> ProgressBar {
+pub(crate) fn progress(n: usize, what: &str) -> ProgressBar {
     let pb = ProgressBar::with_draw_target(Some(n as u64), ProgressDrawTarget::stderr());
     pb.set_style(ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}").unwrap().progress_chars("=> "));
     pb.set_message(what.to_string());
@@ -195,31 +227,32 @@ pub fn render_map_job(map: &Map, out: &Path, size: u32, augment: usize, seed: u6
     let mut jobs = node_jobs(map);
     jobs.extend(augment_jobs(map, augment, seed));
     let pb = progress(jobs.len(), &format!("render {}", map.name));
-    let written: Vec<Result<()>> = jobs
+    let written: Vec<Result<ItemCoverage>> = jobs
         .par_iter()
         .map(|j| {
-            let rgb = scene.render(j.x, j.y, j.yaw, size);
+            let (rgb, mut cover) = scene.render_with_items(j.x, j.y, j.yaw, size);
+            cover.mask = Vec::new(); // only the counts go into the labels
             let img = image::RgbImage::from_raw(size, size, rgb).expect("frame has size × size × 3 bytes");
             let p = out.join(&j.file);
             img.save_with_format(&p, image::ImageFormat::Png).with_context(|| format!("cannot write {}", p.display()))?;
             pb.inc(1);
-            Ok(())
+            Ok(cover)
         })
         .collect();
     pb.finish();
-    for r in written {
-        r?;
-    }
+    let covers = written.into_iter().collect::<Result<Vec<_>>>()?;
     let views = jobs
         .iter()
-        .map(|j| ViewRecord {
+        .zip(&covers)
+        .map(|(j, cover)| ViewRecord {
             file: j.file.clone(),
             x: j.x,
             y: j.y,
             yaw: j.yaw,
             node: [j.node.0, j.node.1],
             direction: j.direction,
-            label: scene_label(map, j.node.0, j.node.1, j.direction),
+            label: view_label(map, j.node.0, j.node.1, j.direction, cover),
+            world: None,
         })
         .collect();
     let labels = LabelsFile { map: map.name, size, views };

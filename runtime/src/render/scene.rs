@@ -10,7 +10,7 @@
 use super::math::{clamp01, exp_neg, mix, scale, v3, Rgb, V3};
 use super::objects::{self, Hit, Object};
 use super::textures;
-use crate::sail::{Floor, Map};
+use crate::sail::{Floor, Item, Map};
 use crate::world::HEADINGS;
 
 /// Cells per map unit (node centre to node centre).
@@ -44,6 +44,8 @@ pub struct Scene {
     /// Per cell: the object whose bounding circle overlaps it.
     cell_obj: Vec<Option<u16>>,
     objects: Vec<Object>,
+    /// Per object: the item it shows.
+    object_items: Vec<Item>,
     /// Per node, per direction (0, 90, 180, 270): the edge leaving that way.
     node_edges: Vec<[Option<u16>; 4]>,
     node_centre: Vec<(f32, f32)>,
@@ -64,6 +66,7 @@ impl Scene {
             cells: vec![Cell::Solid; (w * h) as usize],
             cell_obj: vec![None; (w * h) as usize],
             objects: Vec::new(),
+            object_items: Vec::new(),
             node_edges: vec![[None; 4]; map.nodes.len()],
             node_centre: Vec::new(),
             edge_info: Vec::new(),
@@ -102,6 +105,7 @@ impl Scene {
                     }
                 }
                 s.objects.push(obj);
+                s.object_items.push(n.item);
             }
         }
         s
@@ -127,9 +131,20 @@ impl Scene {
 
     /// Colour seen along the ray o + t d (|d| = 1); `pix` is the angular size of one sample.
     pub fn trace(&self, o: V3, d: V3, pix: f32) -> Rgb {
+        self.trace_hit(o, d, pix).0
+    }
+
+    /// The item kind of object `oi` (an index `trace_hit` returns).
+    pub fn object_item(&self, oi: u16) -> Item {
+        self.object_items[oi as usize]
+    }
+
+    /// Like `trace` (the same colour, bit for bit), and the object the ray hits first, if it
+    /// hits one before the floor, a wall or the sky.
+    pub fn trace_hit(&self, o: V3, d: V3, pix: f32) -> (Rgb, Option<u16>) {
         let (mut cx, mut cz) = (o.x.floor() as i32, o.z.floor() as i32);
         if self.cell(cx, cz) == Cell::Solid {
-            return [0.12, 0.11, 0.10];
+            return ([0.12, 0.11, 0.10], None);
         }
         const INF: f32 = f32::INFINITY;
         let sx: i32 = if d.x > 0.0 { 1 } else { -1 };
@@ -145,13 +160,13 @@ impl Scene {
             let t_end = t_exit.min(t_floor);
             if let Some(oi) = self.cell_obj[(cz * self.w + cx) as usize] {
                 if let Some(hit) = self.objects[oi as usize].hit(o, d, t_enter.max(1e-4), t_end) {
-                    return fog(shade_object(&hit, d), hit.t);
+                    return (fog(shade_object(&hit, d), hit.t), Some(oi));
                 }
             }
             if t_floor <= t_exit {
                 let p = o + d * t_floor;
                 let foot = t_floor * pix / (-d.y).max(0.02);
-                return fog(self.floor(cx, cz, p, foot), t_floor);
+                return (fog(self.floor(cx, cz, p, foot), t_floor), None);
             }
             let prev = self.cell(cx, cz);
             let along_x = tmx < tmz;
@@ -167,13 +182,13 @@ impl Scene {
             if self.cell(cx, cz) == Cell::Solid {
                 let p = o + d * t_enter;
                 if p.y >= WALL_H {
-                    return sky(d);
+                    return (sky(d), None);
                 }
                 let n = if along_x { v3(-sx as f32, 0.0, 0.0) } else { v3(0.0, 0.0, -sz as f32) };
-                return fog(self.wall(prev, p, n, t_enter * pix), t_enter);
+                return (fog(self.wall(prev, p, n, t_enter * pix), t_enter), None);
             }
         }
-        sky(d)
+        (sky(d), None)
     }
 
     fn floor(&self, cx: i32, cz: i32, p: V3, foot: f32) -> Rgb {
