@@ -38,6 +38,9 @@ CONFIGS = {
                           "--modality-dropout", "0.3", "--no-heading"],
     "px-swap-md-nohead-late": ["--kind", "vg", "--features", "perception", *SHIPPED, "--swap", "1",
                                "--modality-dropout", "0.3", "--no-heading", "--late"],
+    # the paper's recipe done honestly: frozen ImageNet EfficientNet-Lite0 features (no named columns: no swap)
+    "lite0-md-nohead": ["--kind", "vg", "--features", "lite0", *SHIPPED, "--feat-dropout", "0.3",
+                        "--modality-dropout", "0.3", "--no-heading"],
 }
 
 
