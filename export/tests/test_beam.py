@@ -44,5 +44,7 @@ def test_cut_at_max_steps():
         return np.log(np.array([[0.2, 0.5, 0.29, 0.01]] * len(poses), dtype=np.float32)), hs, cs
     hy = beam_search(never_stop, WORLD.can_move, WORLD.step, (0, 0, 0), None, None, K=1)
     assert len(hy.actions) == 30 and not hy.finished and all(a == data.LEFT for a in hy.actions)
+    # K = 3: a STOP costs 4.6 nats more than a LEFT, so two better unfinished paths always outrank it; the answer is
+    # the best unfinished hypothesis, cut at 30 actions
     hy = beam_search(never_stop, WORLD.can_move, WORLD.step, (0, 0, 0), None, None, K=3)
-    assert len(hy.actions) == 30 or hy.finished
+    assert len(hy.actions) == 30 and not hy.finished and all(a == data.LEFT for a in hy.actions)
