@@ -15,7 +15,7 @@ fn model(name: &str) -> PathBuf {
 fn eval_reproduces_the_success_export_recorded() {
     let sail = Sail::load(&sail_dir(None)).unwrap();
     for (name, beam) in [("lo-l", 10), ("vg-l", 1)] {
-        let opts = EvalOptions { model: model(name), split: Split::Test, beam, heldout: None, limit: None, draw: None, progress: false };
+        let opts = EvalOptions { model: model(name), split: Split::Test, beam, heldout: None, limit: None, draw: None, progress: false, frames: None, perturb: None };
         let r = eval_model(&sail, &opts).unwrap();
         assert_eq!(r.episodes_run, 535, "{name}: the test half of l has 535 episodes");
         let recorded = r.reference_success.expect("training.json records test success for K = 1 and 10");
@@ -35,7 +35,7 @@ fn draw_writes_a_picture_and_an_attention_page_per_episode() {
     let sail = Sail::load(&sail_dir(None)).unwrap();
     let dir = std::env::temp_dir().join(format!("sailnav-draw-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let opts = EvalOptions { model: model("vg-jelly"), split: Split::Dev, beam: 10, heldout: None, limit: Some(2), draw: Some(dir.clone()), progress: false };
+    let opts = EvalOptions { model: model("vg-jelly"), split: Split::Dev, beam: 10, heldout: None, limit: Some(2), draw: Some(dir.clone()), progress: false, frames: None, perturb: None };
     let r = eval_model(&sail, &opts).unwrap();
     for e in &r.episodes {
         let png = image::open(dir.join(format!("{}-{}.png", e.map, e.id))).unwrap();

@@ -1,5 +1,5 @@
 //! Backbone features of every (node, absolute direction) of a known map, computed once from
-//! the rendered frames: the observation of imagined poses in the beam, and a fast observer for
+//! the rendered frames (or a folder of frames, `observe::MapFrames`): the observation of imagined poses in the beam, and a fast observer for
 //! evaluation (identical to rendering each step, since the renderer is deterministic).
 
 use std::collections::HashMap;
@@ -9,9 +9,9 @@ use std::path::Path;
 use anyhow::{bail, ensure, Context, Result};
 
 use crate::model::Model;
-use crate::observe::{view_directions, Observation, Observer};
+use crate::observe::{view_directions, MapFrameSet, MapFrames, Observation, Observer};
 use crate::sail::Map;
-use crate::world::{Pose, HEADINGS};
+use crate::world::Pose;
 
 const MAGIC: &[u8; 8] = b"SNATLAS1";
 
@@ -31,20 +31,31 @@ impl Atlas {
     pub fn build(model: &mut Model, map: &Map) -> Result<Atlas> {
         let img = model.image().context("a language-only model needs no atlas")?.clone();
         ensure!(img.height == img.width, "the renderer makes square frames; the model wants {}x{}", img.width, img.height);
+        Atlas::from_frames(model, &MapFrames::rendered(map, img.width).read()?)
+    }
+
+    /// Runs the backbone over every node × direction of `frames` (rendered or read from a folder,
+    /// perturbed or not), four at a time.
+    pub fn from_frames(model: &mut Model, frames: &MapFrameSet) -> Result<Atlas> {
+        let img = model.image().context("a language-only model needs no atlas")?.clone();
+        ensure!(
+            img.height == frames.size && img.width == frames.size,
+            "frames of map {} are {}x{}, the model wants {}x{}",
+            frames.map.name,
+            frames.size,
+            frames.size,
+            img.width,
+            img.height
+        );
+        let map = frames.map;
         let f = model.feature_width();
         let n = img.height * img.width * 3;
-        // One frame per node and direction, rendered in parallel; the backbone then takes
-        // them four at a time.
-        let frames: Vec<Vec<u8>> = {
-            use rayon::prelude::*;
-            let jobs: Vec<(usize, u16)> = (0..map.nodes.len()).flat_map(|i| HEADINGS.map(|d| (i, d))).collect();
-            jobs.par_iter().map(|&(i, d)| crate::render::render_node_direction(map, map.nodes[i].x, map.nodes[i].y, d, img.width as u32)).collect()
-        };
+        let all = &frames.frames;
         let mut data = vec![0.0; map.nodes.len() * 4 * f];
         let mut set = vec![0u8; 4 * n];
         for i in 0..map.nodes.len() {
             for d in 0..4 {
-                set[d * n..(d + 1) * n].copy_from_slice(&frames[i * 4 + d]);
+                set[d * n..(d + 1) * n].copy_from_slice(&all[i * 4 + d]);
             }
             model.backbone_features(&set, &mut data[i * 4 * f..(i + 1) * 4 * f])?;
         }

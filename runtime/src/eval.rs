@@ -1,18 +1,26 @@
 //! `runtime eval`: the paper's protocol over a split, with the offline beam (every hypothesis
 //! observes its own pose through the world model), and the Table 1 layout over the six models.
+//!
+//! Observations come from the renderer or from a folder of frames (`--frames`), optionally
+//! with a camera change (`--perturb`), through one path: per map, an atlas is built from the
+//! source's frames of every node and direction, and each episode's observer serves the source's
+//! live frames at the start pose (where the whole route is decoded from: the robot's pose) and
+//! the atlas at every imagined pose (`atlas::LiveWithAtlas`). `robustness` runs every vg model
+//! clean and under each named change.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use serde::Serialize;
 
-use crate::atlas::Atlas;
+use crate::atlas::{Atlas, LiveWithAtlas};
 use crate::beam::World;
 use crate::dataset::gold;
 use crate::model::{Kind, Model};
 use crate::navigator::Navigator;
-use crate::observe::{Observation, Observer};
+use crate::observe::{FrameSource, MapFrameSet, MapFrames, Observation, Observer};
+use crate::perturb::Perturb;
 use crate::sail::{check_map_name, Sail, MAP_NAMES};
 use crate::world::{position_success, split_of, success, Action, Episode, Pose, Split};
 
@@ -40,6 +48,21 @@ pub struct EvalOptions {
     pub limit: Option<usize>,
     pub draw: Option<PathBuf>,
     pub progress: bool,
+    /// Read frames from this folder instead of the renderer: `render`'s layout for the one map
+    /// the split touches, or one subfolder per map (`DIR/grid`, `DIR/jelly`, `DIR/l`; used
+    /// whenever `DIR/<map>` exists, required when the split touches several maps).
+    /// Language-only models ignore it.
+    pub frames: Option<PathBuf>,
+    /// Camera change applied to every frame before the backbone (live and atlas frames).
+    /// Language-only models ignore it.
+    pub perturb: Option<Perturb>,
+}
+
+impl EvalOptions {
+    /// Test half, beam 10, renderer frames, no progress bar.
+    pub fn new(model: PathBuf) -> EvalOptions {
+        EvalOptions { model, split: Split::Test, beam: 10, heldout: None, limit: None, draw: None, progress: false, frames: None, perturb: None }
+    }
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -65,6 +88,10 @@ pub struct EvalReport {
     pub heldout: String,
     pub split: Split,
     pub beam: usize,
+    /// Where the frames came from: "renderer", the folder(s), or "none (language only)".
+    pub observations: String,
+    /// The camera change applied to every frame ("noise (seed 0)"), if any.
+    pub perturb: Option<String>,
     pub episodes_run: usize,
     /// Percent, position and heading.
     pub success: f64,
@@ -123,7 +150,34 @@ fn percentile(sorted: &[Duration], q: f64) -> f64 {
     sorted[i].as_secs_f64() * 1e3
 }
 
+/// The frames folder of `map`: `root/<map>` when that folder exists, else `root` itself when
+/// the split touches only this map.
+pub fn frames_folder(root: &Path, map: &str, maps_touched: usize) -> Result<PathBuf> {
+    let sub = root.join(map);
+    if sub.is_dir() {
+        return Ok(sub);
+    }
+    if maps_touched > 1 {
+        bail!(
+            "the episodes are on {maps_touched} maps: --frames {} needs one subfolder per map ({} is missing)",
+            root.display(),
+            sub.display()
+        );
+    }
+    Ok(root.to_path_buf())
+}
+
 pub fn eval_model(sail: &Sail, opts: &EvalOptions) -> Result<EvalReport> {
+    let bar = if opts.progress { indicatif::ProgressBar::new(0) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} ({eta})").unwrap());
+    let r = eval_model_with(sail, opts, &bar, true);
+    bar.finish_and_clear();
+    r
+}
+
+/// `eval_model`, advancing `bar` by one per episode; with `own_bar` it also sets the bar's
+/// length and message (else the caller does, e.g. one bar over many runs).
+pub fn eval_model_with(sail: &Sail, opts: &EvalOptions, bar: &indicatif::ProgressBar, own_bar: bool) -> Result<EvalReport> {
     let t_start = Instant::now();
     let model = Model::load(&opts.model, opts.beam)?;
     let heldout = match (&opts.heldout, &model.manifest.heldout) {
@@ -136,30 +190,68 @@ pub fn eval_model(sail: &Sail, opts: &EvalOptions) -> Result<EvalReport> {
     }
     let kind = model.kind();
     let name = model.manifest.name.clone();
+    let size = model.image().map(|i| i.width);
     let mut nav = Navigator::new(model)?;
-    // One atlas per map the split touches, built from the renderer's frames.
+    // Per map the split touches: where its frames come from, and the atlas built from them.
+    let touched: Vec<bool> = sail.maps.iter().map(|map| episodes.iter().any(|e| e.map == map.name)).collect();
+    let n_touched = touched.iter().filter(|t| **t).count();
+    let mut frames: Vec<Option<MapFrameSet>> = sail.maps.iter().map(|_| None).collect();
     let mut atlases: Vec<Option<Atlas>> = MAP_NAMES.iter().map(|_| None).collect();
+    let mut folders = Vec::new();
     if kind == Kind::Vg {
+        let img = nav.model.image().context("a visually grounded model has an image spec")?;
+        ensure!(img.height == img.width, "frames are square; {} wants {}x{}", name, img.width, img.height);
+        let size = size.unwrap();
         for (m, map) in sail.maps.iter().enumerate() {
-            if episodes.iter().any(|e| e.map == map.name) {
-                atlases[m] = Some(Atlas::build(&mut nav.model, map)?);
+            if !touched[m] {
+                continue;
             }
+            let source = match &opts.frames {
+                None => FrameSource::Renderer,
+                Some(root) => {
+                    let d = frames_folder(root, map.name, n_touched)?;
+                    folders.push(d.display().to_string());
+                    FrameSource::Folder(d)
+                }
+            };
+            // Every frame of the map is read (and perturbed) once: the atlas and the live
+            // frames are the same bytes.
+            let what = format!("frames of map {} for {name} from {} ({{x}}_{{y}}_{{dir}}.png, {size}x{size})", map.name, source.describe());
+            let f = MapFrames::new(map, source, size, opts.perturb)?.read().context(what)?;
+            atlases[m] = Some(Atlas::from_frames(&mut nav.model, &f).with_context(|| format!("building the atlas of map {} for {name}", map.name))?);
+            frames[m] = Some(f);
         }
     }
+    let observations = match (kind, folders.is_empty()) {
+        (Kind::Lo, _) => "none (language only)".to_string(),
+        (_, true) => "renderer".to_string(),
+        (_, false) => folders.join(", "),
+    };
+    let perturb = if kind == Kind::Vg { opts.perturb.map(|p| p.label()) } else { None };
     if let Some(dir) = &opts.draw {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let bar = if opts.progress { indicatif::ProgressBar::new(episodes.len() as u64) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} ({eta})").unwrap());
-    bar.set_message(format!("eval {name} {:?} beam {}", opts.split, opts.beam));
+    if own_bar {
+        bar.set_length(episodes.len() as u64);
+        bar.set_message(format!("eval {name} {:?} beam {}", opts.split, opts.beam));
+    }
     let mut results = Vec::with_capacity(episodes.len());
     let mut rounds = Vec::new();
     let mut blind = Blind;
     for ep in &episodes {
         let m = MAP_NAMES.iter().position(|n| *n == ep.map).unwrap();
         let map = &sail.maps[m];
+        // The robot's live frames at the start pose; imagined poses from the atlas.
+        let live = match &frames[m] {
+            Some(f) => f.pose(ep.start).with_context(|| format!("episode {} ({}): live frames at {}", ep.id, ep.map, ep.start))?,
+            None => Vec::new(),
+        };
+        let mut robot;
         let observer: &mut dyn Observer = match &mut atlases[m] {
-            Some(a) => a,
+            Some(a) => {
+                robot = LiveWithAtlas { pose: ep.start, frames: &live, atlas: Some(a) };
+                &mut robot
+            }
             None => &mut blind,
         };
         nav.begin(&ep.text, ep.start).with_context(|| format!("episode {} ({})", ep.id, ep.map))?;
@@ -188,15 +280,17 @@ pub fn eval_model(sail: &Sail, opts: &EvalOptions) -> Result<EvalReport> {
         results.push(r);
         bar.inc(1);
     }
-    bar.finish_and_clear();
     rounds.sort();
     let n = results.len().max(1) as f64;
+    let clean = opts.frames.is_none() && opts.perturb.is_none();
     Ok(EvalReport {
         model: name,
         kind: format!("{kind:?}").to_lowercase(),
         heldout: heldout.to_string(),
         split: opts.split,
         beam: opts.beam,
+        observations,
+        perturb,
         episodes_run: results.len(),
         success: 100.0 * results.iter().filter(|r| r.success).count() as f64 / n,
         position_success: 100.0 * results.iter().filter(|r| r.position_success).count() as f64 / n,
@@ -204,13 +298,23 @@ pub fn eval_model(sail: &Sail, opts: &EvalOptions) -> Result<EvalReport> {
         round_p50_ms: percentile(&rounds, 0.5),
         round_p99_ms: percentile(&rounds, 0.99),
         wall_s: t_start.elapsed().as_secs_f64(),
-        reference_success: if opts.limit.is_none() { reference_success(&opts.model, opts.split, opts.beam) } else { None },
+        // export/ evaluated on the renderer's clean frames only.
+        reference_success: if opts.limit.is_none() && (clean || kind == Kind::Lo) { reference_success(&opts.model, opts.split, opts.beam) } else { None },
         episodes: results,
     })
 }
 
-/// The six fold models `models/{lo,vg}-{grid,jelly,l}` on their test halves.
-pub fn eval_all(sail: &Sail, models: &Path, beam: usize, progress: bool) -> Result<Vec<EvalReport>> {
+/// The six fold models `models/{lo,vg}-{grid,jelly,l}` on their test halves. With `frames`,
+/// each vg model reads `frames/<its held-out map>` (one subfolder per map); `perturb` changes
+/// every vg model's frames. Language-only models ignore both.
+pub fn eval_all(sail: &Sail, models: &Path, beam: usize, progress: bool, frames: Option<&Path>, perturb: Option<Perturb>) -> Result<Vec<EvalReport>> {
+    // Check the frames folders before running anything.
+    if let Some(root) = frames {
+        for map in MAP_NAMES {
+            let d = root.join(map);
+            ensure!(d.is_dir(), "--all --frames {} needs one subfolder per map (grid, jelly, l): {} is missing", root.display(), d.display());
+        }
+    }
     let mut out = Vec::new();
     for kind in ["lo", "vg"] {
         for map in MAP_NAMES {
@@ -218,7 +322,8 @@ pub fn eval_all(sail: &Sail, models: &Path, beam: usize, progress: bool) -> Resu
             if !dir.join("manifest.json").exists() {
                 bail!("{} is missing: --all needs the six fold models (train them with export/)", dir.display());
             }
-            let opts = EvalOptions { model: dir, split: Split::Test, beam, heldout: None, limit: None, draw: None, progress };
+            let frames = frames.filter(|_| kind == "vg").map(|root| root.join(map));
+            let opts = EvalOptions { model: dir, split: Split::Test, beam, heldout: None, limit: None, draw: None, progress, frames, perturb };
             out.push(eval_model(sail, &opts)?);
         }
     }

@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use sailnav::eval;
+use sailnav::perturb::{Perturb, Perturbation};
 use sailnav::sail::{sail_dir, Sail};
 use sailnav::world::Split;
 
@@ -61,6 +62,38 @@ enum Job {
         /// Folder holding the fold models (for --all).
         #[arg(long, default_value = "models")]
         models: PathBuf,
+        /// Read frames from this folder (`render`'s layout, the model's image size) instead of
+        /// the renderer; with --all (or a split over several maps) one subfolder per map:
+        /// DIR/grid, DIR/jelly, DIR/l. Language-only models ignore it.
+        #[arg(long)]
+        frames: Option<PathBuf>,
+        /// Camera change on every frame: dark, bright, tint, blur or noise (all of them:
+        /// `runtime robustness`). Language-only models ignore it.
+        #[arg(long)]
+        perturb: Option<String>,
+        /// Seed of --perturb noise.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Every vg-* model under --models on its test half, clean and under each camera change
+    /// (dark, bright, tint, blur, noise): success and the drop from clean.
+    Robustness {
+        #[arg(long, default_value = "models")]
+        models: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        beam: usize,
+        /// Seed of the noise change.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Frames folder with one subfolder per map (DIR/grid, DIR/jelly, DIR/l) instead of
+        /// the renderer.
+        #[arg(long)]
+        frames: Option<PathBuf>,
+        /// Only the first N test episodes per model (a quick look; not the reported figures).
+        #[arg(long)]
+        limit: Option<usize>,
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// Precompute a map's backbone features (every node x direction) for a model.
     Atlas {
@@ -84,8 +117,13 @@ enum Job {
         /// Extra views from random continuous poses along hallways (aug_00000.png, ...).
         #[arg(long, default_value_t = 0)]
         augment: usize,
+        /// Seed of the augmented views and of --perturb noise.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Camera change on every frame written: dark, bright, tint, blur or noise (as
+        /// `eval --perturb` applies it).
+        #[arg(long)]
+        perturb: Option<String>,
     },
     /// Generate seeded SAIL-like worlds and render randomised views of them (PNG, labels.json
     /// in `render`'s schema, worlds.json) for training a backbone on unseen maps.
@@ -291,16 +329,24 @@ fn run(cli: Cli) -> Result<()> {
             print_check(&sail, &gold);
             println!("wrote {}", out.display());
         }
-        Job::Eval { model, split, beam, heldout, limit, json, draw, all, models } => {
-            let sail = Sail::load(&dir)?;
+        Job::Eval { model, split, beam, heldout, limit, json, draw, all, models, frames, perturb, seed } => {
             let split = Split::parse(&split).with_context(|| format!("unknown split {split:?}: use train, dev or test"))?;
+            let perturb = perturb.map(|p| Perturbation::from_arg(&p).map(|k| Perturb::new(k, seed))).transpose()?;
+            let sail = Sail::load(&dir)?;
             let reports = if all {
-                let reports = eval::eval_all(&sail, &models, beam, true)?;
+                let reports = eval::eval_all(&sail, &models, beam, true, frames.as_deref(), perturb)?;
                 print!("{}", eval::table(&reports));
+                if frames.is_some() || perturb.is_some() {
+                    println!("language-only models ignore --frames and --perturb; export/ reported clean renderer frames only");
+                }
                 reports
             } else {
-                let opts = eval::EvalOptions { model, split, beam, heldout, limit, draw, progress: true };
+                let opts = eval::EvalOptions { model, split, beam, heldout, limit, draw, progress: true, frames, perturb };
                 let r = eval::eval_model(&sail, &opts)?;
+                println!("observations: {}{}", r.observations, r.perturb.as_ref().map_or(String::new(), |p| format!(", perturbed: {p}")));
+                if r.kind == "lo" && (opts.frames.is_some() || opts.perturb.is_some()) {
+                    println!("{} is language-only: --frames and --perturb do not affect it", r.model);
+                }
                 println!(
                     "{} on {} {:?} ({} episodes, beam {}): success {:.2} %, position only {:.2} %; round p50 {:.2} ms, p99 {:.2} ms; {:.1} s",
                     r.model, r.heldout, r.split, r.episodes_run, r.beam, r.success, r.position_success, r.round_p50_ms, r.round_p99_ms, r.wall_s
@@ -327,10 +373,26 @@ fn run(cli: Cli) -> Result<()> {
             atlas.save(&out)?;
             println!("wrote {} ({} nodes x 4 directions x {} features)", out.display(), map.nodes.len(), atlas.feature);
         }
-        Job::Render { map, out, size, augment, seed } => {
+        Job::Render { map, out, size, augment, seed, perturb } => {
+            let perturb = perturb.map(|p| Perturbation::from_arg(&p).map(|k| Perturb::new(k, seed))).transpose()?;
             let map = sailnav::sail::load_map(&dir, &map)?;
-            let n = sailnav::render::render_map_job(&map, &out, size, augment, seed)?;
-            println!("wrote {n} frames of {} at {size}x{size} and labels.json to {}", map.name, out.display());
+            let n = sailnav::render::render_map_job_with(&map, &out, size, augment, seed, perturb)?;
+            let how = perturb.map_or(String::new(), |p| format!(", perturbed: {}", p.label()));
+            println!("wrote {n} frames of {} at {size}x{size}{how} and labels.json to {}", map.name, out.display());
+        }
+        Job::Robustness { models, beam, seed, frames, limit, json } => {
+            let sail = Sail::load(&dir)?;
+            let o = sailnav::robustness::RobustnessOptions { models, beam, seed, frames, limit, progress: true };
+            let r = sailnav::robustness::robustness(&sail, &o)?;
+            print!("{}", sailnav::robustness::table(&r));
+            if limit.is_some() {
+                println!("(--limit {}: first episodes only)", limit.unwrap());
+            }
+            println!("{:.1} s", r.wall_s);
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_vec_pretty(&r)?).with_context(|| format!("cannot write {}", path.display()))?;
+                println!("wrote {}", path.display());
+            }
         }
         Job::Worlds { seed, count, views, size, out } => {
             let o = sailnav::worlds::WorldsOptions { seed, count, views, size, out };
@@ -374,7 +436,7 @@ fn run(cli: Cli) -> Result<()> {
             );
             if compare {
                 let sail = Sail::load(&dir)?;
-                let opts = eval::EvalOptions { model, split, beam: r.beam, heldout, limit, draw: None, progress: true };
+                let opts = eval::EvalOptions { model, split, beam: r.beam, heldout, limit, draw: None, progress: true, frames: None, perturb: None };
                 let e = eval::eval_model(&sail, &opts)?;
                 let diff = sailnav::drive::differences(&r, &e);
                 println!("eval (offline beam) {} on {} {:?} ({} episodes, beam {}): success {:.2} %, position only {:.2} %", e.model, e.heldout, e.split, e.episodes_run, e.beam, e.success, e.position_success);

@@ -5,8 +5,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
+use crate::perturb::Perturb;
 use crate::sail::Map;
-use crate::world::Pose;
+use crate::world::{Pose, HEADINGS};
 
 pub enum Observation<'a> {
     /// 4 × H × W × 3 bytes.
@@ -90,5 +91,108 @@ pub struct Live {
 impl Observer for Live {
     fn observe(&mut self, _pose: Pose) -> Result<Observation<'_>> {
         Ok(Observation::Frames(&self.frames))
+    }
+}
+
+/// Where the frames of a known map's nodes come from.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum FrameSource {
+    /// The renderer (`render::render_node_direction`).
+    Renderer,
+    /// A folder in `runtime render`'s layout: `{x}_{y}_{dir}.png` for every node and absolute
+    /// direction 0, 90, 180, 270, at the model's image size.
+    Folder(PathBuf),
+}
+
+impl FrameSource {
+    /// "renderer" or the folder.
+    pub fn describe(&self) -> String {
+        match self {
+            FrameSource::Renderer => "renderer".to_string(),
+            FrameSource::Folder(d) => d.display().to_string(),
+        }
+    }
+}
+
+/// The frames of every (node, absolute direction) of one map, from a source, optionally with a
+/// camera change applied (after reading, before anything else sees them). What eval's atlas
+/// is built from and what its live frames are read from.
+pub struct MapFrames<'a> {
+    pub map: &'a Map,
+    pub source: FrameSource,
+    /// Frames are `size` × `size` × 3.
+    pub size: usize,
+    pub perturb: Option<Perturb>,
+}
+
+impl<'a> MapFrames<'a> {
+    /// Checks that a folder source exists (each file is checked when read).
+    pub fn new(map: &'a Map, source: FrameSource, size: usize, perturb: Option<Perturb>) -> Result<MapFrames<'a>> {
+        if let FrameSource::Folder(d) = &source {
+            if !d.is_dir() {
+                bail!(
+                    "frames folder {} for map {} does not exist (write one with `runtime render --map {} --size {size} --out {}`)",
+                    d.display(),
+                    map.name,
+                    map.name,
+                    d.display()
+                );
+            }
+        }
+        Ok(MapFrames { map, source, size, perturb })
+    }
+
+    /// The rendered frames, unchanged.
+    pub fn rendered(map: &'a Map, size: usize) -> MapFrames<'a> {
+        MapFrames { map, source: FrameSource::Renderer, size, perturb: None }
+    }
+
+    /// The view from node (x, y) in absolute direction `dir`: RGB bytes, size × size × 3.
+    pub fn frame(&self, x: i32, y: i32, dir: u16) -> Result<Vec<u8>> {
+        let mut rgb = match &self.source {
+            FrameSource::Renderer => crate::render::render_node_direction(self.map, x, y, dir, self.size as u32),
+            FrameSource::Folder(d) => read_png(&d.join(format!("{x}_{y}_{dir}.png")), self.size, self.size)?,
+        };
+        if let Some(p) = &self.perturb {
+            p.apply_node(&mut rgb, self.size as u32, self.map.name, x, y, dir);
+        }
+        Ok(rgb)
+    }
+
+    /// Every node (map order) × absolute direction (0, 90, 180, 270), read in parallel, once.
+    /// The first missing or malformed file in that order is the error.
+    pub fn read(&self) -> Result<MapFrameSet<'a>> {
+        use rayon::prelude::*;
+        let jobs: Vec<(i32, i32, u16)> = self.map.nodes.iter().flat_map(|n| HEADINGS.map(|d| (n.x, n.y, d))).collect();
+        let frames: Vec<Result<Vec<u8>>> = jobs.par_iter().map(|&(x, y, d)| self.frame(x, y, d)).collect();
+        let frames = frames.into_iter().collect::<Result<Vec<_>>>()?;
+        let index = self.map.nodes.iter().enumerate().map(|(i, n)| ((n.x, n.y), i)).collect();
+        Ok(MapFrameSet { map: self.map, size: self.size, frames, index })
+    }
+}
+
+/// Every (node, absolute direction) frame of a map, read once (`MapFrames::read`).
+pub struct MapFrameSet<'a> {
+    pub map: &'a Map,
+    pub size: usize,
+    /// Node-major (map order), then directions 0, 90, 180, 270.
+    pub frames: Vec<Vec<u8>>,
+    index: std::collections::HashMap<(i32, i32), usize>,
+}
+
+impl MapFrameSet<'_> {
+    /// The view from node (x, y) in absolute direction `dir` (a multiple of 90).
+    pub fn view(&self, x: i32, y: i32, dir: u16) -> Option<&[u8]> {
+        let i = *self.index.get(&(x, y))?;
+        self.frames.get(i * 4 + (dir / 90) as usize).map(Vec::as_slice)
+    }
+
+    /// The four views of a pose in observation order (FRONT, LEFT, BACK, RIGHT), concatenated.
+    pub fn pose(&self, pose: Pose) -> Result<Vec<u8>> {
+        let mut out = Vec::with_capacity(4 * self.size * self.size * 3);
+        for dir in view_directions(pose.heading) {
+            out.extend_from_slice(self.view(pose.x, pose.y, dir).with_context(|| format!("pose {pose} is not a node of map {}", self.map.name))?);
+        }
+        Ok(out)
     }
 }

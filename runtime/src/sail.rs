@@ -4,7 +4,6 @@
 //! into the project.
 
 use std::collections::HashMap;
-use std::fmt;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
@@ -49,10 +48,12 @@ pub fn check_map_name(name: &str) -> Result<&'static str, SailError> {
     MAP_NAMES.iter().copied().find(|m| *m == name.to_ascii_lowercase()).ok_or_else(|| SailError::UnknownMap(name.to_string()))
 }
 
+/// A closed set of names: `ALL`, `name`, `parse`, `index`, `Display` and lowercase serde names.
+/// Also used outside this module (`perturb::Perturbation`).
 macro_rules! named_enum {
     ($(#[$m:meta])* $name:ident { $($var:ident = $s:literal),* $(,)? }) => {
         $(#[$m])*
-        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, ::serde::Serialize)]
         #[serde(rename_all = "lowercase")]
         pub enum $name { $($var),* }
         impl $name {
@@ -61,11 +62,12 @@ macro_rules! named_enum {
             pub fn parse(s: &str) -> Option<$name> { match s { $($s => Some($name::$var),)* _ => None } }
             pub fn index(self) -> usize { self as usize }
         }
-        impl fmt::Display for $name {
-            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result { f.write_str(self.name()) }
+        impl ::std::fmt::Display for $name {
+            fn fmt(&self, f: &mut ::std::fmt::Formatter<'_>) -> ::std::fmt::Result { f.write_str(self.name()) }
         }
     };
 }
+pub(crate) use named_enum;
 
 named_enum!(
     /// What stands at a node. `Empty` is the XML's `item=""`.

@@ -356,7 +356,7 @@ fn write_worlds(o: &WorldsOptions, out: &Path) -> Result<WorldsReport> {
     pb.finish();
     let views = records.into_iter().collect::<Result<Vec<_>>>()?;
     let frames = views.len();
-    let labels = LabelsFile { map: NAME, size: o.size, views };
+    let labels = LabelsFile { map: NAME, size: o.size, perturb: None, views };
     let p = out.join("labels.json");
     std::fs::write(&p, serde_json::to_vec_pretty(&labels)?).with_context(|| format!("cannot write {}", p.display()))?;
     Ok(WorldsReport {

@@ -25,6 +25,7 @@ pub use label::{scene_label, snap_direction, view_label, ItemCoverage, SceneLabe
 pub use photometric::Photometric;
 pub use scene::{Scene, EYE_H, K as CELLS_PER_SEGMENT, WALL_H};
 
+use crate::perturb::Perturb;
 use crate::sail::Map;
 use crate::world::{Pose, HEADINGS};
 use math::{sincos_deg, v3, Rng};
@@ -151,6 +152,9 @@ pub(crate) struct ViewRecord {
 pub(crate) struct LabelsFile<'a> {
     pub map: &'a str,
     pub size: u32,
+    /// The camera change applied to the frames (`render --perturb`); labels are the scene's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub perturb: Option<String>,
     pub views: Vec<ViewRecord>,
 }
 
@@ -161,6 +165,8 @@ struct ViewJob {
     yaw: f32,
     node: (i32, i32),
     direction: u16,
+    /// Index of an augmented view (None: the node's own view).
+    aug: Option<usize>,
 }
 
 /// Every node × the four absolute directions, in map order, then directions 0, 90, 180, 270.
@@ -168,7 +174,7 @@ fn node_jobs(map: &Map) -> Vec<ViewJob> {
     let mut jobs = Vec::new();
     for n in &map.nodes {
         for &d in &HEADINGS {
-            jobs.push(ViewJob { file: format!("{}_{}_{}.png", n.x, n.y, d), x: n.x as f32, y: n.y as f32, yaw: d as f32, node: (n.x, n.y), direction: d });
+            jobs.push(ViewJob { file: format!("{}_{}_{}.png", n.x, n.y, d), x: n.x as f32, y: n.y as f32, yaw: d as f32, node: (n.x, n.y), direction: d, aug: None });
         }
     }
     jobs
@@ -206,7 +212,7 @@ fn augment_jobs(map: &Map, count: usize, seed: u64) -> Vec<ViewJob> {
             node = (n.x, n.y);
         }
         let yaw = (dir as f64 + yaw_off).rem_euclid(360.0);
-        jobs.push(ViewJob { file: format!("aug_{i:05}.png"), x: x as f32, y: y as f32, yaw: yaw as f32, node, direction: dir });
+        jobs.push(ViewJob { file: format!("aug_{i:05}.png"), x: x as f32, y: y as f32, yaw: yaw as f32, node, direction: dir, aug: Some(i) });
     }
     jobs
 }
@@ -221,6 +227,13 @@ pub(crate) fn progress(n: usize, what: &str) -> ProgressBar {
 /// Writes `{x}_{y}_{dir}.png` for every node and absolute direction (and `aug_{k:05}.png` for
 /// `augment` seeded random views) plus `labels.json` into `out`. Returns the number of frames.
 pub fn render_map_job(map: &Map, out: &Path, size: u32, augment: usize, seed: u64) -> Result<usize> {
+    render_map_job_with(map, out, size, augment, seed, None)
+}
+
+/// `render_map_job` with a camera change applied to every frame written (`render --perturb`;
+/// its noise seeded by `perturb.seed`), exactly as `eval --perturb` applies it: evaluating the
+/// folder with `eval --frames` equals `eval --perturb`.
+pub fn render_map_job_with(map: &Map, out: &Path, size: u32, augment: usize, seed: u64, perturb: Option<Perturb>) -> Result<usize> {
     anyhow::ensure!(size > 0 && size <= 4096, "--size must be between 1 and 4096, not {size}");
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let scene = Scene::new(map);
@@ -230,8 +243,14 @@ pub fn render_map_job(map: &Map, out: &Path, size: u32, augment: usize, seed: u6
     let written: Vec<Result<ItemCoverage>> = jobs
         .par_iter()
         .map(|j| {
-            let (rgb, mut cover) = scene.render_with_items(j.x, j.y, j.yaw, size);
+            let (mut rgb, mut cover) = scene.render_with_items(j.x, j.y, j.yaw, size);
             cover.mask = Vec::new(); // only the counts go into the labels
+            if let Some(p) = &perturb {
+                match j.aug {
+                    None => p.apply_node(&mut rgb, size, map.name, j.node.0, j.node.1, j.direction),
+                    Some(k) => p.apply(&mut rgb, size, crate::perturb::aug_frame_key(map.name, k)),
+                }
+            }
             let img = image::RgbImage::from_raw(size, size, rgb).expect("frame has size × size × 3 bytes");
             let p = out.join(&j.file);
             img.save_with_format(&p, image::ImageFormat::Png).with_context(|| format!("cannot write {}", p.display()))?;
@@ -255,7 +274,7 @@ pub fn render_map_job(map: &Map, out: &Path, size: u32, augment: usize, seed: u6
             world: None,
         })
         .collect();
-    let labels = LabelsFile { map: map.name, size, views };
+    let labels = LabelsFile { map: map.name, size, perturb: perturb.map(|p| p.label()), views };
     let p = out.join("labels.json");
     std::fs::write(&p, serde_json::to_vec_pretty(&labels)?).with_context(|| format!("cannot write {}", p.display()))?;
     Ok(jobs.len())

@@ -16,6 +16,9 @@ pub struct Photometric {
     pub contrast: f32,
     /// Per-channel gain (colour cast).
     pub tint: [f32; 3],
+    /// Added to every channel after the gains, on the 0–255 scale (an exposure offset; 0 in
+    /// `random`).
+    pub offset: f32,
     /// Gaussian blur, σ in pixels (0: none).
     pub blur_sigma: f32,
     /// Gaussian sensor noise, σ on the 0–255 scale (0: none).
@@ -36,7 +39,7 @@ pub const NOISE_SHARE: f64 = 0.85;
 pub const NOISE_SIGMA: (f64, f64) = (1.0, 12.0);
 
 impl Photometric {
-    pub const IDENTITY: Photometric = Photometric { brightness: 1.0, contrast: 1.0, tint: [1.0; 3], blur_sigma: 0.0, noise_sigma: 0.0, noise_seed: 0 };
+    pub const IDENTITY: Photometric = Photometric { brightness: 1.0, contrast: 1.0, tint: [1.0; 3], offset: 0.0, blur_sigma: 0.0, noise_sigma: 0.0, noise_seed: 0 };
 
     /// Parameters drawn from `seed` within the ranges above.
     pub fn random(seed: u64) -> Photometric {
@@ -53,6 +56,7 @@ impl Photometric {
             brightness,
             contrast,
             tint,
+            offset: 0.0,
             blur_sigma: if blur { blur_sigma } else { 0.0 },
             noise_sigma: if noisy { noise_sigma } else { 0.0 },
             noise_seed,
@@ -61,7 +65,7 @@ impl Photometric {
 
     /// Applies, in place, to an RGB frame of `size` × `size` (row-major, 3 bytes a pixel): blur
     /// (the optics), then contrast about mid-grey, brightness and tint (exposure, light colour),
-    /// then sensor noise, rounded and clamped to 0..=255.
+    /// the offset, then sensor noise, rounded and clamped to 0..=255.
     pub fn apply(&self, rgb: &mut [u8], size: u32) {
         let size = size as usize;
         assert_eq!(rgb.len(), size * size * 3, "frame is not {size} × {size} × 3 bytes");
@@ -72,7 +76,7 @@ impl Photometric {
         let gain = self.tint.map(|t| self.brightness * t);
         let mut rng = Rng::new(self.noise_seed);
         for (k, x) in v.iter_mut().enumerate() {
-            let mut c = ((*x - 127.5) * self.contrast + 127.5) * gain[k % 3];
+            let mut c = ((*x - 127.5) * self.contrast + 127.5) * gain[k % 3] + self.offset;
             if self.noise_sigma > 0.0 {
                 c += gauss(&mut rng) * self.noise_sigma;
             }

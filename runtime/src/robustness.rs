@@ -1,0 +1,221 @@
+//! `runtime robustness`: every visually grounded model under `models/` (each `vg-*` folder) on
+//! its test half, clean and under each named camera change (`perturb::Perturbation`), with the
+//! drop from clean in points.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+
+use crate::eval::{eval_model_with, split_episodes, EvalOptions, EvalReport};
+use crate::model::{Kind, Manifest};
+use crate::perturb::{Perturb, Perturbation};
+use crate::sail::{check_map_name, Sail};
+use crate::world::Split;
+
+#[derive(Clone, Debug)]
+pub struct RobustnessOptions {
+    /// Folder holding the models (every `vg-*` subfolder is run).
+    pub models: PathBuf,
+    pub beam: usize,
+    /// Seed of the `noise` change.
+    pub seed: u64,
+    /// Frames folder with one subfolder per map (`DIR/grid`, ...) instead of the renderer.
+    pub frames: Option<PathBuf>,
+    /// Only the first N test episodes of each model (for tests; reported figures use all).
+    pub limit: Option<usize>,
+    pub progress: bool,
+}
+
+impl RobustnessOptions {
+    pub fn new(models: PathBuf) -> RobustnessOptions {
+        RobustnessOptions { models, beam: 10, seed: 0, frames: None, limit: None, progress: false }
+    }
+}
+
+/// One model under one condition.
+#[derive(Clone, Debug, Serialize)]
+pub struct Condition {
+    /// "clean" or the change's name.
+    pub change: String,
+    pub description: String,
+    /// Percent, position and heading.
+    pub success: f64,
+    /// Percent, position only.
+    pub position_success: f64,
+    /// Clean success minus this one, in points (0 for clean).
+    pub drop: f64,
+    /// Episodes whose action sequence differs from the clean run's.
+    pub actions_changed: usize,
+    /// Episodes that succeed clean and fail here, and the reverse.
+    pub lost: usize,
+    pub gained: usize,
+    pub wall_s: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ModelRobustness {
+    pub model: String,
+    pub folder: String,
+    pub heldout: String,
+    pub episodes: usize,
+    /// Clean first, then `Perturbation::ALL` in order.
+    pub conditions: Vec<Condition>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct RobustnessReport {
+    pub split: Split,
+    pub beam: usize,
+    pub noise_seed: u64,
+    /// "renderer" or the frames folder.
+    pub observations: String,
+    pub models: Vec<ModelRobustness>,
+    /// `vg-*` folders without a manifest.json, not run.
+    pub skipped: Vec<String>,
+    pub wall_s: f64,
+}
+
+/// Every `vg-*` folder under `models` with a manifest, sorted by name; folders without one are
+/// returned second. A `vg-*` manifest of another kind is an error.
+pub fn vg_models(models: &Path) -> Result<(Vec<PathBuf>, Vec<PathBuf>)> {
+    let entries = std::fs::read_dir(models).with_context(|| format!("cannot read models folder {}", models.display()))?;
+    let mut dirs: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.is_dir() && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("vg-")))
+        .collect();
+    dirs.sort();
+    let (with, without): (Vec<PathBuf>, Vec<PathBuf>) = dirs.into_iter().partition(|d| d.join("manifest.json").exists());
+    for d in &with {
+        let m = Manifest::load(d)?;
+        if m.kind != Kind::Vg {
+            bail!("{} is named vg-* but its manifest says kind {:?}", d.display(), m.kind);
+        }
+    }
+    if with.is_empty() {
+        bail!("no vg-* model folder with a manifest.json under {}", models.display());
+    }
+    Ok((with, without))
+}
+
+fn condition(change: String, description: String, r: &EvalReport, clean: Option<&EvalReport>, wall_s: f64) -> Condition {
+    let (mut changed, mut lost, mut gained) = (0, 0, 0);
+    if let Some(c) = clean {
+        for (a, b) in c.episodes.iter().zip(&r.episodes) {
+            changed += (a.actions != b.actions) as usize;
+            lost += (a.success && !b.success) as usize;
+            gained += (!a.success && b.success) as usize;
+        }
+    }
+    Condition {
+        change,
+        description,
+        success: r.success,
+        position_success: r.position_success,
+        drop: clean.map_or(0.0, |c| c.success - r.success),
+        actions_changed: changed,
+        lost,
+        gained,
+        wall_s,
+    }
+}
+
+/// Runs every vg model clean and under each change, one progress bar over all runs.
+pub fn robustness(sail: &Sail, o: &RobustnessOptions) -> Result<RobustnessReport> {
+    let t0 = Instant::now();
+    let (dirs, skipped) = vg_models(&o.models)?;
+    // The bar's length: every model's test half, six times.
+    let mut total = 0;
+    let mut heldouts = Vec::new();
+    for d in &dirs {
+        let m = Manifest::load(d)?;
+        let h = m.heldout.as_deref().with_context(|| format!("{} names no held-out map", d.display()))?;
+        let h = check_map_name(h)?;
+        let n = split_episodes(sail, h, Split::Test)?.len();
+        total += o.limit.map_or(n, |l| l.min(n));
+        heldouts.push(h);
+    }
+    let runs = 1 + Perturbation::ALL.len();
+    let bar = if o.progress { indicatif::ProgressBar::new((total * runs) as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(indicatif::ProgressStyle::with_template("{msg:<28} [{bar:40}] {pos}/{len} ({elapsed_precise}, eta {eta})").unwrap());
+    let mut models = Vec::new();
+    for (d, heldout) in dirs.iter().zip(heldouts) {
+        let frames = match &o.frames {
+            Some(root) => {
+                let f = root.join(heldout);
+                if !f.is_dir() {
+                    bail!("--frames {} needs one subfolder per map: {} (for {}) is missing", root.display(), f.display(), d.display());
+                }
+                Some(f)
+            }
+            None => None,
+        };
+        let name = d.file_name().unwrap().to_string_lossy().to_string();
+        let mut opts = EvalOptions::new(d.clone());
+        opts.beam = o.beam;
+        opts.limit = o.limit;
+        opts.frames = frames;
+        bar.set_message(format!("{name} clean"));
+        let t = Instant::now();
+        let clean = eval_model_with(sail, &opts, &bar, false)?;
+        let mut conditions = vec![condition("clean".into(), "unchanged frames".into(), &clean, None, t.elapsed().as_secs_f64())];
+        for &kind in Perturbation::ALL {
+            bar.set_message(format!("{name} {kind}"));
+            opts.perturb = Some(Perturb::new(kind, o.seed));
+            let t = Instant::now();
+            let r = eval_model_with(sail, &opts, &bar, false).with_context(|| format!("{name} under {kind}"))?;
+            conditions.push(condition(kind.name().into(), kind.describe().into(), &r, Some(&clean), t.elapsed().as_secs_f64()));
+        }
+        models.push(ModelRobustness { model: clean.model.clone(), folder: d.display().to_string(), heldout: clean.heldout.clone(), episodes: clean.episodes_run, conditions });
+    }
+    bar.finish_and_clear();
+    Ok(RobustnessReport {
+        split: Split::Test,
+        beam: o.beam,
+        noise_seed: o.seed,
+        observations: o.frames.as_ref().map_or("renderer".to_string(), |f| f.display().to_string()),
+        models,
+        skipped: skipped.iter().map(|d| d.display().to_string()).collect(),
+        wall_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// Model × change: success in %, and under each change the drop from clean in points.
+pub fn table(r: &RobustnessReport) -> String {
+    let mut s = String::new();
+    let names: Vec<&str> = std::iter::once("clean").chain(Perturbation::ALL.iter().map(|p| p.name())).collect();
+    s.push_str(&format!("test success %, beam {} ({}; noise seed {}); in parentheses the change from clean in points (negative: a drop)\n", r.beam, r.observations, r.noise_seed));
+    s.push_str(&format!("{:<12} {:>5} {:>6}", "model", "held", "n"));
+    for n in &names {
+        s.push_str(&format!(" {n:>15}"));
+    }
+    s.push('\n');
+    let cell = |c: &Condition| if c.change == "clean" { format!("{:.2}", c.success) } else { format!("{:.2} ({:+.2})", c.success, -c.drop) };
+    for m in &r.models {
+        s.push_str(&format!("{:<12} {:>5} {:>6}", m.model, m.heldout, m.episodes));
+        for c in &m.conditions {
+            s.push_str(&format!(" {:>15}", cell(c)));
+        }
+        s.push('\n');
+    }
+    if r.models.len() > 1 {
+        s.push_str(&format!("{:<12} {:>5} {:>6}", "average", "", ""));
+        for (k, _) in names.iter().enumerate() {
+            let avg = |f: fn(&Condition) -> f64| r.models.iter().map(|m| f(&m.conditions[k])).sum::<f64>() / r.models.len() as f64;
+            let (succ, drop) = (avg(|c| c.success), avg(|c| c.drop));
+            s.push_str(&format!(" {:>15}", if k == 0 { format!("{succ:.2}") } else { format!("{succ:.2} ({:+.2})", -drop) }));
+        }
+        s.push('\n');
+    }
+    s.push_str("episodes whose actions change from clean (lost / gained successes):\n");
+    for m in &r.models {
+        let parts: Vec<String> = m.conditions[1..].iter().map(|c| format!("{} {} ({}/{})", c.change, c.actions_changed, c.lost, c.gained)).collect();
+        s.push_str(&format!("  {:<10} {}\n", m.model, parts.join(", ")));
+    }
+    for d in &r.skipped {
+        s.push_str(&format!("skipped {d}: no manifest.json\n"));
+    }
+    s
+}
