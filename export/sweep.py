@@ -2,6 +2,7 @@
 
 python -m export.sweep run oracle-swap-md oracle-nohead      # runs what is missing, resumes what was cut off
 python -m export.sweep table                                  # mean and spread per configuration from runs.jsonl
+python -m export.sweep ship px-swap-md-nohead --as vg         # best-on-dev seed per fold -> models/vg-<fold>
 
 Each run trains into build/runs/<config>-<fold>-s<seed>/ (train.log, last.pt, best.pt, results.json); a finished
 run appends one line to export/runs.jsonl (committed: the record of every run tried, winners and losers).
@@ -130,15 +131,43 @@ def table():
     return "\n".join(lines)
 
 
+def ship(config, prefix, models=data.ROOT / "models"):
+    """Exports, per fold, the seed of `config` with the best dev beam success (never test) to models/<prefix>-<fold>."""
+    from .export import export_checkpoint
+    done = recorded()
+    for fold in data.MAPS:
+        runs = [r for (c, f, _), r in done.items() if c == config and f == fold]
+        if not runs:
+            raise SystemExit(f"no recorded run of {config} on {fold}: run it first")
+        best = max(runs, key=lambda r: (r["dev_beam"], -r["seed"]))
+        ck = run_dir(config, fold, best["seed"]) / "final.pt"
+        if not ck.exists():
+            raise SystemExit(f"{ck} is missing (oracle runs are never shipped)")
+        import torch
+        c = torch.load(ck, map_location="cpu", weights_only=False)
+        c["name"] = f"{prefix}-{fold}"
+        c["training"]["name"] = c["name"]
+        c["training"]["selection"] += (f"; seed {best['seed']} of seeds {sorted(r['seed'] for r in runs)} by dev beam "
+                                       f"success (configuration {config}, export/sweep.py)")
+        torch.save(c, ck.with_name("ship.pt"))
+        out = Path(models) / f"{prefix}-{fold}"
+        diffs = export_checkpoint(ck.with_name("ship.pt"), out)
+        print(f"{out}: seed {best['seed']} (dev beam {best['dev_beam']:.4f}), parity {diffs}", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["run", "table"])
+    ap.add_argument("what", choices=["run", "table", "ship"])
     ap.add_argument("configs", nargs="*")
     ap.add_argument("--folds", nargs="+", default=data.MAPS, choices=data.MAPS)
     ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
     ap.add_argument("--parallel", type=int, default=2)
+    ap.add_argument("--as", dest="prefix", default="vg", help="ship: model folder prefix (models/<prefix>-<fold>)")
     a = ap.parse_args()
-    if a.what == "run":
+    if a.what == "ship":
+        for c in a.configs:
+            ship(c, a.prefix)
+    elif a.what == "run":
         run(a.configs, a.folds, a.seeds, a.parallel)
     else:
         print(table())

@@ -64,7 +64,11 @@ fn check_common(v: &Value, positive_stages: &[&str]) {
             assert!(p50 > 0.0, "{s}: p50 is {p50}");
         }
     }
-    assert!(num(v, "stages.total.p50_ms") >= num(v, "stages.backbone.p50_ms").min(num(v, "stages.total.p50_ms")));
+    // every step's total includes its backbone time, so every quantile of the total is at least the backbone's
+    for q in ["p50_ms", "p99_ms", "max_ms"] {
+        let (total, backbone) = (num(v, &format!("stages.total.{q}")), num(v, &format!("stages.backbone.{q}")));
+        assert!(total >= backbone, "total {q} {total} < backbone {q} {backbone}");
+    }
     assert!(num(v, "steps_per_s") > 0.0);
     assert!(num(v, "peak_rss_mib") > 1.0);
     assert!(num(v, "machine.cores") >= 1.0);

@@ -422,15 +422,10 @@ fn bad_instructions_are_rejected_in_the_response() {
 
 #[test]
 fn vg_daemon_with_atlas_drives_the_sim() {
-    // Visually grounded: frames through the backbone, atlas for imagined poses. Runs on
-    // whichever vg fold model exists (they are trained separately); says so when none does.
-    let Some((model, map)) = ["jelly", "grid", "l"].iter().find_map(|m| {
-        let p = format!("models/vg-{m}");
-        root().join(&p).join("manifest.json").exists().then(|| (p, m.to_string()))
-    }) else {
-        eprintln!("vg_daemon_with_atlas_drives_the_sim: no models/vg-* yet; skipped");
-        return;
-    };
+    // Visually grounded: frames through the backbone, atlas for imagined poses (models/vg-jelly
+    // is committed; its absence is a failure, not a skip).
+    let (model, map) = ("models/vg-jelly".to_string(), "jelly".to_string());
+    assert!(root().join(&model).join("manifest.json").exists(), "{model} is missing");
     let size = sailnav::model::Manifest::load(&root().join(&model)).unwrap().image.unwrap().height.to_string();
     let r = robot("vg");
     let op = operator(&r);
