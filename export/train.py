@@ -494,6 +494,14 @@ def normalise(imgs, mean, std):
     return np.ascontiguousarray(x.transpose(0, 3, 1, 2))
 
 
+def node_table(world, lab, feats):
+    """Per-frame features of a map's node frames (`runtime render` order in lab) -> [n_nodes, 4 directions, F]."""
+    t = np.zeros((len(world.nodes), 4, feats.shape[1]), np.float32)
+    for v, fv in zip(lab["views"], feats):
+        t[world.node_index[tuple(v["node"])], v["direction"] // 90] = fv
+    return t
+
+
 def pretrain_backbone(heldout, augment=1500, epochs=20, seed=0, batch=64):
     """Multi-head scene-label classification on node + augmented frames of the two training maps only."""
     set_seed(seed)
@@ -554,12 +562,7 @@ def pretrain_backbone(heldout, augment=1500, epochs=20, seed=0, batch=64):
     for m in data.MAPS:
         x, _, lab = load_frames(data.ensure_frames(m))
         with torch.no_grad():
-            f = net(torch.from_numpy(normalise(x, mean, std))).numpy()
-        w = worlds[m]
-        t = np.zeros((len(w.nodes), 4, f.shape[1]), np.float32)
-        for v, fv in zip(lab["views"], f):
-            t[w.node_index[tuple(v["node"])], v["direction"] // 90] = fv
-        table[m] = t
+            table[m] = node_table(worlds[m], lab, net(torch.from_numpy(normalise(x, mean, std))).numpy())
     np.savez(TRAIN_DIR / f"features-{heldout}.npz", **table)
     return record
 
@@ -626,12 +629,7 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
         x, y, lab = load_frames(data.ensure_frames(m), PERCEPTION_HEADS)
         sail[m] = recognition(net, x, y, PERCEPTION_HEADS, mean, std)
         with torch.no_grad():
-            f = net(torch.from_numpy(normalise(x, mean, std))).numpy()
-        w = worlds[m]
-        t = np.zeros((len(w.nodes), 4, f.shape[1]), np.float32)
-        for v, fv in zip(lab["views"], f):
-            t[w.node_index[tuple(v["node"])], v["direction"] // 90] = fv
-        table[m] = t
+            table[m] = node_table(worlds[m], lab, net(torch.from_numpy(normalise(x, mean, std))).numpy())
     np.savez(TRAIN_DIR / "perception-features.npz", **table)
     image = {"height": 64, "width": 64, "layout": "NCHW", "scale": 1.0 / 255.0, "mean": mean, "std": std}
     record = {"arch": "perception", "heads": PERCEPTION_HEADS, "head_sizes": sizes, "worlds": str(d.name),

@@ -17,7 +17,7 @@ use serde::Serialize;
 
 use crate::dataset::WorldFile;
 use crate::render::math::Rng;
-use crate::render::{progress, view_label, ItemCoverage, LabelsFile, Photometric, Scene, ViewRecord, CELLS_PER_SEGMENT};
+use crate::render::{progress, random_view, view_label, ItemCoverage, LabelsFile, Photometric, Scene, ViewRecord};
 use crate::sail::{Edge, Floor, Item, Map, Node, Wall};
 use crate::world::{heading_delta, HEADINGS};
 
@@ -224,32 +224,10 @@ pub struct GeneratedView {
 /// the labelled direction. Labelled with the nearest node and direction.
 pub fn view_poses(map: &Map, count: usize, seed: u64) -> Vec<GeneratedView> {
     let mut rng = Rng::new(seed);
-    let k = CELLS_PER_SEGMENT as f64;
     (0..count)
         .map(|_| {
-            let yaw_off = rng.range(-JITTER_YAW, JITTER_YAW);
-            let (node, x, y, dir);
-            if !map.edges.is_empty() && rng.unit() < HALLWAY_SHARE {
-                let e = &map.edges[rng.below(map.edges.len())];
-                let (a, b) = if rng.unit() < 0.5 { (e.a, e.b) } else { (e.b, e.a) };
-                let (na, nb) = (&map.nodes[a], &map.nodes[b]);
-                let t = rng.range(0.0, 0.45);
-                let side = rng.range(-0.25, 0.25) / k;
-                let (dx, dy) = ((nb.x - na.x) as f64, (nb.y - na.y) as f64);
-                x = na.x as f64 + dx * t + dy.abs() * side;
-                y = na.y as f64 + dy * t + dx.abs() * side;
-                let toward = if dx > 0.0 { 90 } else if dx < 0.0 { 270 } else if dy > 0.0 { 180 } else { 0 };
-                dir = if rng.unit() < 0.5 { toward } else { (toward + 180) % 360 };
-                node = (na.x, na.y);
-            } else {
-                let n = &map.nodes[rng.below(map.nodes.len())];
-                x = n.x as f64 + rng.range(-JITTER_POS, JITTER_POS) / k;
-                y = n.y as f64 + rng.range(-JITTER_POS, JITTER_POS) / k;
-                dir = HEADINGS[rng.below(4)];
-                node = (n.x, n.y);
-            }
-            let yaw = (dir as f64 + yaw_off).rem_euclid(360.0);
-            GeneratedView { x: x as f32, y: y as f32, yaw: yaw as f32, node, direction: dir, photo_seed: rng.next_u64() }
+            let v = random_view(map, &mut rng, HALLWAY_SHARE, JITTER_POS, JITTER_YAW);
+            GeneratedView { x: v.x, y: v.y, yaw: v.yaw, node: v.node, direction: v.direction, photo_seed: rng.next_u64() }
         })
         .collect()
 }

@@ -180,6 +180,46 @@ fn node_jobs(map: &Map) -> Vec<ViewJob> {
     jobs
 }
 
+/// A random continuous view of a map, labelled with its nearest node and direction.
+pub(crate) struct RandomView {
+    pub x: f32,
+    pub y: f32,
+    pub yaw: f32,
+    pub node: (i32, i32),
+    pub direction: u16,
+}
+
+/// Draws one view: with probability `hallway_share` on a segment, between a node and the
+/// segment's midpoint (so that node is the nearest) with a small sideways offset, facing along it;
+/// otherwise inside a node square (within ±`pos_jitter`/K of its centre) facing one of the four
+/// directions. Yaw within ±`yaw_jitter`° of the labelled direction.
+pub(crate) fn random_view(map: &Map, rng: &mut Rng, hallway_share: f64, pos_jitter: f64, yaw_jitter: f64) -> RandomView {
+    let k = scene::K as f64;
+    let yaw_off = rng.range(-yaw_jitter, yaw_jitter);
+    let (node, x, y, dir);
+    if !map.edges.is_empty() && rng.unit() < hallway_share {
+        let e = &map.edges[rng.below(map.edges.len())];
+        let (a, b) = if rng.unit() < 0.5 { (e.a, e.b) } else { (e.b, e.a) };
+        let (na, nb) = (&map.nodes[a], &map.nodes[b]);
+        let t = rng.range(0.0, 0.45);
+        let side = rng.range(-0.25, 0.25) / k;
+        let (dx, dy) = ((nb.x - na.x) as f64, (nb.y - na.y) as f64);
+        x = na.x as f64 + dx * t + dy.abs() * side;
+        y = na.y as f64 + dy * t + dx.abs() * side;
+        let toward = if dx > 0.0 { 90 } else if dx < 0.0 { 270 } else if dy > 0.0 { 180 } else { 0 };
+        dir = if rng.unit() < 0.5 { toward } else { (toward + 180) % 360 };
+        node = (na.x, na.y);
+    } else {
+        let n = &map.nodes[rng.below(map.nodes.len())];
+        x = n.x as f64 + rng.range(-pos_jitter, pos_jitter) / k;
+        y = n.y as f64 + rng.range(-pos_jitter, pos_jitter) / k;
+        dir = HEADINGS[rng.below(4)];
+        node = (n.x, n.y);
+    }
+    let yaw = (dir as f64 + yaw_off).rem_euclid(360.0);
+    RandomView { x: x as f32, y: y as f32, yaw: yaw as f32, node, direction: dir }
+}
+
 /// `count` seeded random views along hallways and near nodes, with yaw offsets up to ±15°.
 ///
 /// Half are on a segment, between a node and the segment's midpoint (so that node is the nearest),
@@ -187,32 +227,10 @@ fn node_jobs(map: &Map) -> Vec<ViewJob> {
 /// any of the four directions. Each is labelled with its nearest node and nearest direction.
 fn augment_jobs(map: &Map, count: usize, seed: u64) -> Vec<ViewJob> {
     let mut rng = Rng::new(seed);
-    let k = scene::K as f64;
     let mut jobs = Vec::with_capacity(count);
     for i in 0..count {
-        let yaw_off = rng.range(-15.0, 15.0);
-        let (node, x, y, dir);
-        if !map.edges.is_empty() && rng.unit() < 0.5 {
-            let e = &map.edges[rng.below(map.edges.len())];
-            let (a, b) = if rng.unit() < 0.5 { (e.a, e.b) } else { (e.b, e.a) };
-            let (na, nb) = (&map.nodes[a], &map.nodes[b]);
-            let t = rng.range(0.0, 0.45);
-            let side = rng.range(-0.25, 0.25) / k;
-            let (dx, dy) = ((nb.x - na.x) as f64, (nb.y - na.y) as f64);
-            x = na.x as f64 + dx * t + dy.abs() * side;
-            y = na.y as f64 + dy * t + dx.abs() * side;
-            let toward = if dx > 0.0 { 90 } else if dx < 0.0 { 270 } else if dy > 0.0 { 180 } else { 0 };
-            dir = if rng.unit() < 0.5 { toward } else { (toward + 180) % 360 };
-            node = (na.x, na.y);
-        } else {
-            let n = &map.nodes[rng.below(map.nodes.len())];
-            x = n.x as f64 + rng.range(-0.3, 0.3) / k;
-            y = n.y as f64 + rng.range(-0.3, 0.3) / k;
-            dir = HEADINGS[rng.below(4)];
-            node = (n.x, n.y);
-        }
-        let yaw = (dir as f64 + yaw_off).rem_euclid(360.0);
-        jobs.push(ViewJob { file: format!("aug_{i:05}.png"), x: x as f32, y: y as f32, yaw: yaw as f32, node, direction: dir, aug: Some(i) });
+        let RandomView { x, y, yaw, node, direction: dir } = random_view(map, &mut rng, 0.5, 0.3, 15.0);
+        jobs.push(ViewJob { file: format!("aug_{i:05}.png"), x, y, yaw, node, direction: dir, aug: Some(i) });
     }
     jobs
 }
