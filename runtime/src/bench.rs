@@ -72,8 +72,8 @@ impl Default for BenchOptions {
     }
 }
 
-/// The cores this process may run on.
-pub fn default_threads() -> usize {
+/// The cores this process may run on (reported; the bench runs on one thread unless told).
+fn available_cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
@@ -191,7 +191,7 @@ pub fn peak_rss_mib() -> f64 {
 pub fn machine() -> Machine {
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let cpu = info.lines().find_map(|l| l.strip_prefix("model name")).map(|v| v.trim_start_matches([' ', '\t', ':']).trim().to_string()).unwrap_or_default();
-    Machine { cpu, cores: default_threads() }
+    Machine { cpu, cores: available_cores() }
 }
 
 /// Every node × absolute direction of a map, rendered once: the camera runs ahead of the

@@ -125,7 +125,6 @@ pub fn run_daemon(opts: &DaemonOptions) -> Result<DaemonSummary> {
 #[allow(clippy::too_many_arguments)]
 fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: usize, fw: u32, fh: u32, frame_bytes: usize) -> Result<DaemonSummary> {
     let vg = model.kind() == Kind::Vg;
-    let max_steps = model.manifest.max_steps;
     let name = model.manifest.name.clone();
     let mut nav = Navigator::new(model)?;
     let names = Names::new(&opts.robot)?;
@@ -311,7 +310,6 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
                 send_status(StatusMsg::new(StatusKind::Finished, code, run.id, h.sequence, c, m.as_str()));
                 running = None;
             }
-            let _ = max_steps;
         }
         // Housekeeping: is the camera still there?
         if housekeeping.elapsed() > Duration::from_millis(100) {

@@ -12,7 +12,7 @@ use serde::Serialize;
 use crate::eval::split_episodes;
 use iceoryx2::service::port_factory::PortFactory as _;
 use crate::ipc::{self, *};
-use crate::model::{Kind, Manifest};
+use crate::model::Manifest;
 use crate::sail::{check_map_name, Sail};
 use crate::world::{position_success, success, Action, Pose, Split};
 
@@ -357,8 +357,4 @@ pub fn bench_ipc(n: usize, size: u32) -> Result<BenchIpcReport> {
         p99_us: percentile_ns(&lat, 0.99) / 1e3,
         max_us: *lat.last().unwrap_or(&0) as f64 / 1e3,
     })
-}
-
-pub fn kind_of(model: &Path) -> Result<Kind> {
-    Ok(Manifest::load(model)?.kind)
 }

@@ -4,7 +4,7 @@
 
 use std::time::{Duration, Instant};
 
-use anyhow::{ensure, Context, Result};
+use anyhow::{ensure, Result};
 use heapless::Vec as HVec;
 
 use crate::beam::{Beam, Hyp, Scorer, World, MAX_BEAM};
@@ -273,10 +273,6 @@ impl Navigator {
         Ok(Navigator { model, beam, core, live })
     }
 
-    pub fn width(&self) -> usize {
-        self.beam.width
-    }
-
     /// Tokenizes the instruction (refusing empty or oversized ones), runs the encoder once and
     /// starts the beam at `start`.
     pub fn begin(&mut self, text: &str, start: Pose) -> Result<()> {
@@ -367,11 +363,6 @@ impl Navigator {
         self.core.stats
     }
 
-    /// The instruction's token count of the current `begin`.
-    pub fn n_tokens(&self) -> usize {
-        self.core.n_tokens
-    }
-
     /// The paper's decoding: the full beam from `start`, each hypothesis observing its own pose.
     pub fn decode(&mut self, text: &str, start: Pose, world: World, observer: &mut dyn Observer) -> Result<Decoded> {
         self.begin(text, start)?;
@@ -400,12 +391,5 @@ impl Navigator {
             hyp[0].prev = Some(a);
         }
         Ok(out)
-    }
-
-    /// Attention weights over the real tokens of beam index `i` from the last round.
-    pub fn attention(&self, i: usize) -> Result<&[f32]> {
-        let t = self.core.t;
-        let row = self.core.attention.get(i * t..i * t + self.core.n_tokens).context("beam index out of range")?;
-        Ok(row)
     }
 }

@@ -185,7 +185,7 @@ impl Scene {
                     return (sky(d), None);
                 }
                 let n = if along_x { v3(-sx as f32, 0.0, 0.0) } else { v3(0.0, 0.0, -sz as f32) };
-                return (fog(self.wall(prev, p, n, t_enter * pix), t_enter), None);
+                return (fog(self.wall(prev, p, n), t_enter), None);
             }
         }
         (sky(d), None)
@@ -230,10 +230,9 @@ impl Scene {
         c
     }
 
-    fn wall(&self, from: Cell, p: V3, n: V3, foot: f32) -> Rgb {
+    fn wall(&self, from: Cell, p: V3, n: V3) -> Rgb {
         let along = if n.x != 0.0 { p.z } else { p.x };
         let side = if n.x != 0.0 { 0.80 } else { 0.95 };
-        let _ = foot;
         let mut c = textures::wall_color(p.y, along);
         if let Cell::Edge(e) = from {
             let (_, mid, _, wall) = self.edge_info[e as usize];
