@@ -105,7 +105,7 @@ class TorchEngine:
         if ref.exists():
             ck = torch.load(ref, map_location="cpu", weights_only=False)
             nav = Navigator(ck["kind"], len(ck["vocab"]), ck["feat_dim"], heading=ck.get("heading", True),
-                            late=ck.get("late", False))
+                            late=ck.get("late", False), classes=ck.get("classes"))
             nav.load_state_dict(ck["model"])
             bb = make_backbone(ck.get("arch", "compact"), ck.get("head_sizes"))
             bb.load_state_dict(ck["backbone"])

@@ -232,21 +232,35 @@ def export_random(kind, out, arch="compact", size=64, seed=0, resnet_checkpoint=
                          weights, training, seed)
 
 
+def perception_to_compact(ck):
+    """A perception model as shipped: the backbone graph is its plain CNN (pooled features); the label classifiers
+    and their softmax move into the head (model.PerceptionHead). The same function, to float rounding."""
+    bb, classes = ck["backbone"], ck["head_sizes"]
+    model = {k: v for k, v in ck["model"].items() if not k.startswith("head.")}
+    model.update({"head.head." + k[len("head."):]: v for k, v in ck["model"].items() if k.startswith("head.")})
+    model.update({"head.classifiers." + k[len("heads."):]: v for k, v in bb.items() if k.startswith("heads.")})
+    cnn = {k[len("cnn."):]: v for k, v in bb.items() if k.startswith("cnn.")}
+    return dict(ck, model=model, backbone=cnn, arch="compact", classes=classes,
+                feat_dim=cnn["features.8.weight"].shape[0])
+
+
 def export_checkpoint(ckpt_path, out):
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     vocab = data.Vocab(ck["vocab"])
+    if ck.get("arch") == "perception":
+        ck = perception_to_compact(ck)
     model = Navigator(ck["kind"], len(vocab), ck["feat_dim"], heading=ck.get("heading", True),
-                      late=ck.get("late", False))
+                      late=ck.get("late", False), classes=ck.get("classes"))
     model.load_state_dict(ck["model"])
     backbone = None
     if ck["kind"] == "vg":
-        backbone = make_backbone(ck["arch"], ck.get("head_sizes"))
+        backbone = make_backbone(ck["arch"])
         backbone.load_state_dict(ck["backbone"])
     training = {k: v for k, v in ck["training"].items() if k != "history"}
     training["history"] = [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in h.items()}
                            for h in ck["training"].get("history", [])]
     reference = {k: ck[k] for k in ("name", "kind", "heldout", "vocab", "feat_dim", "model", "arch", "backbone",
-                                    "image", "heading", "late", "head_sizes") if k in ck}
+                                    "image", "heading", "late", "classes") if k in ck}
     return export_folder(out, ck["name"], ck["kind"], model, vocab, backbone, ck.get("arch", "compact"),
                          ck.get("image"), ck["heldout"], ck.get("backbone_weights", ""), training,
                          reference=reference)

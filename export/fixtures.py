@@ -42,7 +42,7 @@ def pick_episodes(eps):
 def load_reference(model_dir):
     ck = torch.load(Path(model_dir) / "reference.pt", map_location="cpu", weights_only=False)
     vocab = data.Vocab(ck["vocab"])
-    model = Navigator(ck["kind"], len(vocab), ck["feat_dim"], heading=ck.get("heading", True), late=ck.get("late", False))
+    model = Navigator(ck["kind"], len(vocab), ck["feat_dim"], heading=ck.get("heading", True), late=ck.get("late", False), classes=ck.get("classes"))
     model.load_state_dict(ck["model"])
     model.eval()
     backbone = None

@@ -117,10 +117,28 @@ class Head(nn.Module):
         return self.fc2(F.relu(self.fc1(u)))
 
 
+class PerceptionHead(nn.Module):
+    """The head of a shipped perception model: the backbone's per-view label classifiers and their softmax (so the
+    backbone graph ends at the CNN's pooled features, whose rows tract computes alike in every batch slot), then the
+    FC head over the four views' posteriors. The same function as Perception followed by Head."""
+
+    def __init__(self, feat_dim, classes):
+        super().__init__()
+        self.feat_dim, self.classes = feat_dim, list(classes)
+        self.classifiers = nn.ModuleList([nn.Linear(feat_dim, n) for n in classes])
+        self.head = Head(sum(classes))
+
+    def forward(self, u):
+        f = u.reshape(-1, self.feat_dim)                                   # [4B, F]: one row per view
+        p = torch.cat([torch.softmax(c(f), dim=-1) for c in self.classifiers], dim=-1)
+        return self.head(p.reshape(-1, 4 * p.shape[-1]))
+
+
 class Navigator(nn.Module):
     """kind 'vg' (visually grounded) or 'lo' (language only). Backbone is separate (frozen)."""
 
-    def __init__(self, kind, vocab_size, feat_dim=0, dropout=0.0, feat_dropout=0.0, heading=True, late=False):
+    def __init__(self, kind, vocab_size, feat_dim=0, dropout=0.0, feat_dropout=0.0, heading=True, late=False,
+                 classes=None):
         super().__init__()
         self.kind, self.feat_dim = kind, feat_dim
         # heading=False: the absolute heading is dropped (it names nothing an instruction says, and with v
@@ -129,7 +147,8 @@ class Navigator(nn.Module):
         self.encoder = Encoder(vocab_size)
         in_dim = VISUAL + 4 + 4 if kind == "vg" else 4
         self.decoder = Decoder(in_dim, dropout=dropout, late=late and kind == "vg")
-        self.head = Head(feat_dim) if kind == "vg" else None
+        # classes: a shipped perception model, whose head holds the label classifiers (PerceptionHead)
+        self.head = (PerceptionHead(feat_dim, classes) if classes else Head(feat_dim)) if kind == "vg" else None
         self.drop = nn.Dropout(dropout)
         self.feat_drop = nn.Dropout(feat_dropout)  # on the backbone features u (training only)
 
@@ -429,10 +448,19 @@ class EncoderGraph(nn.Module):
 class DecoderGraphVG(nn.Module):
     def __init__(self, decoder, use_heading=True):
         super().__init__()
-        self.decoder, self.use_heading = decoder, use_heading
+        if not use_heading:
+            # A heading-free model multiplied the heading by 0 in training; here its input columns are zeroed instead,
+            # the same function, and the graph still consumes the input (tract drops an input whose only use is
+            # "* 0", and then never releases its buffer).
+            import copy
+            decoder = copy.deepcopy(decoder)
+            with torch.no_grad():
+                decoder.ih.weight[:, VISUAL:VISUAL + 4] = 0.0
+                if decoder.late is not None:
+                    decoder.late.weight[:, VISUAL:VISUAL + 4] = 0.0
+        self.decoder = decoder
 
     def forward(self, states, mask, v, heading, prev_action, h, c):
-        heading = heading if self.use_heading else heading * 0.0
         return self.decoder(states, mask, torch.cat([v, heading, prev_action], dim=-1), h, c)
 
 

@@ -39,18 +39,24 @@ def test_perception_heading_free_late_fusion_model_exports_to_the_same_contract(
     torch.manual_seed(0)
     vocab = data.Vocab.build(e["text"] for e in episodes["grid"][:50])
     bb = Perception([9, 4, 7])
-    model = Navigator("vg", len(vocab), bb.out_dim, heading=False, late=True)
-    diffs = export.export_folder(tmp_path, "t", "vg", model, vocab, bb, "perception", export.default_image(),
-                                 training={"note": "test"})
+    trained = Navigator("vg", len(vocab), bb.out_dim, heading=False, late=True)  # trained on posterior tables
+    ck = {"name": "t", "kind": "vg", "heldout": "grid", "vocab": vocab.words, "feat_dim": bb.out_dim,
+          "model": trained.state_dict(), "arch": "perception", "backbone": bb.state_dict(), "head_sizes": [9, 4, 7],
+          "image": export.default_image(), "heading": False, "late": True, "training": {"note": "test"}}
+    torch.save(ck, tmp_path / "final.pt")
+    diffs = export.export_checkpoint(tmp_path / "final.pt", tmp_path / "t")
+    tmp_path = tmp_path / "t"
     assert all(d <= 1e-5 for g, d in diffs.items() if g != "encoder_synthetic_T64"), diffs
     man = json.loads((tmp_path / "manifest.json").read_text())
-    assert man["dims"]["feature"] == 20 and man["backbone"]["arch"] == "perception"
+    # shipped: the backbone graph is the plain CNN (128 pooled features), the classifiers live in the head
+    assert man["dims"]["feature"] == 128 and man["graphs"]["head"]["inputs"]["u"]["shape"] == ["B", 512]
     assert "heading" in man["graphs"]["decoder"]["inputs"]  # the contract keeps the input
-    feats = ort.InferenceSession(str(tmp_path / "backbone.onnx")).run(None, {
-        "images": np.random.default_rng(0).standard_normal((4, 3, 64, 64)).astype(np.float32)})[0]
-    # posteriors: each head's block sums to 1
-    np.testing.assert_allclose(feats[:, :9].sum(1), 1, atol=1e-5)
-    np.testing.assert_allclose(feats[:, 13:].sum(1), 1, atol=1e-5)
+    imgs = np.random.default_rng(0).standard_normal((4, 3, 64, 64)).astype(np.float32)
+    feats = ort.InferenceSession(str(tmp_path / "backbone.onnx")).run(None, {"images": imgs})[0]
+    v = ort.InferenceSession(str(tmp_path / "head.onnx")).run(None, {"u": feats.reshape(1, -1)})[0]
+    with torch.no_grad():  # the same function as the trained pair: Perception's posteriors into the trained head
+        ref = trained.head(bb(torch.from_numpy(imgs)).reshape(1, -1)).numpy()
+    np.testing.assert_allclose(v, ref, atol=1e-5)
     sess = ort.InferenceSession(str(tmp_path / "decoder.onnx"))
     rng = np.random.default_rng(1)
     f = {"states": rng.standard_normal((1, 64, 200)).astype(np.float32),
