@@ -20,8 +20,8 @@ const STEPS: usize = 10_000;
 const WARMUP: usize = 50;
 
 /// Runs `STEPS` rounds, restarting the instruction whenever the beam is done, and returns per
-/// round (total allocations, tract's allocations). Checks that the heap does not grow.
-fn run(nav: &mut Navigator, world: World, obs: &mut dyn Observer, start: Pose) -> Vec<(u64, u64)> {
+/// round (total allocations, tract's allocations, plan rung). Checks that the heap does not grow.
+fn run(nav: &mut Navigator, world: World, obs: &mut dyn Observer, start: Pose) -> Vec<(u64, u64, usize)> {
     let texts = ["go forward to the chair and turn left", "turn right and walk down the brick hall to the lamp", "face the easel"];
     let mut out = Vec::with_capacity(STEPS);
     let mut k = 0;
@@ -34,7 +34,7 @@ fn run(nav: &mut Navigator, world: World, obs: &mut dyn Observer, start: Pose) -
         let (a0, _) = counter();
         let done = nav.round(world, obs).unwrap();
         let (a1, _) = counter();
-        out.push((a1 - a0, nav.stats().tract_allocs.0));
+        out.push((a1 - a0, nav.stats().tract_allocs.0, nav.stats().rung));
         if done {
             k += 1;
             nav.begin(texts[k % texts.len()], start).unwrap();
@@ -46,10 +46,10 @@ fn run(nav: &mut Navigator, world: World, obs: &mut dyn Observer, start: Pose) -
     out
 }
 
-fn report(label: &str, rounds: &[(u64, u64)]) {
+fn report(label: &str, rounds: &[(u64, u64, usize)]) {
     let steady = &rounds[WARMUP..];
-    let own: Vec<u64> = steady.iter().map(|(t, tr)| t - tr).collect();
-    let total: Vec<u64> = steady.iter().map(|(t, _)| *t).collect();
+    let own: Vec<u64> = steady.iter().map(|(t, tr, _)| t - tr).collect();
+    let total: Vec<u64> = steady.iter().map(|(t, _, _)| *t).collect();
     let max_own = *own.iter().max().unwrap();
     eprintln!(
         "{label}: {} steady rounds: own allocations max {max_own}; total per round min {} max {} mean {:.1}",
@@ -65,8 +65,17 @@ fn report(label: &str, rounds: &[(u64, u64)]) {
     let first = total[..n].iter().sum::<u64>() as f64 / n as f64;
     let last = total[total.len() - n..].iter().sum::<u64>() as f64 / n as f64;
     assert!(last <= first * 1.01 + 1.0, "{label}: allocations per round grow: first quarter {first:.1}, last quarter {last:.1}");
-    let (min, max) = (*total.iter().min().unwrap(), *total.iter().max().unwrap());
-    assert!(max - min <= 16, "{label}: allocations per round vary from {min} to {max}");
+    // Each rung of the batch ladder is its own plan with its own allocation count; within a rung
+    // the count is constant up to a few from tract's thread pool.
+    let mut rungs: Vec<usize> = steady.iter().map(|r| r.2).collect();
+    rungs.sort();
+    rungs.dedup();
+    for rung in rungs {
+        let at: Vec<u64> = steady.iter().filter(|r| r.2 == rung).map(|r| r.0).collect();
+        let (min, max) = (*at.iter().min().unwrap(), *at.iter().max().unwrap());
+        eprintln!("  rung {rung}: {} rounds, {min}..={max} allocations per round", at.len());
+        assert!(max - min <= 16, "{label}: allocations per round at rung {rung} vary from {min} to {max}");
+    }
 }
 
 fn first_model(kind: Kind) -> Option<std::path::PathBuf> {

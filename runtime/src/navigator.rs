@@ -28,6 +28,8 @@ pub struct StepStats {
     pub backbone_reused: u32,
     /// Allocations (count, bytes) inside tract calls, when a counter is installed (`probe`).
     pub tract_allocs: (u64, u64),
+    /// The batch-ladder rung (index into `Model::batches`) of the last head and decoder run.
+    pub rung: usize,
 }
 
 struct DecoderInputs {
@@ -93,6 +95,7 @@ impl Scorer for Scoring<'_> {
         }
         let n = core.rows.len();
         let rung = model.rung(n);
+        core.stats.rung = rung;
         if model.kind() == Kind::Vg {
             core.cache.clear();
             for r in 0..n {
