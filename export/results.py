@@ -66,7 +66,9 @@ def dev_table(recs):
         lines.append(f"| {kind}-{m} | {r['best_epoch']} | {r['epochs_run']} | {r['wall_time_seconds']} | "
                      f"batch {c['batch']}, dropout {c['dropout']}, word dropout {c['word_dropout']}, "
                      f"feature dropout {c.get('feat_dropout', 0.0)}, "
-                     f"patience {c['patience']}, seed {c['seed']} |")
+                     f"patience {c['patience']}, seed {c['seed']}"
+                     + (f", features {c['features']}, swap {c['swap']}, modality dropout {c['modality_dropout']}, "
+                        f"heading {c['heading']}, late {c['late']}" if "features" in c else "") + " |")
     lines.append("")
     return lines
 
