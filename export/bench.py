@@ -344,7 +344,7 @@ def graph_macs(path, batch=1):
             if d.dim_param:
                 d.ClearField("dim_param")
                 d.dim_value = batch
-    m = onnx.shape_inference.infer_shapes(m)
+    m = onnx.shape_inference.infer_shapes(m, data_prop=True)  # data_prop: Reshape(-1, F) in the perception head
     shapes = {}
     for v in list(m.graph.input) + list(m.graph.output) + list(m.graph.value_info):
         shapes[v.name] = [d.dim_value for d in v.type.tensor_type.shape.dim]

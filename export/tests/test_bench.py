@@ -64,7 +64,11 @@ def test_macs_counter_on_known_graph():
     m = vg_model()
     man = json.loads((m / "manifest.json").read_text())
     f = man["dims"]["feature"]
-    # head: 4F -> 500 -> 100 per row
-    assert bench.graph_macs(m / "head.onnx", 1) == 4 * f * 500 + 500 * 100
-    assert bench.graph_macs(m / "head.onnx", 3) == 3 * (4 * f * 500 + 500 * 100)
+    import onnx
+    # a perception head first classifies each view's F features into C label classes (model.PerceptionHead)
+    c = sum(t.dims[0] for t in onnx.load(str(m / "head.onnx")).graph.initializer if t.name.startswith("classifiers.")
+            and t.name.endswith(".weight"))
+    per_row = (4 * f * c + 4 * c * 500 if c else 4 * f * 500) + 500 * 100  # ... -> 500 -> 100 per row
+    assert bench.graph_macs(m / "head.onnx", 1) == per_row
+    assert bench.graph_macs(m / "head.onnx", 3) == 3 * per_row
     assert bench.graph_macs(m / "backbone.onnx") > 0
