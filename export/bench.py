@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from . import data
+from .beam import beam_search
 
 SCHEMA = "sailnav-bench/1"
 STAGES = ["frame_receive", "preprocess", "backbone", "head", "decoder", "decoder_beam", "total"]
@@ -96,7 +97,7 @@ class OrtEngine:
 class TorchEngine:
     def __init__(self, model_dir, manifest, threads):
         import torch
-        from .model import (DecoderGraphVG, EncoderGraph, Navigator, fold_batchnorm, make_backbone)
+        from .model import (CNN_KERNEL, DecoderGraphVG, EncoderGraph, Navigator, fold_batchnorm, make_backbone)
         torch.set_num_threads(threads)
         self.torch = torch
         self.name = f"PyTorch {torch.__version__} eager (torch.set_num_threads({threads}), no_grad)"
@@ -114,7 +115,7 @@ class TorchEngine:
             bb = make_backbone(arch)
             nav = Navigator("vg", len(json.loads((Path(model_dir) / "vocab.json").read_text())["words"]), bb.out_dim)
             self.name += ", random weights"
-        self.bb = fold_batchnorm(bb.eval()) if arch != "compact" else bb.eval()
+        self.bb = fold_batchnorm(bb.eval()) if arch not in CNN_KERNEL else bb.eval()
         self.enc = EncoderGraph(nav.encoder).eval()
         self.hd = nav.head.eval()
         self.dec = DecoderGraphVG(nav.decoder, nav.use_heading).eval()
@@ -231,11 +232,11 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
                 live_u = None
                 first = []
 
-                def score(hyps):
-                    nonlocal live_u
-                    u = np.empty((len(hyps), 4 * F), np.float32)
-                    for r, hy in enumerate(hyps):
-                        p = hy[0]
+                def score(poses, prevs, hs, cs):
+                    nonlocal live_u, n_rounds
+                    n_rounds += 1
+                    u = np.empty((len(poses), 4 * F), np.float32)
+                    for r, p in enumerate(poses):
                         if p == pose:
                             if live_u is None:  # the robot's own frames: backbone once per step
                                 a = time.perf_counter()
@@ -251,10 +252,10 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
                     v = eng.head(u)
                     b = time.perf_counter()
                     feeds = {"states": states, "mask": mask, "v": v,
-                             "heading": eye[[data.HEADINGS.index(hy[0][2]) for hy in hyps]],
-                             "prev_action": np.stack([eye[hy[1]] if hy[1] is not None else np.zeros(4, np.float32)
-                                                      for hy in hyps]),
-                             "h": np.stack([hy[2] for hy in hyps]), "c": np.stack([hy[3] for hy in hyps])}
+                             "heading": eye[[data.HEADINGS.index(p[2]) for p in poses]],
+                             "prev_action": np.stack([eye[a] if a is not None else np.zeros(4, np.float32)
+                                                      for a in prevs]),
+                             "h": np.stack(hs), "c": np.stack(cs)}
                     lp, ho, co, _ = eng.decoder(feeds)
                     tm["head"] += b - a
                     tm["decoder"] += time.perf_counter() - b
@@ -262,9 +263,10 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
                         first.append((ho[0], co[0]))
                     return lp, ho, co
 
-                ans, n_rounds = beam_from(score, world, pose, prev, h, c, K, data.MAX_STEPS - n_steps)
+                n_rounds = 0
+                ans = beam_search(score, world.can_move, world.step, pose, h, c, K, data.MAX_STEPS - n_steps, prev)
                 t2 = time.perf_counter()
-                action = ans[5][0]
+                action = ans.actions[0]
                 h, c = first[0]
                 prev = action
                 pose = world.step(pose, action)
@@ -297,39 +299,6 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
     report["machine"] = machine()
     report["actions"] = actions_all
     return report
-
-
-def beam_from(score, world, pose, prev, h, c, K, max_steps):
-    """The shared beam spec (export/beam.py) started from a robot state that has already taken `prev`.
-    Hypothesis tuple: (pose, prev, h, c, score, actions, finished). Returns (answer, rounds)."""
-    beam = [(pose, prev, h, c, np.float32(0.0), [], False)]
-    rounds = 0
-    for _ in range(max_steps):
-        live = [hy for hy in beam if not hy[6]]
-        if not live:
-            break
-        lp, hs, cs = score(live)
-        rounds += 1
-        cands, j = [], 0
-        for hy in beam:
-            if hy[6]:
-                cands.append(hy)
-                continue
-            for a in range(4):
-                if a == data.MOVE and not world.can_move(hy[0]):
-                    continue
-                s = np.float32(hy[4] + np.float32(lp[j][a]))
-                p = hy[0] if a == data.STOP else world.step(hy[0], a)
-                cands.append((p, a, hs[j], cs[j], s, hy[5] + [a], a == data.STOP))
-            j += 1
-        cands.sort(key=lambda hy: -float(hy[4]))
-        beam = cands[:K]
-        if all(hy[6] for hy in beam):
-            break
-    for hy in beam:
-        if hy[6]:
-            return hy, rounds
-    return beam[0], rounds
 
 
 # ---------------------------------------------------------------- FLOPs and peak

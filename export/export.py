@@ -16,7 +16,7 @@ import onnxruntime as ort
 import torch
 
 from . import data
-from .model import (DEC_HIDDEN, ENC_HIDDEN, FC_HIDDEN, LITE0_IMAGE, VISUAL, DecoderGraphLO, DecoderGraphVG,
+from .model import (CNN_KERNEL, DEC_HIDDEN, ENC_HIDDEN, FC_HIDDEN, LITE0_IMAGE, VISUAL, DecoderGraphLO, DecoderGraphVG,
                     EncoderGraph, Navigator, fold_batchnorm, make_backbone)
 
 OPSET = 17
@@ -221,7 +221,7 @@ def export_random(kind, out, arch="compact", size=64, seed=0, resnet_checkpoint=
         weights = f"torchvision checkpoint {Path(resnet_checkpoint).name}; frozen"
     if arch == "lite0":  # TF's Lite preprocessing, (x - 127) / 128
         image = dict(LITE0_IMAGE, height=size, width=size)
-    elif arch != "compact":  # ImageNet statistics, as torchvision
+    elif arch not in CNN_KERNEL:  # ImageNet statistics, as torchvision
         image = default_image(size, (0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
     else:
         image = default_image(size)
@@ -240,7 +240,7 @@ def perception_to_compact(ck):
     model.update({"head.head." + k[len("head."):]: v for k, v in ck["model"].items() if k.startswith("head.")})
     model.update({"head.classifiers." + k[len("heads."):]: v for k, v in bb.items() if k.startswith("heads.")})
     cnn = {k[len("cnn."):]: v for k, v in bb.items() if k.startswith("cnn.")}
-    return dict(ck, model=model, backbone=cnn, arch="compact", classes=classes,
+    return dict(ck, model=model, backbone=cnn, arch=ck.get("cnn", "compact"), classes=classes,
                 feat_dim=cnn["features.8.weight"].shape[0])
 
 
@@ -270,7 +270,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--random", action="store_true")
     ap.add_argument("--kind", choices=["vg", "lo"], default="vg")
-    ap.add_argument("--backbone", choices=["compact", "resnet18", "resnet152", "lite0"], default="compact")
+    ap.add_argument("--backbone", choices=["compact", "patch", "resnet18", "resnet152", "lite0"], default="compact")
     ap.add_argument("--resnet-checkpoint", help="local torchvision-format state_dict (.pth)")
     ap.add_argument("--size", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
@@ -279,7 +279,7 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(1)
     if a.random:
-        size = a.size or (64 if a.backbone == "compact" else 224)
+        size = a.size or (64 if a.backbone in ("compact", "patch") else 224)
         diffs = export_random(a.kind, a.out, a.backbone, size, a.seed, a.resnet_checkpoint)
     else:
         diffs = export_checkpoint(a.checkpoint, a.out)

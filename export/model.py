@@ -173,13 +173,15 @@ class Navigator(nn.Module):
 # ---------------------------------------------------------------- backbones
 
 class CompactCNN(nn.Module):
-    """Plain 3x3 stride-2 convs + ReLU, global average pool. 64x64 -> 2x2 -> F."""
+    """Plain stride-2 convs + ReLU, global average pool. 64x64 -> 2x2 -> F. kernel 3 ("compact") overlaps;
+    kernel 2 ("patch") tiles its input, which tract runs without a real im2col: 0.25-0.4 ms per four views
+    against 1.1-1.8 ms for kernel 3, at 44 % of the multiplies (probe in export/RESULTS.md)."""
 
-    def __init__(self, channels=(16, 32, 64, 128, 128)):
+    def __init__(self, channels=(16, 32, 64, 128, 128), kernel=3):
         super().__init__()
         layers, cin = [], 3
         for cout in channels:
-            layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.ReLU()]
+            layers += [nn.Conv2d(cin, cout, kernel, stride=2, padding=(kernel - 1) // 2), nn.ReLU()]
             cin = cout
         self.features = nn.Sequential(*layers)
         self.out_dim = cin
@@ -193,9 +195,9 @@ class Perception(nn.Module):
     softmax per head, concatenated. Each feature column names a class (floor blue ahead, sofa in view, ...), so
     training can swap entities in the features exactly as in the words, and features mean the same on every map."""
 
-    def __init__(self, head_sizes, channels=(16, 32, 64, 128, 128)):
+    def __init__(self, head_sizes, channels=(16, 32, 64, 128, 128), kernel=3):
         super().__init__()
-        self.cnn = CompactCNN(channels)
+        self.cnn = CompactCNN(channels, kernel)
         self.heads = nn.ModuleList([nn.Linear(self.cnn.out_dim, n) for n in head_sizes])
         self.head_sizes = list(head_sizes)
         self.out_dim = sum(head_sizes)
@@ -425,12 +427,15 @@ def _fuse(conv, bn):
     return fused
 
 
-def make_backbone(arch, head_sizes=None):
+CNN_KERNEL = {"compact": 3, "patch": 2}
+
+
+def make_backbone(arch, head_sizes=None, cnn="compact"):
     if arch == "perception":
-        return Perception(head_sizes)
+        return Perception(head_sizes, kernel=CNN_KERNEL[cnn])
     if arch == "lite0":
         return EfficientNetLite0()
-    return CompactCNN() if arch == "compact" else ResNet(arch)
+    return CompactCNN(kernel=CNN_KERNEL[arch]) if arch in CNN_KERNEL else ResNet(arch)
 
 
 # ---------------------------------------------------------------- export wrappers (graph = contract)

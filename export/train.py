@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from . import data
 from .beam import beam_search
 from .data import MAX_STEPS, MAX_TOKENS, MOVE, STOP
-from .model import CompactCNN, Navigator, Perception
+from .model import CNN_KERNEL, CompactCNN, Navigator, Perception
 
 TRAIN_DIR = data.ROOT / "build" / "train"
 
@@ -208,7 +208,13 @@ def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=
     return F.nll_loss(lp.reshape(-1, 4), tgt.reshape(-1), ignore_index=-100)
 
 
-def load_features(heldout, worlds, features="cnn"):
+def perception_files(cnn):
+    """The perception backbone of CNN kind `cnn` (model.CNN_KERNEL): its checkpoint and its SAIL feature tables."""
+    stem = "perception" if cnn == "compact" else f"perception-{cnn}"
+    return TRAIN_DIR / f"{stem}.pt", TRAIN_DIR / f"{stem}-features.npz"
+
+
+def load_features(heldout, worlds, features="cnn", cnn="compact"):
     """cnn: the fold's frozen backbone features (train backbone); oracle: the renderer's ground-truth labels, one-hot
     per head and view (an upper bound for training experiments, never shipped)."""
     if features == "oracle":
@@ -220,9 +226,9 @@ def load_features(heldout, worlds, features="cnn"):
         z = np.load(p)
         return Features({m: z[m] for m in data.MAPS}, worlds, columns=None)
     if features == "perception":  # one backbone for every fold, trained on generated worlds only
-        p = TRAIN_DIR / "perception-features.npz"
+        p = perception_files(cnn)[1]
         if not p.exists():
-            raise SystemExit(f"{p} is missing: run `python -m export.train perception` first")
+            raise SystemExit(f"{p} is missing: run `python -m export.train perception --cnn {cnn}` first")
         z = np.load(p)
         return Features({m: z[m] for m in data.MAPS}, worlds, columns=label_columns(PERCEPTION_HEADS))
     p = TRAIN_DIR / f"features-{heldout}.npz"
@@ -329,7 +335,7 @@ class EntitySwap:
 
 def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=0.0, word_dropout=0.0,
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
-              features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False):
+              features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact"):
     set_seed(seed)
     name = name or f"{kind}-{heldout}"
     out = Path(out_dir) / name
@@ -343,7 +349,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     vocab = data.Vocab.build(e["text"] for e in train)
     for e in train + dev + test:
         vocab.encode(e["text"])  # asserts 1..64 tokens
-    feats = load_features(heldout, worlds, features) if kind == "vg" else None
+    feats = load_features(heldout, worlds, features, cnn) if kind == "vg" else None
     feat_dim = feats.table[data.MAPS[0]].shape[-1] if feats else 0
     model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout, heading=heading,
                       late=late)
@@ -364,6 +370,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
                dropout=dropout, word_dropout=word_dropout, feat_dropout=feat_dropout, n_train=len(train), n_dev=len(dev), n_test=len(test))
     if kind == "vg":
         cfg.update(features=features, swap=swap, modality_dropout=modality_dropout, heading=heading, late=late)
+        if features == "perception":
+            cfg.update(cnn=cnn)
     if state["epoch"] == 0:
         say(f"# {name} {json.dumps(cfg)}")
     while state["epoch"] < epochs and state["epoch"] - state["best_epoch"] < patience:
@@ -423,9 +431,9 @@ def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, b
           "feat_dim": model.feat_dim, "model": model.state_dict(), "training": training,
           "heading": model.use_heading, "late": model.decoder.late is not None}
     if kind == "vg" and cfg.get("features") == "perception":
-        bb = torch.load(TRAIN_DIR / "perception.pt", weights_only=False)
-        ck.update(arch="perception", backbone=bb["model"], image=bb["image"], backbone_weights=bb["weights"],
-                  head_sizes=bb["head_sizes"])
+        bb = torch.load(perception_files(cfg.get("cnn", "compact"))[0], weights_only=False)
+        ck.update(arch="perception", cnn=bb.get("cnn", "compact"), backbone=bb["model"], image=bb["image"],
+                  backbone_weights=bb["weights"], head_sizes=bb["head_sizes"])
         training["backbone"] = bb["record"]
     elif kind == "vg" and cfg.get("features") == "lite0":
         from .model import LITE0_IMAGE, EfficientNetLite0
@@ -590,7 +598,7 @@ def recognition(net, x, y, heads, mean, std):
     return out
 
 
-def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-3):
+def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-3, cnn="compact"):
     """The perception backbone (model.Perception) on generated worlds only: no SAIL map in any training step, so one
     backbone serves every fold and its features err alike on training and held-out maps. Writes
     build/train/perception.pt and the SAIL maps' posterior tables (perception-features.npz)."""
@@ -602,11 +610,12 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
     std = (X.reshape(-1, 3).astype(np.float32).std(0) / 255.0).round(4).tolist()
     Xn, Yt = torch.from_numpy(normalise(X, mean, std)), torch.from_numpy(Y)
     sizes = [len(label_classes(h)) for h in PERCEPTION_HEADS]
-    net = Perception(sizes)
+    net = Perception(sizes, kernel=CNN_KERNEL[cnn])
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     g = torch.Generator().manual_seed(seed)
-    log = TRAIN_DIR / "perception.log"
+    ck_path, table_path = perception_files(cnn)
+    log = ck_path.with_suffix(".log")
     n = len(Xn)
     for ep in range(epochs):
         net.train()
@@ -630,14 +639,14 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
         sail[m] = recognition(net, x, y, PERCEPTION_HEADS, mean, std)
         with torch.no_grad():
             table[m] = node_table(worlds[m], lab, net(torch.from_numpy(normalise(x, mean, std))).numpy())
-    np.savez(TRAIN_DIR / "perception-features.npz", **table)
+    np.savez(table_path, **table)
     image = {"height": 64, "width": 64, "layout": "NCHW", "scale": 1.0 / 255.0, "mean": mean, "std": std}
-    record = {"arch": "perception", "heads": PERCEPTION_HEADS, "head_sizes": sizes, "worlds": str(d.name),
+    record = {"arch": "perception", "cnn": cnn, "heads": PERCEPTION_HEADS, "head_sizes": sizes, "worlds": str(d.name),
               "frames": int(n), "epochs": epochs, "seed": seed, "sail_node_frame_recognition": sail,
               "wall_time_seconds": round(time.time() - t0, 1)}
     weights = f"trained on {count} generated worlds ({n} frames), no SAIL map; frozen"
     torch.save({"model": net.state_dict(), "image": image, "record": record, "weights": weights,
-                "head_sizes": sizes}, TRAIN_DIR / "perception.pt")
+                "head_sizes": sizes, "cnn": cnn}, ck_path)
     return record
 
 
@@ -654,6 +663,8 @@ def main():
     ap.add_argument("--word-dropout", type=float, default=0.0)
     ap.add_argument("--feat-dropout", type=float, default=0.0)
     ap.add_argument("--features", choices=["cnn", "oracle", "perception", "lite0"], default="cnn")
+    ap.add_argument("--cnn", choices=list(CNN_KERNEL), default="compact",
+                    help="the perception backbone's convolutions: 3x3 (compact) or 2x2 tiles (patch)")
     ap.add_argument("--swap", type=float, default=0.0, help="share of batches trained on an entity swap")
     ap.add_argument("--modality-dropout", type=float, default=0.0, help="share of sequences trained blind")
     ap.add_argument("--no-heading", action="store_true", help="drop the absolute heading from the decoder input")
@@ -667,7 +678,7 @@ def main():
     torch.set_num_threads(a.threads)
     TRAIN_DIR.mkdir(parents=True, exist_ok=True)
     if a.what == "perception":
-        print(json.dumps(pretrain_perception(epochs=a.bb_epochs), indent=1))
+        print(json.dumps(pretrain_perception(epochs=a.bb_epochs, cnn=a.cnn), indent=1))
         return
     if a.heldout is None:
         ap.error(f"{a.what} needs --heldout (one of {', '.join(data.MAPS)})")
@@ -676,7 +687,7 @@ def main():
         return
     r = train_nav(a.kind, a.heldout, a.epochs, a.patience, a.batch, a.seed, a.dropout, a.word_dropout, a.name,
                   out_dir=a.out_dir, feat_dropout=a.feat_dropout, features=a.features, swap=a.swap,
-                  modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late)
+                  modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 

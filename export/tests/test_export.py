@@ -1,6 +1,7 @@
 import json
 
 import onnx
+import pytest
 
 from export import export
 
@@ -30,18 +31,20 @@ def test_random_export_round_trip(tmp_path, episodes):
             assert export.sha256(out / fn) == h
 
 
-def test_perception_heading_free_late_fusion_model_exports_to_the_same_contract(tmp_path, episodes):
+@pytest.mark.parametrize("cnn", ["compact", "patch"])
+def test_perception_heading_free_late_fusion_model_exports_to_the_same_contract(tmp_path, episodes, cnn):
     import numpy as np
     import onnxruntime as ort
     import torch
     from export import data
-    from export.model import Navigator, Perception
+    from export.model import CNN_KERNEL, Navigator, Perception
     torch.manual_seed(0)
     vocab = data.Vocab.build(e["text"] for e in episodes["grid"][:50])
-    bb = Perception([9, 4, 7])
+    bb = Perception([9, 4, 7], kernel=CNN_KERNEL[cnn])
     trained = Navigator("vg", len(vocab), bb.out_dim, heading=False, late=True)  # trained on posterior tables
     ck = {"name": "t", "kind": "vg", "heldout": "grid", "vocab": vocab.words, "feat_dim": bb.out_dim,
-          "model": trained.state_dict(), "arch": "perception", "backbone": bb.state_dict(), "head_sizes": [9, 4, 7],
+          "model": trained.state_dict(), "arch": "perception", "cnn": cnn, "backbone": bb.state_dict(),
+          "head_sizes": [9, 4, 7],
           "image": export.default_image(), "heading": False, "late": True, "training": {"note": "test"}}
     torch.save(ck, tmp_path / "final.pt")
     diffs = export.export_checkpoint(tmp_path / "final.pt", tmp_path / "t")
@@ -51,6 +54,9 @@ def test_perception_heading_free_late_fusion_model_exports_to_the_same_contract(
     # shipped: the backbone graph is the plain CNN (128 pooled features), the classifiers live in the head
     assert man["dims"]["feature"] == 128 and man["graphs"]["head"]["inputs"]["u"]["shape"] == ["B", 512]
     assert "heading" in man["graphs"]["decoder"]["inputs"]  # the contract keeps the input
+    convs = [n for n in onnx.load(tmp_path / "backbone.onnx").graph.node if n.op_type == "Conv"]
+    k = CNN_KERNEL[cnn]
+    assert len(convs) == 5 and all([a.ints for a in c.attribute if a.name == "kernel_shape"] == [[k, k]] for c in convs)
     imgs = np.random.default_rng(0).standard_normal((4, 3, 64, 64)).astype(np.float32)
     feats = ort.InferenceSession(str(tmp_path / "backbone.onnx")).run(None, {"images": imgs})[0]
     v = ort.InferenceSession(str(tmp_path / "head.onnx")).run(None, {"u": feats.reshape(1, -1)})[0]
