@@ -129,9 +129,18 @@ class PerceptionHead(nn.Module):
         self.head = Head(sum(classes))
 
     def forward(self, u):
+        # One product and one softmax for all labels (not one pair per label: five ops in the graph, not thirty):
+        # every label's classes padded to the widest label with logit -1e4 (exp gives exactly 0), softmax per row
+        # of [4B * labels, widest], the real classes gathered back. The exporter folds the weight padding.
         f = u.reshape(-1, self.feat_dim)                                   # [4B, F]: one row per view
-        p = torch.cat([torch.softmax(c(f), dim=-1) for c in self.classifiers], dim=-1)
-        return self.head(p.reshape(-1, 4 * p.shape[-1]))
+        w = max(self.classes)
+        weight = torch.cat([t for c, n in zip(self.classifiers, self.classes)
+                            for t in (c.weight, torch.zeros(w - n, self.feat_dim))])
+        bias = torch.cat([t for c, n in zip(self.classifiers, self.classes) for t in (c.bias, torch.full((w - n,), -1e4))])
+        z = F.linear(f, weight, bias).reshape(-1, len(self.classes), w)
+        real = [k * w + i for k, n in enumerate(self.classes) for i in range(n)]
+        p = torch.softmax(z, dim=-1).reshape(-1, len(self.classes) * w)[:, real]
+        return self.head(p.reshape(-1, 4 * len(real)))
 
 
 class Navigator(nn.Module):

@@ -39,6 +39,9 @@ CONFIGS = {
                           "--modality-dropout", "0.3", "--no-heading"],
     "px-swap-md-nohead-late": ["--kind", "vg", "--features", "perception", *SHIPPED, "--swap", "1",
                                "--modality-dropout", "0.3", "--no-heading", "--late"],
+    # the same, the backbone's convolutions 2x2 stride 2 (tiles: fast in tract)
+    "px-patch-swap-md-nohead": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED, "--swap", "1",
+                                "--modality-dropout", "0.3", "--no-heading"],
     # the paper's recipe done honestly: frozen ImageNet EfficientNet-Lite0 features (no named columns: no swap)
     "lite0-md-nohead": ["--kind", "vg", "--features", "lite0", *SHIPPED, "--feat-dropout", "0.3",
                         "--modality-dropout", "0.3", "--no-heading"],

@@ -65,10 +65,17 @@ def test_macs_counter_on_known_graph():
     man = json.loads((m / "manifest.json").read_text())
     f = man["dims"]["feature"]
     import onnx
-    # a perception head first classifies each view's F features into C label classes (model.PerceptionHead)
-    c = sum(t.dims[0] for t in onnx.load(str(m / "head.onnx")).graph.initializer if t.name.startswith("classifiers.")
-            and t.name.endswith(".weight"))
-    per_row = (4 * f * c + 4 * c * 500 if c else 4 * f * 500) + 500 * 100  # ... -> 500 -> 100 per row
+    from onnx import numpy_helper
+    g = onnx.load(str(m / "head.onnx")).graph
+    init = {t.name: numpy_helper.to_array(t) for t in g.initializer}
+    # every product of the head is a Gemm with weight [out, in]; one over each view's F features (a perception
+    # head classifies every view, model.PerceptionHead: 4 rows per hypothesis), the rest over a hypothesis' row
+    per_row = 0
+    for n in g.node:
+        if n.op_type == "Gemm":
+            out_, in_ = init[n.input[1]].shape
+            per_row += (4 if in_ == f else 1) * in_ * out_
+    assert per_row > 4 * f * 500 // 10
     assert bench.graph_macs(m / "head.onnx", 1) == per_row
     assert bench.graph_macs(m / "head.onnx", 3) == 3 * per_row
     assert bench.graph_macs(m / "backbone.onnx") > 0
