@@ -14,7 +14,7 @@ import torch
 
 from . import data
 from .fixtures import feature_table, load_reference
-from .train import Agent
+from .agent import Agent
 
 
 def crosscheck(report):

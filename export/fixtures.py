@@ -13,7 +13,7 @@ import torch
 
 from . import data
 from .model import Navigator, make_backbone
-from .train import Agent, Features, normalise
+from .agent import Agent, Features, normalise
 
 PER_MAP = 12          # episodes per map: 4 longest, 2 STOP-only, 6 evenly spaced
 FRAMES_PER_MAP = 3

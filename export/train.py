@@ -8,7 +8,6 @@ early stop after `--patience` epochs without dev improvement. CPU, seeded, deter
 import argparse
 import json
 import math
-import os
 import subprocess
 import time
 from datetime import datetime, timezone
@@ -19,8 +18,8 @@ import torch
 import torch.nn.functional as F
 
 from . import data
-from .beam import beam_search
-from .data import MAX_STEPS, MAX_TOKENS, MOVE, STOP
+from .data import MAX_STEPS, STOP
+from .agent import Agent, Features, evaluate, normalise, one_hot
 from .model import CNN_KERNEL, CompactCNN, Navigator, Perception
 
 TRAIN_DIR = data.ROOT / "build" / "train"
@@ -38,85 +37,6 @@ def git_commit():
                               check=True).stdout.strip()
     except Exception:
         return "unknown"
-
-
-# ---------------------------------------------------------------- observations
-
-class Features:
-    """Backbone features per (map, node, absolute direction): table[map] [n_nodes, 4, F] (dir order 0,90,180,270)."""
-
-    def __init__(self, table, worlds, columns=None):
-        self.table, self.worlds, self.columns = table, worlds, columns
-
-    def obs(self, m, pose):
-        x, y, h = pose
-        i = self.worlds[m].node_index[(x, y)]
-        return np.concatenate([self.table[m][i, d // 90] for d in data.view_directions(h)])
-
-
-def one_hot(i, n=4):
-    v = np.zeros(n, dtype=np.float32)
-    if i is not None:
-        v[i] = 1.0
-    return v
-
-
-def pad_tokens(ids, T=MAX_TOKENS):
-    t = np.zeros((1, T), dtype=np.int64)
-    t[0, :len(ids)] = ids
-    return t
-
-
-class Agent:
-    """A trained model + world + observations, exposing the beam's scorer (inference, B = live hypotheses)."""
-
-    def __init__(self, model, vocab, worlds, feats=None):
-        self.model, self.vocab, self.worlds, self.feats = model.eval(), vocab, worlds, feats
-
-    @torch.no_grad()
-    def encode(self, text):
-        tok = torch.from_numpy(pad_tokens(self.vocab.encode(text)))
-        mask = (tok != 0).float()
-        states, h0, c0 = self.model.encoder(tok, mask)
-        return states, mask, h0[0], c0[0]
-
-    @torch.no_grad()
-    def decode(self, m, states, mask, poses, prevs, hs, cs):
-        pa = torch.from_numpy(np.stack([one_hot(p) for p in prevs]))
-        if self.model.kind == "vg":
-            u = torch.from_numpy(np.stack([self.feats.obs(m, p) for p in poses]))
-            hd = torch.from_numpy(np.stack([one_hot(p[2] // 90) for p in poses]))
-            x = self.model.decoder_input(u, hd, pa)
-        else:
-            x = pa
-        lp, h, c, _ = self.model.decoder(states, mask, x, torch.stack(hs), torch.stack(cs))
-        return lp.numpy(), list(h), list(c)
-
-    def run(self, ep, K):
-        m, w = ep["map"], self.worlds[ep["map"]]
-        states, mask, h0, c0 = self.encode(ep["text"])
-        score = lambda poses, prevs, hs, cs: self.decode(m, states, mask, poses, prevs, hs, cs)
-        hy = beam_search(score, w.can_move, w.step, ep["start_pose"], h0, c0, K=K)
-        return hy
-
-    def teacher(self, ep):
-        m, w = ep["map"], self.worlds[ep["map"]]
-        states, mask, h, c = self.encode(ep["text"])
-        out, prev = [], None
-        for pose, a in zip(data.gold_poses(w, ep), ep["gold"]):
-            lp, hs, cs = self.decode(m, states, mask, [pose], [prev], [h], [c])
-            h, c, prev = hs[0], cs[0], a
-            out.append(lp[0])
-        return out
-
-
-def evaluate(agent, eps, K):
-    ok = pos = 0
-    for ep in eps:
-        hy = agent.run(ep, K)
-        ok += data.success(hy.pose, ep["goal_pose"])
-        pos += data.position_success(hy.pose, ep["goal_pose"])
-    return {"success": ok / len(eps), "position_success": pos / len(eps), "n": len(eps)}
 
 
 # ---------------------------------------------------------------- batched tensors for training
@@ -496,12 +416,6 @@ def load_frames(d, heads=LABEL_HEADS):
     return imgs, ys, lab
 
 
-def normalise(imgs, mean, std):
-    x = imgs.astype(np.float32) * np.float32(1.0 / 255.0)
-    x = (x - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
-    return np.ascontiguousarray(x.transpose(0, 3, 1, 2))
-
-
 def node_table(world, lab, feats):
     """Per-frame features of a map's node frames (`runtime render` order in lab) -> [n_nodes, 4 directions, F]."""
     t = np.zeros((len(world.nodes), 4, feats.shape[1]), np.float32)
@@ -517,7 +431,7 @@ def pretrain_backbone(heldout, augment=1500, epochs=20, seed=0, batch=64):
     maps = [m for m in data.MAPS if m != heldout]
     X, Y = [], []
     for m in maps:
-        d = data.ensure_frames(m)
+        data.ensure_frames(m)  # renders the node frames if missing
         aug = data.ROOT / "build" / "frames" / f"{m}-aug{augment}"
         if not (aug / "labels.json").exists():
             data.render(m, aug, 64, augment, seed=1 + data.MAPS.index(m))

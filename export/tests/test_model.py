@@ -1,6 +1,5 @@
 import math
 
-import numpy as np
 import torch
 
 from export.model import Decoder, Encoder, Navigator

@@ -2,7 +2,7 @@ import pytest
 import numpy as np
 import torch
 
-from export import data, train
+from export import agent, data, train
 from export.model import Navigator
 
 
@@ -17,7 +17,7 @@ def test_vg_smoke_steps_lower_loss(episodes):
     torch.manual_seed(0)
     worlds = data.load_worlds()
     rng = np.random.default_rng(0)
-    feats = train.Features({m: rng.standard_normal((len(worlds[m].nodes), 4, 16)).astype(np.float32)
+    feats = agent.Features({m: rng.standard_normal((len(worlds[m].nodes), 4, 16)).astype(np.float32)
                             for m in data.MAPS}, worlds)
     eps = episodes["grid"][:16]
     vocab = data.Vocab.build(e["text"] for e in eps)
@@ -41,7 +41,7 @@ def test_entity_swap_moves_feature_evidence_and_words_together():
     blue = cols.index(("floor_ahead2", "floor", "blue"))
     t[1, 2, blue] = 1.0
     sw = train.EntitySwap(rng)
-    f = sw.features(train.Features({"grid": t}, worlds, cols))
+    f = sw.features(agent.Features({"grid": t}, worlds, cols))
     new_item, new_floor = sw.perm["item"]["sofa"], sw.perm["floor"]["blue"]
     assert f.table["grid"][0, 0, cols.index(("item_here", "item", new_item))] == 1.0
     assert f.table["grid"][1, 2, cols.index(("floor_ahead2", "floor", new_floor))] == 1.0
@@ -66,4 +66,4 @@ def test_entity_swap_keeps_a_colour_that_describes_an_item_and_merges_multiword_
 def test_entity_swap_refuses_features_without_named_columns():
     sw = train.EntitySwap(np.random.default_rng(0))
     with pytest.raises(ValueError, match="label-class features"):
-        sw.features(train.Features({"grid": np.zeros((1, 4, 8), np.float32)}, {}))
+        sw.features(agent.Features({"grid": np.zeros((1, 4, 8), np.float32)}, {}))
