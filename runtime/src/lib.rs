@@ -19,6 +19,7 @@ pub mod render;
 pub mod worlds;
 pub mod draw;
 pub mod eval;
+pub mod paragraph;
 pub mod robustness;
 pub mod report;
 pub mod ipc;

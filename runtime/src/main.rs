@@ -74,6 +74,10 @@ enum Job {
         /// Seed of --perturb noise.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Paragraphs of the held-out map, sentence by sentence (receding-horizon beam), with
+        /// SAIL's P-k sentences and with the splitter (issue 11); with --all the six models.
+        #[arg(long)]
+        paragraphs: bool,
     },
     /// Every vg-* model under --models on its test half, clean and under each camera change
     /// (dark, bright, tint, blur, noise): success and the drop from clean.
@@ -196,6 +200,14 @@ enum Job {
         /// Publish at most N frame sets, then stay silent (a hung camera, for tests).
         #[arg(long)]
         max_frames: Option<u64>,
+    },
+    /// The sentence splitter (issue 11): with TEXT, print its sentences; without, compare it
+    /// with SAIL's segmentation of every paragraph (the P-k single sentences).
+    Split {
+        text: Option<String>,
+        /// Also list the paragraphs split differently from SAIL.
+        #[arg(long)]
+        verbose: bool,
     },
     /// Run a split through `sim` + `daemon` as separate processes; success like `eval`.
     Drive {
@@ -329,8 +341,23 @@ fn run(cli: Cli) -> Result<()> {
             print_check(&sail, &gold);
             println!("wrote {}", out.display());
         }
-        Job::Eval { model, split, beam, heldout, limit, json, draw, all, models, frames, perturb, seed } => {
+        Job::Eval { model, split, beam, heldout, limit, json, draw, all, models, frames, perturb, seed, paragraphs } => {
             let split = Split::parse(&split).with_context(|| format!("unknown split {split:?}: use train, dev or test"))?;
+            if paragraphs {
+                anyhow::ensure!(frames.is_none() && perturb.is_none() && draw.is_none(), "--paragraphs runs on the renderer's clean frames: it takes no --frames, --perturb or --draw");
+                let sail = Sail::load(&dir)?;
+                let reports = if all {
+                    sailnav::paragraph::eval_paragraphs_all(&sail, &models, split, beam)?
+                } else {
+                    sailnav::paragraph::eval_paragraphs(&sail, &sailnav::paragraph::ParagraphOptions { model, split, beam, heldout, limit })?
+                };
+                print!("{}", sailnav::paragraph::table(&reports));
+                if let Some(path) = json {
+                    std::fs::write(&path, serde_json::to_vec_pretty(&reports)?).with_context(|| format!("cannot write {}", path.display()))?;
+                    println!("wrote {}", path.display());
+                }
+                return Ok(());
+            }
             let perturb = perturb.map(|p| Perturbation::from_arg(&p).map(|k| Perturb::new(k, seed))).transpose()?;
             let sail = Sail::load(&dir)?;
             let reports = if all {
@@ -426,6 +453,30 @@ fn run(cli: Cli) -> Result<()> {
             let o = sailnav::sim::SimOptions { robot, size, start, period: std::time::Duration::from_millis(period_ms), max_frames };
             sailnav::sim::run_sim(&map, &o)?;
         }
+        Job::Split { text, verbose } => match text {
+            Some(t) => {
+                for (k, s) in sailnav::paragraph::sentences(&t).enumerate() {
+                    println!("{}\t{s}", k + 1);
+                }
+            }
+            None => {
+                let sail = Sail::load(&dir)?;
+                let all = sailnav::paragraph::load_all(&sail)?;
+                let r = sailnav::paragraph::splitter_report(&all);
+                for (m, e, c) in &r.per_map {
+                    println!("{m}: {e} of {c} paragraphs split exactly as SAIL did");
+                }
+                println!(
+                    "all: {} of {} ({:.2} %); {} of {} paragraphs have gaps in their P-k sentences and are not compared",
+                    r.exact, r.complete, r.share, r.with_gaps, r.paragraphs
+                );
+                if verbose {
+                    for p in all.iter().flatten().filter(|p| !p.gold_gaps && !p.split_matches_gold()) {
+                        println!("{} {}: SAIL {:?}\n  splitter {:?}", p.map, p.id, p.gold.iter().map(|g| &g.1).collect::<Vec<_>>(), p.split);
+                    }
+                }
+            }
+        },
         Job::Drive { model, map, split, beam, atlas, heldout, limit, robot, compare, json, logs } => {
             let split = Split::parse(&split).with_context(|| format!("unknown split {split:?}: use train, dev or test"))?;
             let o = sailnav::drive::DriveOptions { sail: dir.clone(), model: model.clone(), map, split, beam, atlas, heldout: heldout.clone(), limit, robot, logs, progress: true };
