@@ -53,7 +53,21 @@ fn check_replay(map: &Map, ins: &crate::sail::Instruction, ep: Episode) -> Resul
     Ok(ep)
 }
 
-/// Writes `<map>.world.json` and `<map>.episodes.json` for every map into `out`.
+/// A paragraph as `<map>.paragraphs.json` holds it: the text as SAIL has it (whitespace
+/// collapsed), the start and goal poses, and the splitter's sentences (`paragraph::split`),
+/// so export/ can check its own splitter against the runtime's.
+#[derive(Serialize)]
+struct ParagraphFile<'a> {
+    id: &'a str,
+    map: &'a str,
+    text: &'a str,
+    start: crate::world::Pose,
+    goal: crate::world::Pose,
+    split: &'a [String],
+}
+
+/// Writes `<map>.world.json`, `<map>.episodes.json` and `<map>.paragraphs.json` for every map
+/// into `out`.
 pub fn write_dataset(sail: &Sail, out: &Path) -> Result<Gold> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let gold = gold(sail);
@@ -64,6 +78,11 @@ pub fn write_dataset(sail: &Sail, out: &Path) -> Result<Gold> {
         std::fs::write(&p, serde_json::to_vec_pretty(&world)?).with_context(|| format!("cannot write {}", p.display()))?;
         let p = out.join(format!("{name}.episodes.json"));
         std::fs::write(&p, serde_json::to_vec(&gold.episodes[m])?).with_context(|| format!("cannot write {}", p.display()))?;
+        let paragraphs = crate::paragraph::paragraphs_of(&crate::sail::load_paragraphs(&sail.dir, name)?, &sail.instructions[m]);
+        let rows: Vec<ParagraphFile> =
+            paragraphs.iter().map(|p| ParagraphFile { id: &p.id, map: p.map, text: &p.text, start: p.start, goal: p.goal, split: &p.split }).collect();
+        let p = out.join(format!("{name}.paragraphs.json"));
+        std::fs::write(&p, serde_json::to_vec(&rows)?).with_context(|| format!("cannot write {}", p.display()))?;
     }
     Ok(gold)
 }
