@@ -460,6 +460,7 @@ pub fn bench_ipc(sail_dir: &Path, opts: &BenchOptions) -> Result<IpcBenchReport>
         robot: None,
         logs: PathBuf::from("build/bench-ipc"),
         progress: true,
+        paragraphs: false,
     };
     let r = crate::drive::drive(&d)?;
     Ok(IpcBenchReport {

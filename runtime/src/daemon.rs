@@ -28,6 +28,7 @@ use crate::eval::Blind;
 use crate::ipc::{self, *};
 use crate::model::{Kind, Manifest, Model};
 use crate::navigator::Navigator;
+use crate::paragraph::sentences;
 use crate::observe::Observer;
 use crate::sail::Map;
 use crate::tokenizer::TokenError;
@@ -77,6 +78,12 @@ pub struct DaemonSummary {
 
 struct Running {
     id: u64,
+    /// The instruction's text (a paragraph: its sentences are `paragraph::sentences` of it).
+    text: [u8; MAX_TEXT],
+    text_len: usize,
+    /// The running sentence (0-based) and how many there are.
+    sentence: usize,
+    sentences: usize,
     /// Frame sets captured before this (acceptance, then each action's publish time) are stale.
     not_before_ns: u64,
     last_valid: Instant,
@@ -159,6 +166,8 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
     let mut stream = Stream::default();
     let mut housekeeping = Instant::now();
     let mut blind = Blind;
+    // Token scratch for checking every sentence of a paragraph before accepting it.
+    let mut scratch = vec![0i64; nav.model.manifest.max_tokens];
     // Poll fast while an instruction runs, slower when idle.
     let poll = |busy: bool| if busy { Duration::from_micros(50) } else { Duration::from_millis(1) };
 
@@ -166,7 +175,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
         // Instructions.
         while let Some(req) = ctx(server.receive(), "instruction receive")? {
             let r = *req.payload();
-            let resp = handle_request(&r, &mut nav, &opts.map, &mut running, &mut next_id, &mut c, &send_status);
+            let resp = handle_request(&r, &mut nav, &opts.map, &mut running, &mut next_id, &mut c, &send_status, &mut scratch);
             if req.send_copy(resp).is_err() {
                 log(&msg!("could not answer an instruction request (client gone)"));
             }
@@ -264,6 +273,24 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
             };
             run.steps += 1;
             let after = nav.pose();
+            // A STOP that ends a sentence before the last: the next sentence begins where the
+            // robot is, and this action is not the instruction's last.
+            let next_sentence = nav.stopped() && action == Action::Stop && run.sentence + 1 < run.sentences;
+            if next_sentence {
+                run.sentence += 1;
+                let begun = match sentence_of(run, run.sentence) {
+                    Some(s) => nav.begin(s, after),
+                    None => Err(anyhow::anyhow!("sentence {} is missing", run.sentence + 1)),
+                };
+                if let Err(e) = begun {
+                    let m = msg!("sentence {} of {} failed to begin: {e:#}", run.sentence + 1, run.sentences);
+                    log(&m);
+                    c.instructions_dropped += 1;
+                    send_status(StatusMsg::new(StatusKind::Dropped, DROP_ERROR, run.id, h.sequence, c, m.as_str()));
+                    running = None;
+                    continue;
+                }
+            }
             let last = nav.stopped();
             let pub_ns = now_ns();
             let latency_ns = t_recv.elapsed().as_nanos() as u64;
@@ -302,10 +329,24 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
                     handoff_ns as f64 / 1e6
                 ));
             }
+            if next_sentence {
+                send_sentence(&send_status, run, h.sequence, c);
+            }
             if last {
-                let code = if action == Action::Stop { FINISH_STOP } else { FINISH_MAX_STEPS };
+                let code = if action == Action::Stop {
+                    FINISH_STOP
+                } else if run.sentence + 1 < run.sentences {
+                    FINISH_SENTENCE_MAX_STEPS
+                } else {
+                    FINISH_MAX_STEPS
+                };
                 c.instructions_finished += 1;
-                let m = msg!("instruction {} finished after {} steps at {} ({})", run.id, run.steps, after, if code == FINISH_STOP { "STOP" } else { "max steps" });
+                let why = match code {
+                    FINISH_STOP => msg!("STOP"),
+                    FINISH_MAX_STEPS => msg!("max steps"),
+                    _ => msg!("sentence {} of {} reached max steps; sentences {}..{} not run", run.sentence + 1, run.sentences, run.sentence + 2, run.sentences),
+                };
+                let m = msg!("instruction {} finished after {} steps at {} ({})", run.id, run.steps, after, why.as_str());
                 log(&m);
                 send_status(StatusMsg::new(StatusKind::Finished, code, run.id, h.sequence, c, m.as_str()));
                 running = None;
@@ -347,6 +388,19 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
     Ok(DaemonSummary { counters: c })
 }
 
+/// Sentence `k` (0-based) of the running instruction.
+fn sentence_of(run: &Running, k: usize) -> Option<&str> {
+    let text = std::str::from_utf8(&run.text[..run.text_len]).ok()?;
+    sentences(text).nth(k)
+}
+
+/// The SENTENCE event of the running sentence; `frame_sequence` = the frame set whose action
+/// ended the one before (0 for the first).
+fn send_sentence(send_status: &dyn Fn(StatusMsg), run: &Running, frame_sequence: u64, c: Counters) {
+    let m = msg!("sentence {} of {}: {}", run.sentence + 1, run.sentences, sentence_of(run, run.sentence).unwrap_or(""));
+    send_status(StatusMsg::new(StatusKind::Sentence, run.sentence as u32 + 1, run.id, frame_sequence, c, m.as_str()));
+}
+
 fn text_prefix(r: &InstructionRequest) -> &str {
     let b = &r.text[..(r.text_len as usize).min(MAX_TEXT).min(80)];
     match std::str::from_utf8(b) {
@@ -363,6 +417,7 @@ fn handle_request(
     next_id: &mut u64,
     c: &mut Counters,
     send_status: &dyn Fn(StatusMsg),
+    scratch: &mut [i64],
 ) -> InstructionResponse {
     let mut reject = |why: Reject, m: ipc::Msg| {
         c.instructions_rejected += 1;
@@ -412,7 +467,23 @@ fn handle_request(
         }
         (None, false) => Pose::new(0, 0, 0),
     };
-    if let Err(e) = nav.begin(text, start) {
+    // A paragraph: every sentence must be readable before the first one runs.
+    if let Some(i) = text.bytes().position(|b| b.is_ascii_control() && !b.is_ascii_whitespace()) {
+        return reject(Reject::ControlCharacter, msg!("{}", TokenError::Control(i)));
+    }
+    let n = sentences(text).count();
+    if n == 0 {
+        return reject(Reject::Empty, msg!("the instruction is empty: no sentence has words (sentences end at . ! ?; a bare position label such as \"this is 4\" is not a sentence)"));
+    }
+    for (k, s) in sentences(text).enumerate() {
+        if let Err(e) = nav.model.vocab.encode_into(s, scratch) {
+            let why = if matches!(e, TokenError::TooLong { .. }) { Reject::TooLong } else { Reject::Error };
+            let head: String = s.chars().take(40).collect();
+            return reject(why, msg!("sentence {} of {n} ({head:?}...): {e}", k + 1));
+        }
+    }
+    let first = sentences(text).next().unwrap_or(text);
+    if let Err(e) = nav.begin(first, start) {
         let (why, m) = match e.downcast_ref::<TokenError>() {
             Some(TokenError::Empty) => (Reject::Empty, msg!("{e}")),
             Some(TokenError::TooLong { .. }) => (Reject::TooLong, msg!("{e}")),
@@ -425,8 +496,12 @@ fn handle_request(
     *next_id += 1;
     c.instructions_accepted += 1;
     let accepted = StatusMsg::new(StatusKind::Accepted, 0, id, 0, *c, text);
-    *running = Some(Running { id, not_before_ns: accepted.timestamp_ns, last_valid: Instant::now(), steps: 0 });
+    let mut buf = [0u8; MAX_TEXT];
+    buf[..text.len()].copy_from_slice(text.as_bytes());
+    let run = Running { id, text: buf, text_len: text.len(), sentence: 0, sentences: n, not_before_ns: accepted.timestamp_ns, last_valid: Instant::now(), steps: 0 };
     send_status(accepted);
+    send_sentence(send_status, &run, 0, *c);
+    *running = Some(run);
     InstructionResponse::new(id, true, Reject::None, "accepted")
 }
 

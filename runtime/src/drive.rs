@@ -91,6 +91,9 @@ pub struct DriveOptions {
     /// Where the daemon's and sim's logs go.
     pub logs: PathBuf,
     pub progress: bool,
+    /// Paragraphs of the split instead of single sentences: each paragraph's whole text is one
+    /// instruction, which the daemon splits (the splitter segmentation of `eval --paragraphs`).
+    pub paragraphs: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -140,7 +143,15 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
         (Some(h), _) | (None, Some(h)) => check_map_name(h)?,
         (None, None) => bail!("{} names no held-out map; pass --heldout MAP", opts.model.display()),
     };
-    let mut episodes: Vec<_> = split_episodes(&sail, heldout, opts.split)?.into_iter().filter(|e| e.map == map.name).collect();
+    // (id, text, start, goal) of each instruction sent.
+    let mut episodes: Vec<(String, String, Pose, Pose)> = if opts.paragraphs {
+        if map.name != heldout {
+            bail!("--paragraphs runs the held-out map's paragraphs: fold {heldout}, not map {}", map.name);
+        }
+        crate::paragraph::split_paragraphs(&sail, heldout, opts.split)?.into_iter().map(|p| (p.id, p.text, p.start, p.goal)).collect()
+    } else {
+        split_episodes(&sail, heldout, opts.split)?.into_iter().filter(|e| e.map == map.name).map(|e| (e.id, e.text, e.start, e.goal)).collect()
+    };
     if let Some(n) = opts.limit {
         episodes.truncate(n);
     }
@@ -189,11 +200,11 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
     let mut acts = Vec::new();
     let mut counters = Counters::default();
     let t = Duration::from_secs(30);
-    for ep in &episodes {
-        let tp = SimRequest { op: SIM_TELEPORT, x: ep.start.x, y: ep.start.y, heading: ep.start.heading as u32 };
+    for (ep_id, ep_text, ep_start, ep_goal) in &episodes {
+        let tp = SimRequest { op: SIM_TELEPORT, x: ep_start.x, y: ep_start.y, heading: ep_start.heading as u32 };
         let r = ipc::call(&op.node, &sim_client.1, tp, t)?;
         if r.ok != 1 {
-            bail!("the sim refused to teleport to {}", ep.start);
+            bail!("the sim refused to teleport to {ep_start}");
         }
         let applied_before = r.actions_applied;
         seen.clear();
@@ -202,14 +213,14 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
         op.drain_actions(&mut acts)?;
         seen.clear();
         acts.clear();
-        let resp = op.start(&ep.text, Some(ep.start), t)?;
+        let resp = op.start(ep_text, Some(*ep_start), t)?;
         if resp.accepted != 1 {
-            bail!("episode {}: the daemon rejected the instruction ({:?}): {}", ep.id, resp.reject(), resp.message());
+            bail!("episode {ep_id}: the daemon rejected the instruction ({:?}): {}", resp.reject(), resp.message());
         }
         let id = resp.instruction_id;
         let end = op
             .wait_status(&mut seen, Duration::from_secs(600), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped)))
-            .with_context(|| format!("episode {}", ep.id))?;
+            .with_context(|| format!("episode {ep_id}"))?;
         counters = end.counters;
         // The final pose: once the sim has applied every action of this instruction.
         let t0 = Instant::now();
@@ -229,13 +240,13 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
             handoff_ns.push(a.handoff_ns);
         }
         results.push(DriveEpisode {
-            id: ep.id.clone(),
-            start: ep.start,
-            goal: ep.goal,
+            id: ep_id.clone(),
+            start: *ep_start,
+            goal: *ep_goal,
             actions: mine.iter().filter_map(|a| action_from_u32(a.action)).collect(),
             final_pose,
-            success: success(final_pose, ep.goal),
-            position_success: position_success(final_pose, ep.goal),
+            success: success(final_pose, *ep_goal),
+            position_success: position_success(final_pose, *ep_goal),
             finished: end.kind() == Some(StatusKind::Finished),
         });
         bar.inc(1);
@@ -276,6 +287,25 @@ pub fn differences(drive: &DriveReport, eval: &crate::eval::EvalReport) -> Vec<(
             if e.actions != d.actions {
                 out.push((d.id.clone(), e.actions.clone(), d.actions.clone(), e.success, d.success));
             }
+        }
+    }
+    out
+}
+
+/// Which paragraphs drive and `eval --paragraphs` (the splitter segmentation) answer
+/// differently: (id, eval's actions, drive's actions, eval's success, drive's success). eval's
+/// actions are its sentences' actions one after the other, as the daemon emits them.
+pub fn paragraph_differences(drive: &DriveReport, eval: &crate::paragraph::ParagraphReport) -> Vec<(String, Vec<Action>, Vec<Action>, bool, bool)> {
+    let mut out = Vec::new();
+    for d in &drive.episodes {
+        match eval.paragraphs.iter().find(|e| e.id == d.id) {
+            Some(e) => {
+                let flat: Vec<Action> = e.actions.iter().flatten().copied().collect();
+                if flat != d.actions || e.final_pose != d.final_pose {
+                    out.push((d.id.clone(), flat, d.actions.clone(), e.success, d.success));
+                }
+            }
+            None => out.push((d.id.clone(), Vec::new(), d.actions.clone(), false, d.success)),
         }
     }
     out

@@ -246,12 +246,16 @@ pub enum StatusKind {
     Shutdown = 6,
     /// A request was refused (`code` = `Reject`).
     InstructionRejected = 7,
+    /// A sentence of the running instruction begins (`code` = its 1-based index; the message
+    /// says "sentence k of n: text"); `frame_sequence` = the frame set whose action ended the
+    /// sentence before (0 for the first).
+    Sentence = 8,
 }
 
 impl StatusKind {
     pub fn from_u32(v: u32) -> Option<StatusKind> {
         use StatusKind::*;
-        [Ready, Accepted, Finished, Dropped, FrameRejected, Shutdown, InstructionRejected].into_iter().find(|k| *k as u32 == v)
+        [Ready, Accepted, Finished, Dropped, FrameRejected, Shutdown, InstructionRejected, Sentence].into_iter().find(|k| *k as u32 == v)
     }
 }
 
@@ -259,6 +263,9 @@ pub const MODE_GREEDY: u32 = 1;
 pub const MODE_RECEDING_HORIZON: u32 = 2;
 pub const FINISH_STOP: u32 = 1;
 pub const FINISH_MAX_STEPS: u32 = 2;
+/// A sentence before the last one reached max steps without STOP: the paragraph ends there and
+/// the sentences after it are not run.
+pub const FINISH_SENTENCE_MAX_STEPS: u32 = 3;
 pub const DROP_CAMERA_GONE: u32 = 1;
 pub const DROP_FRAME_TIMEOUT: u32 = 2;
 pub const DROP_CANCELLED: u32 = 3;

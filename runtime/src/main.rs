@@ -228,9 +228,13 @@ enum Job {
         limit: Option<usize>,
         #[arg(long)]
         robot: Option<String>,
-        /// Also run the offline `eval` beam and list the episodes that differ.
+        /// Also run the offline `eval` beam and list the episodes that differ (with
+        /// --paragraphs: `eval --paragraphs`, the splitter segmentation).
         #[arg(long)]
         compare: bool,
+        /// The held-out map's paragraphs, each sent whole: the daemon splits and runs them.
+        #[arg(long)]
+        paragraphs: bool,
         #[arg(long)]
         json: Option<PathBuf>,
         #[arg(long, default_value = "build/drive")]
@@ -477,15 +481,27 @@ fn run(cli: Cli) -> Result<()> {
                 }
             }
         },
-        Job::Drive { model, map, split, beam, atlas, heldout, limit, robot, compare, json, logs } => {
+        Job::Drive { model, map, split, beam, atlas, heldout, limit, robot, compare, json, logs, paragraphs } => {
             let split = Split::parse(&split).with_context(|| format!("unknown split {split:?}: use train, dev or test"))?;
-            let o = sailnav::drive::DriveOptions { sail: dir.clone(), model: model.clone(), map, split, beam, atlas, heldout: heldout.clone(), limit, robot, logs, progress: true };
+            let o = sailnav::drive::DriveOptions { sail: dir.clone(), model: model.clone(), map, split, beam, atlas, heldout: heldout.clone(), limit, robot, logs, progress: true, paragraphs };
             let r = sailnav::drive::drive(&o)?;
             println!(
                 "drive {} on {} {:?} ({} episodes, beam {}, sim + daemon over iceoryx2): success {:.2} %, position only {:.2} %; step p50 {:.2} ms, p99 {:.2} ms; handoff p50 {:.1} us, p99 {:.1} us; {} frame sets rejected; {:.1} s",
                 r.model, r.map, r.split, r.episodes_run, r.beam, r.success, r.position_success, r.step_p50_ms, r.step_p99_ms, r.handoff_p50_us, r.handoff_p99_us, r.counters.rejected(), r.wall_s
             );
-            if compare {
+            if compare && paragraphs {
+                let sail = Sail::load(&dir)?;
+                let opts = sailnav::paragraph::ParagraphOptions { model, split, beam: r.beam, heldout, limit };
+                let reports = sailnav::paragraph::eval_paragraphs(&sail, &opts)?;
+                let e = reports.iter().find(|x| x.segmentation == sailnav::paragraph::Segmentation::Split).context("eval --paragraphs gave no splitter report")?;
+                let diff = sailnav::drive::paragraph_differences(&r, e);
+                println!("eval --paragraphs (splitter) {} on {} {:?} ({} paragraphs, beam {}): success {:.2} %, position only {:.2} %", e.model, e.heldout, e.split, e.paragraphs_run, e.beam, e.success, e.position_success);
+                println!("{} of {} paragraphs have different action sequences or final poses ({} change success)", diff.len(), r.episodes_run, diff.iter().filter(|d| d.3 != d.4).count());
+                for (id, ea, da, _, _) in diff.iter().take(20) {
+                    let names = |v: &[sailnav::world::Action]| v.iter().map(|a| a.name()).collect::<Vec<_>>().join(" ");
+                    println!("  {id}: eval [{}], drive [{}]", names(ea), names(da));
+                }
+            } else if compare {
                 let sail = Sail::load(&dir)?;
                 let opts = eval::EvalOptions { model, split, beam: r.beam, heldout, limit, draw: None, progress: true, frames: None, perturb: None };
                 let e = eval::eval_model(&sail, &opts)?;

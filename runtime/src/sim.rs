@@ -14,7 +14,7 @@ use anyhow::{bail, Result};
 
 use crate::ipc::{self, *};
 use crate::sail::Map;
-use crate::world::{self, Action, Pose};
+use crate::world::{self, Pose};
 
 #[derive(Clone, Debug)]
 pub struct SimOptions {
@@ -99,7 +99,8 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
                 Ok(p) => pose = p,
                 Err(_) => blocked += 1,
             }
-            if action != Action::Stop && a.last == 0 {
+            // A STOP with last = 0 ends one sentence of a paragraph: the next one needs frames.
+            if a.last == 0 {
                 publish_now = true;
             } else {
                 busy = false;
