@@ -445,3 +445,168 @@ fn vg_daemon_with_atlas_drives_the_sim() {
     assert_eq!(end.counters.frames_valid, end.counters.actions);
     let _ = load_map;
 }
+
+/// Publishes lock-step frame sets (a camera the test controls) until `until` says stop, given
+/// each action; returns the actions.
+fn lock_step(op: &Operator, camera: &FramesPublisher, seq: &mut u64, acts: &mut Vec<ActionMsg>, mut until: impl FnMut(&ActionMsg) -> bool) -> Vec<ActionMsg> {
+    let good = frames(100);
+    let mut mine = Vec::new();
+    loop {
+        *seq += 1;
+        publish_frames_with(camera, header(*seq), &good).unwrap();
+        let a = wait_action(op, acts, *seq);
+        mine.push(a);
+        if until(&a) {
+            return mine;
+        }
+        assert!(mine.len() < 200, "no end after 200 actions");
+    }
+}
+
+#[test]
+fn a_paragraph_runs_sentence_by_sentence_through_the_sim_as_eval_does() {
+    use sailnav::beam::World;
+    use sailnav::paragraph::{run_paragraph, split_paragraphs};
+    // A test-half grid paragraph of at least three sentences, and what eval --paragraphs does
+    // with it (library call: receding-horizon beam 10, each sentence from where the last ended).
+    let sail = sailnav::sail::Sail::load(&sail_dir(None)).unwrap();
+    let p = split_paragraphs(&sail, "grid", sailnav::world::Split::Test).unwrap().into_iter().find(|p| p.split.len() >= 3).unwrap();
+    let map = sail.map("grid").unwrap();
+    let mut nav = sailnav::navigator::Navigator::new(sailnav::model::Model::load(&root().join("models/lo-grid"), 10).unwrap()).unwrap();
+    let sents: Vec<&str> = p.split.iter().map(String::as_str).collect();
+    let (want, want_pose, _, _) = run_paragraph(&mut nav, World::Known(map), None, None, p.start, &sents).unwrap();
+    let want_flat: Vec<u32> = want.iter().flatten().map(|a| a.index() as u32).collect();
+
+    let r = robot("paragraph");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let t0 = now_ns();
+    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet"]);
+    wait_ready(&op, &mut d, &mut seen, t0);
+    let _s = sim(&r, "grid", &["--start", &format!("{},{},{}", p.start.x, p.start.y, p.start.heading)]);
+    wait_for_server(&op.node, &sim_service(&op.node, &op.names).unwrap(), T, "sim").unwrap();
+    let resp = op.start(&p.text, Some(p.start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let id = resp.instruction_id;
+    let end = op.wait_status(&mut seen, Duration::from_secs(120), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
+    assert_eq!(end.kind(), Some(StatusKind::Finished), "{}", end.message());
+    // One SENTENCE event per sentence run, in order, each naming its sentence.
+    let events: Vec<&StatusMsg> = seen.iter().filter(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence)).collect();
+    assert_eq!(events.len(), want.len(), "{:?}", events.iter().map(|e| e.message()).collect::<Vec<_>>());
+    for (k, e) in events.iter().enumerate() {
+        assert_eq!(e.code as usize, k + 1);
+        assert!(e.message().starts_with(&format!("sentence {} of {}: {}", k + 1, sents.len(), &sents[k][..sents[k].len().min(20)])), "{}", e.message());
+    }
+    let mut acts = Vec::new();
+    let t = Instant::now();
+    while !acts.iter().any(|a: &ActionMsg| a.instruction_id == id && a.last == 1) {
+        op.drain_actions(&mut acts).unwrap();
+        assert!(t.elapsed() < T);
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let mine: Vec<&ActionMsg> = acts.iter().filter(|a| a.instruction_id == id).collect();
+    let got: Vec<u32> = mine.iter().map(|a| a.action).collect();
+    assert_eq!(got, want_flat, "drive and eval --paragraphs differ");
+    // Only the paragraph's last action has last = 1; the STOPs before it end sentences.
+    assert!(mine[..mine.len() - 1].iter().all(|a| a.last == 0));
+    let last = mine.last().unwrap();
+    assert_eq!((last.x, last.y, last.heading as u16), (want_pose.x, want_pose.y, want_pose.heading));
+    assert_eq!(end.counters.frames_valid, end.counters.actions);
+}
+
+#[test]
+fn a_sentence_over_64_words_is_rejected_naming_it_and_the_daemon_keeps_serving() {
+    let r = robot("longsentence");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let t0 = now_ns();
+    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet"]);
+    wait_ready(&op, &mut d, &mut seen, t0);
+    let (_, start) = grid_episode();
+    // 3 sentences, the second 65 words: the paragraph fits the 1024-byte request.
+    let text = format!("turn left. {}. turn right.", "go ".repeat(65).trim());
+    assert!(text.len() <= MAX_TEXT);
+    let resp = op.request(InstructionRequest::start(text.as_bytes(), Some(start)), T).unwrap();
+    assert_eq!((resp.accepted, resp.reject()), (0, Some(Reject::TooLong)), "{}", resp.message());
+    assert!(resp.message().contains("sentence 2 of 3") && resp.message().contains("65 words"), "{}", resp.message());
+    // The same 65 words as three sentences are fine (no sentence over 64), and so is the
+    // whole 1024-byte request.
+    let ok = format!("{}. {}. {}.", "go ".repeat(30).trim(), "go ".repeat(30).trim(), "go ".repeat(5).trim());
+    let _camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
+    let resp = op.start(&ok, Some(start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let c = op.request(InstructionRequest::cancel(), T).unwrap();
+    assert_eq!(c.accepted, 1, "{}", c.message());
+    let mut full = "turn left. ".repeat(MAX_TEXT / 11);
+    full.push_str(&" ".repeat(MAX_TEXT - full.len()));
+    assert_eq!(full.len(), MAX_TEXT);
+    let resp = op.start(&full, Some(start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    assert!(d.proc.alive());
+}
+
+#[test]
+fn an_empty_sentence_between_two_dots_is_skipped() {
+    let r = robot("emptysentence");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let t0 = now_ns();
+    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--beam", "1"]);
+    wait_ready(&op, &mut d, &mut seen, t0);
+    let camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
+    let (_, start) = grid_episode();
+    let resp = op.start("turn left. . turn right.", Some(start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let id = resp.instruction_id;
+    let (mut seq, mut acts) = (0, Vec::new());
+    let mine = lock_step(&op, &camera, &mut seq, &mut acts, |a| a.last == 1);
+    let end = op.wait_status(&mut seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Finished)).unwrap();
+    let events: Vec<String> = seen.iter().filter(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence)).map(|s| format!("{} {}", s.code, s.message())).collect();
+    // Two sentences, not three, and the second is "turn right".
+    assert_eq!(events.len(), 2, "{events:?}");
+    assert!(events[1].starts_with("2 sentence 2 of 2: turn right"), "{events:?}");
+    let stops = mine.iter().filter(|a| a.action == 3).count();
+    if end.code == FINISH_STOP {
+        assert_eq!(stops, 2, "{mine:?}");
+    }
+    assert_eq!(mine.iter().filter(|a| a.last == 1).count(), 1);
+}
+
+#[test]
+fn cancel_between_sentences_ends_the_paragraph_and_the_daemon_keeps_serving() {
+    let r = robot("cancelsentence");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let t0 = now_ns();
+    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--beam", "1"]);
+    wait_ready(&op, &mut d, &mut seen, t0);
+    let camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
+    let (text, start) = grid_episode();
+    let resp = op.start("turn left. turn right. turn left. turn right.", Some(start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let id = resp.instruction_id;
+    let (mut seq, mut acts) = (0, Vec::new());
+    // Up to the STOP that ends sentence 1.
+    let first = lock_step(&op, &camera, &mut seq, &mut acts, |a| a.action == 3 || a.last == 1);
+    assert_eq!(first.last().unwrap().last, 0, "sentence 1 ended the paragraph: {first:?}");
+    let s2 = op.wait_status(&mut seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence) && s.code == 2).unwrap();
+    assert_eq!(s2.frame_sequence, seq, "{}", s2.message());
+    let c = op.request(InstructionRequest::cancel(), T).unwrap();
+    assert_eq!((c.accepted, c.instruction_id), (1, id), "{}", c.message());
+    let dropped = op.wait_status(&mut seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Dropped)).unwrap();
+    assert_eq!(dropped.code, DROP_CANCELLED);
+    // A frame set after the cancel is idle: no action, and no SENTENCE 3.
+    seq += 1;
+    publish_frames_with(&camera, header(seq), &frames(100)).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    op.drain_actions(&mut acts).unwrap();
+    assert!(!acts.iter().any(|a| a.frame_sequence == seq), "an action after CANCEL");
+    op.drain_status(&mut seen).unwrap();
+    assert!(!seen.iter().any(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence) && s.code == 3));
+    // Serving: a new instruction runs to the end.
+    let again = op.start(&text, Some(start), T).unwrap();
+    assert_eq!(again.accepted, 1, "{}", again.message());
+    lock_step(&op, &camera, &mut seq, &mut acts, |a| a.last == 1);
+    let end = op.wait_status(&mut seen, T, |s| s.instruction_id == again.instruction_id && s.kind() == Some(StatusKind::Finished)).unwrap();
+    assert_eq!(end.counters.instructions_dropped, 1, "{:?}", end.counters);
+}
