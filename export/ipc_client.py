@@ -10,6 +10,11 @@ names are the Rust `#[type_name(...)]`s, so the services open with identical typ
     seq = robot.publish_frames(frames, heading=90)   # 4 x H x W x 3 uint8 (FRONT, LEFT, BACK, RIGHT)
     action = robot.wait_action(seq)                  # exactly one per valid frame set
 
+A paragraph is one instruction (up to 1024 bytes, each sentence at most 64 words): the daemon splits it at
+. ! ? (export/paragraphs.py: split_sentences, the same rule), runs the sentences in order, sends a SENTENCE
+event (code = its 1-based index) as each begins, and ends every sentence but the last with a STOP whose
+`last` is 0: keep publishing frame sets until an action has `last` = 1.
+
 Command line (publishes PNGs rendered by `runtime render --map M --out DIR --size N` and follows the
 daemon's actions through the map, lock-step):
 
@@ -35,7 +40,10 @@ MAX_MESSAGE = 256
 ACTIONS = ["MOVE", "LEFT", "RIGHT", "STOP"]
 OP_START, OP_CANCEL = 1, 2
 REJECT = ["NONE", "EMPTY", "TOO_LONG", "NOT_UTF8", "CONTROL_CHARACTER", "BUSY", "BAD_START", "BAD_OP", "NOT_RUNNING", "ERROR"]
-STATUS = {1: "READY", 2: "ACCEPTED", 3: "FINISHED", 4: "DROPPED", 5: "FRAME_REJECTED", 6: "SHUTDOWN", 7: "INSTRUCTION_REJECTED"}
+STATUS = {1: "READY", 2: "ACCEPTED", 3: "FINISHED", 4: "DROPPED", 5: "FRAME_REJECTED", 6: "SHUTDOWN", 7: "INSTRUCTION_REJECTED",
+          8: "SENTENCE"}
+# FINISHED codes: STOP; max steps; a sentence before the last reached max steps (the rest not run).
+FINISH = {1: "STOP", 2: "MAX_STEPS", 3: "SENTENCE_MAX_STEPS"}
 REFUSAL = {1: "SIZE", 2: "LAYOUT", 3: "SEQUENCE", 4: "STALE", 5: "HEADING"}
 FRAMES_BUFFER, ACTIONS_BUFFER, STATUS_BUFFER = 8, 32, 256
 
@@ -281,7 +289,8 @@ def load_frame_set(folder: Path, x: int, y: int, heading: int, size: int) -> np.
 
 
 def follow(robot: Robot, text: str, start: tuple[int, int, int], frames_dir: Path, world: dict | None = None, timeout: float = 120.0) -> dict:
-    """Runs one instruction lock-step with PNG frames: publish the view of the pose, read the action, move, repeat.
+    """Runs one instruction (a sentence or a paragraph) lock-step with PNG frames: publish the view of the pose,
+    read the action, move, repeat until an action has `last` = 1 (a STOP with `last` = 0 ends one sentence).
     `world` (a build/data/<map>.world.json dict) is used to apply MOVE along edges; without it MOVE follows the heading."""
     resp = robot.start(text, start)
     if not resp["accepted"]:

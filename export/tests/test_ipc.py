@@ -85,3 +85,29 @@ def test_python_client_drives_one_instruction(daemon):
         time.sleep(0.01)
     assert rej and rej[0]["code"] == "SEQUENCE", client.events[-5:]
     assert proc.poll() is None
+
+
+def test_python_client_drives_a_paragraph(daemon):
+    client, frames, proc = daemon
+    start = (3, 5, 180)
+    # The empty sentence between the two dots is no sentence; the position label is dropped.
+    out = ipc_client.follow(client, "turn left. . turn right. This is position 4.", start, frames, timeout=120)
+    assert out["response"]["accepted"], out
+    iid = out["response"]["instruction_id"]
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 30:
+        ev = [e for e in client.drain_status() if e["instruction_id"] == iid]
+        if any(e["kind"] == "FINISHED" for e in ev):
+            break
+        time.sleep(0.01)
+    sentences = [e for e in ev if e["kind"] == "SENTENCE"]
+    assert [e["code"] for e in sentences] == [1, 2], ev
+    assert sentences[1]["message"] == "sentence 2 of 2: turn right", sentences
+    acts = [a for a in client.drain_actions() if a["instruction_id"] == iid]
+    assert [a["last"] for a in acts] == [0] * (len(acts) - 1) + [1]
+    finished = [e for e in ev if e["kind"] == "FINISHED"][0]
+    if ipc_client.FINISH[finished["code"]] == "STOP":
+        assert out["actions"].count("STOP") == 2, out
+    # A sentence over 64 words is refused, naming it.
+    r = client.start("turn left. " + "go " * 70 + ".", start)
+    assert r["reason"] == "TOO_LONG" and "sentence 2 of 2" in r["message"], r
