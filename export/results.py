@@ -98,6 +98,61 @@ def sweeps():
             sweep.table(), ""]
 
 
+PARAGRAPHS_HEADING = "## Paragraphs (issue 11)"
+
+
+def paragraphs(path=data.ROOT / "export" / "paragraphs.json"):
+    """Issue 11's section from export/paragraphs.json (written by python -m export.paragraphs from the models
+    present; the runtime's episode-by-episode agreement is recorded in it)."""
+    if not Path(path).exists():
+        return []
+    p = json.loads(Path(path).read_text())
+    rows = p["rows"]
+    lo, hi = p["published"]
+    sp = p["splitter"]
+    lines = [PARAGRAPHS_HEADING, "",
+             "Each paragraph of the held-out map (`Paragraph.<map>.json`, file order; first half dev, second half test) is "
+             "run sentence by sentence with the receding-horizon beam (K = %d, the daemon's loop), each sentence from "
+             "where the robot ended, from the paragraph path's first pose; success = the final pose equals the paragraph "
+             "path's last pose. A sentence that reaches max steps (30) without STOP ends the paragraph there. "
+             "*gold*: SAIL's `P-k` single sentences in the order of k; where some are missing (%s paragraphs with gaps "
+             "or none, of %d) the ones that exist run, and a paragraph with none runs zero sentences (the robot stays "
+             "at the start); every paragraph counts in both segmentations. *splitter*: the runtime's rule "
+             "(`runtime/src/paragraph.rs`, `export/paragraphs.py`) on the paragraph text, what a robot gets; it splits "
+             "%d of %d paragraphs with complete `P-k` exactly as SAIL did (**%.2f %%**)." % (
+                 p["beam"], " / ".join(f"{m} {n}" for m, n in sp["with_gaps"].items()), sp["paragraphs"],
+                 sp["exact"], sp["compared"], sp["share"]), "",
+             f"Success in %, position and heading (position only in its column, averaged); published multi-sentence "
+             f"results on SAIL are {lo:.0f}–{hi:.0f} % (Mei et al. 2016; Artzi & Zettlemoyer 2013). From the PyTorch "
+             f"reference (`{p['command']}`):", "",
+             "| model | segmentation | half | grid | jelly | l | **average** | position only | published |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for split in ("test", "dev"):
+        for kind in ("lo", "vg"):
+            for seg, label in (("gold", "gold `P-k`"), ("split", "splitter")):
+                r = {x["heldout"]: x for x in rows if x["kind"] == kind and x["split"] == split and x["segmentation"] == seg}
+                if not r:
+                    continue
+                cells = [f"{r[m]['success']:.2f}" if m in r else "n/a" for m in data.MAPS]
+                avg = sum(x["success"] for x in r.values()) / len(r)
+                pos = sum(x["position_success"] for x in r.values()) / len(r)
+                n = " / ".join(str(r[m]["paragraphs"]) for m in data.MAPS if m in r)
+                lines.append(f"| {NAMES[kind]} | {label} | {split} ({n}) | " + " | ".join(cells) +
+                             f" | **{avg:.2f}**{'' if len(r) == 3 else ' (partial)'} | {pos:.2f} | "
+                             f"{f'{lo:.0f}–{hi:.0f}' if split == 'test' else ''} |")
+    cmp = p.get("runtime_vs_reference") or []
+    if cmp:
+        n = sum(c["paragraphs"] for c in cmp)
+        a = sum(c["actions_differ"] for c in cmp)
+        s = sum(c["success_differ"] for c in cmp)
+        lines += ["", f"Runtime against reference (`runtime eval --paragraphs --all --split test|dev --json F`, then "
+                      f"`--runtime F` above): {a} of {n} paragraph runs (models × halves × segmentations) have a "
+                      f"different action sequence, {s} a different success."]
+    else:
+        lines += ["", "No runtime report was compared in this run (pass `--runtime F`)."]
+    return lines + [""]
+
+
 def main(models=data.ROOT / "models", out=data.ROOT / "export" / "RESULTS.md", preamble=None):
     recs = load(models)
     head = Path(out).read_text().split("<!-- table -->")[0] if Path(out).exists() else "# Results\n\n"
@@ -107,7 +162,9 @@ def main(models=data.ROOT / "models", out=data.ROOT / "export" / "RESULTS.md", p
         body += all_runs(train_dir)
     elif Path(out).exists() and "### All navigation runs" in Path(out).read_text():
         old = Path(out).read_text()
-        body += [old[old.index("### All navigation runs"):].rstrip("\n"), ""]
+        # Up to the paragraph section, which is regenerated below.
+        body += [old[old.index("### All navigation runs"):].split(PARAGRAPHS_HEADING)[0].rstrip("\n"), ""]
+    body += paragraphs()
     Path(out).write_text(head + "\n".join(body))
 
 
