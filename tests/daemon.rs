@@ -610,3 +610,40 @@ fn cancel_between_sentences_ends_the_paragraph_and_the_daemon_keeps_serving() {
     let end = op.wait_status(&mut seen, T, |s| s.instruction_id == again.instruction_id && s.kind() == Some(StatusKind::Finished)).unwrap();
     assert_eq!(end.counters.instructions_dropped, 1, "{:?}", end.counters);
 }
+
+#[test]
+fn a_sentence_that_hits_max_steps_ends_the_paragraph_with_its_own_code() {
+    // models/lo-grid with max steps 2 (a copy; the graphs do not depend on it): "go forward two
+    // segments" cannot finish with STOP inside 2 actions unless the model stops at once.
+    let dir = std::env::temp_dir().join(format!("sailnav-maxsteps-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for f in std::fs::read_dir(root().join("models/lo-grid")).unwrap() {
+        let f = f.unwrap().path();
+        std::fs::copy(&f, dir.join(f.file_name().unwrap())).unwrap();
+    }
+    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    m["max_steps"] = 2.into();
+    std::fs::write(dir.join("manifest.json"), serde_json::to_vec_pretty(&m).unwrap()).unwrap();
+    let r = robot("maxsteps");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let t0 = now_ns();
+    let mut d = daemon(&r, dir.to_str().unwrap(), "grid", &["--quiet", "--beam", "1"]);
+    wait_ready(&op, &mut d, &mut seen, t0);
+    let camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
+    let start = Pose::new(3, 5, 180);
+    let resp = op.start("go forward two segments to the end of the hall and turn left. turn right.", Some(start), T).unwrap();
+    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let id = resp.instruction_id;
+    let (mut seq, mut acts) = (0, Vec::new());
+    let mine = lock_step(&op, &camera, &mut seq, &mut acts, |a| a.last == 1);
+    let end = op.wait_status(&mut seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Finished)).unwrap();
+    let sentences = seen.iter().filter(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence)).count();
+    // lo-grid's first action for this sentence is MOVE (a STOP here would run sentence 2).
+    assert_eq!(mine.len(), 2, "{mine:?}");
+    assert_ne!(mine[1].action, 3, "{mine:?}");
+    assert_eq!(end.code, FINISH_SENTENCE_MAX_STEPS, "{}", end.message());
+    assert!(end.message().contains("sentence 1 of 2 reached max steps"), "{}", end.message());
+    assert_eq!(sentences, 1, "sentence 2 must not run");
+    let _ = std::fs::remove_dir_all(&dir);
+}
