@@ -218,9 +218,20 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
             bail!("episode {ep_id}: the daemon rejected the instruction ({:?}): {}", resp.reject(), resp.message());
         }
         let id = resp.instruction_id;
-        let end = op
-            .wait_status(&mut seen, Duration::from_secs(600), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped)))
-            .with_context(|| format!("episode {ep_id}"))?;
+        // Actions are drained while waiting: a paragraph has more actions than the subscriber
+        // buffer (32) holds.
+        let t_end = Instant::now();
+        let end = loop {
+            op.drain_actions(&mut acts)?;
+            op.drain_status(&mut seen)?;
+            if let Some(s) = seen.iter().find(|s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))) {
+                break *s;
+            }
+            if t_end.elapsed() > Duration::from_secs(600) {
+                bail!("episode {ep_id}: no FINISHED or DROPPED within 600 s");
+            }
+            op.node.wait(Duration::from_micros(500)).ok();
+        };
         counters = end.counters;
         // The final pose: once the sim has applied every action of this instruction.
         let t0 = Instant::now();
