@@ -9,6 +9,10 @@
 //!   published shows the robot where it no longer is: it is rejected as stale;
 //! - a second instruction while one runs is rejected (`Busy`), not queued: cancel first.
 //!
+//! Paragraphs: an instruction is split into sentences (`paragraph::sentences`); every sentence
+//! is checked before acceptance; they run in order, each from where the robot is, with a
+//! SENTENCE event as each begins; a STOP that ends a sentence before the last has `last` = 0.
+//!
 //! Beam mode: with a known map (and, for visually grounded models, its atlas) the receding
 //! horizon beam (width = the manifest's beam width unless `--beam`): each step plans from the
 //! robot's committed state with the live frames at its pose and the atlas elsewhere, and commits
@@ -478,7 +482,8 @@ fn handle_request(
     for (k, s) in sentences(text).enumerate() {
         if let Err(e) = nav.model.vocab.encode_into(s, scratch) {
             let why = if matches!(e, TokenError::TooLong { .. }) { Reject::TooLong } else { Reject::Error };
-            let head: String = s.chars().take(40).collect();
+            // The sentence's first 40 characters name it (no allocation: a slice).
+            let head = &s[..s.char_indices().nth(40).map_or(s.len(), |(i, _)| i)];
             return reject(why, msg!("sentence {} of {n} ({head:?}...): {e}", k + 1));
         }
     }
