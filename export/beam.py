@@ -17,9 +17,11 @@ class Hyp:
         self.score, self.actions, self.finished = score, actions, finished
 
 
-def beam_search(score, can_move, step, start, h0, c0, K=10, max_steps=MAX_STEPS):
-    """step(pose, action) -> next pose. Returns the answer Hyp (actions, score (np.float32), pose)."""
-    beam = [Hyp(start, h0, c0, None, np.float32(0.0), [], False)]
+def beam_search(score, can_move, step, start, h0, c0, K=10, max_steps=MAX_STEPS, prev=None):
+    """step(pose, action) -> next pose. Returns the answer Hyp (actions, score (np.float32), pose).
+    prev: the action the robot took last (None at an instruction's start; the receding-horizon beam's later
+    searches start from a robot that has moved)."""
+    beam = [Hyp(start, h0, c0, prev, np.float32(0.0), [], False)]
     for _ in range(max_steps):
         live = [hy for hy in beam if not hy.finished]
         if not live:

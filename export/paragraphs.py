@@ -29,7 +29,16 @@ from pathlib import Path
 import torch
 
 from . import data
-from .bench import beam_from
+from .beam import beam_search
+
+
+def _agent_class():
+    # The reference agent moved from train.py to agent.py on main (a148663); either works here.
+    try:
+        from .agent import Agent
+    except ImportError:
+        from .train import Agent
+    return Agent
 
 NUMBERS = {"1", "2", "3", "4", "5", "6", "7", "8", "9",
            "one", "two", "three", "four", "five", "six", "seven", "eight", "nine"}
@@ -104,15 +113,15 @@ def run_paragraph(agent, m, start, sentences, K, max_steps=data.MAX_STEPS):
         while True:
             first = []
 
-            def score(live):
-                lp, hs, cs = agent.decode(m, states, mask, [hy[0] for hy in live], [hy[1] for hy in live],
-                                          [hy[2] for hy in live], [hy[3] for hy in live])
+            def score(poses, prevs, hs, cs):
+                lp, hs, cs = agent.decode(m, states, mask, poses, prevs, hs, cs)
                 if not first:  # the robot's own state after this pose: the first round has one row, the root
                     first.append((hs[0], cs[0]))
                 return lp, hs, cs
 
-            hy, _ = beam_from(score, w, pose, prev, h, c, K, max_steps - len(acts))
-            a = hy[5][0]
+            # The receding-horizon step: the spec beam from the robot's committed state; commit its first action.
+            hy = beam_search(score, w.can_move, w.step, pose, h, c, K=K, max_steps=max_steps - len(acts), prev=prev)
+            a = hy.actions[0]
             (h, c), prev = first[0], a
             pose = w.step(pose, a)
             acts.append(a)
@@ -130,7 +139,7 @@ def sentences_of(p, seg):
 
 def evaluate_model(model_dir, paragraphs, splits, K, worlds, say=print):
     from .fixtures import feature_table, load_reference
-    from .train import Agent
+    Agent = _agent_class()
     ck, model, vocab, backbone = load_reference(model_dir)
     heldout = json.loads((Path(model_dir) / "manifest.json").read_text())["heldout"]
     feats = feature_table(backbone, ck["image"], worlds) if ck["kind"] == "vg" else None
