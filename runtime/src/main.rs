@@ -74,6 +74,13 @@ enum Job {
         /// Seed of --perturb noise.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Paragraphs of the held-out map, sentence by sentence (receding-horizon beam), with
+        /// SAIL's P-k sentences and with the splitter (issue 11); with --all the six models.
+        #[arg(long)]
+        paragraphs: bool,
+        /// With --paragraphs: carry the decoder state from sentence to sentence (experiment).
+        #[arg(long)]
+        carry_state: bool,
     },
     /// Every vg-* model under --models on its test half, clean and under each camera change
     /// (dark, bright, tint, blur, noise): success and the drop from clean.
@@ -197,6 +204,14 @@ enum Job {
         #[arg(long)]
         max_frames: Option<u64>,
     },
+    /// The sentence splitter (issue 11): with TEXT, print its sentences; without, compare it
+    /// with SAIL's segmentation of every paragraph (the P-k single sentences).
+    Split {
+        text: Option<String>,
+        /// Also list the paragraphs split differently from SAIL.
+        #[arg(long)]
+        verbose: bool,
+    },
     /// Run a split through `sim` + `daemon` as separate processes; success like `eval`.
     Drive {
         #[arg(long)]
@@ -216,9 +231,13 @@ enum Job {
         limit: Option<usize>,
         #[arg(long)]
         robot: Option<String>,
-        /// Also run the offline `eval` beam and list the episodes that differ.
+        /// Also run the offline `eval` beam and list the episodes that differ (with
+        /// --paragraphs: `eval --paragraphs`, the splitter segmentation).
         #[arg(long)]
         compare: bool,
+        /// The held-out map's paragraphs, each sent whole: the daemon splits and runs them.
+        #[arg(long)]
+        paragraphs: bool,
         #[arg(long)]
         json: Option<PathBuf>,
         #[arg(long, default_value = "build/drive")]
@@ -329,8 +348,23 @@ fn run(cli: Cli) -> Result<()> {
             print_check(&sail, &gold);
             println!("wrote {}", out.display());
         }
-        Job::Eval { model, split, beam, heldout, limit, json, draw, all, models, frames, perturb, seed } => {
+        Job::Eval { model, split, beam, heldout, limit, json, draw, all, models, frames, perturb, seed, paragraphs, carry_state } => {
             let split = Split::parse(&split).with_context(|| format!("unknown split {split:?}: use train, dev or test"))?;
+            if paragraphs {
+                anyhow::ensure!(frames.is_none() && perturb.is_none() && draw.is_none(), "--paragraphs runs on the renderer's clean frames: it takes no --frames, --perturb or --draw");
+                let sail = Sail::load(&dir)?;
+                let reports = if all {
+                    sailnav::paragraph::eval_paragraphs_all(&sail, &models, split, beam, carry_state)?
+                } else {
+                    sailnav::paragraph::eval_paragraphs(&sail, &sailnav::paragraph::ParagraphOptions { model, split, beam, heldout, limit, carry: carry_state })?
+                };
+                print!("{}", sailnav::paragraph::table(&reports));
+                if let Some(path) = json {
+                    std::fs::write(&path, serde_json::to_vec_pretty(&reports)?).with_context(|| format!("cannot write {}", path.display()))?;
+                    println!("wrote {}", path.display());
+                }
+                return Ok(());
+            }
             let perturb = perturb.map(|p| Perturbation::from_arg(&p).map(|k| Perturb::new(k, seed))).transpose()?;
             let sail = Sail::load(&dir)?;
             let reports = if all {
@@ -426,15 +460,51 @@ fn run(cli: Cli) -> Result<()> {
             let o = sailnav::sim::SimOptions { robot, size, start, period: std::time::Duration::from_millis(period_ms), max_frames };
             sailnav::sim::run_sim(&map, &o)?;
         }
-        Job::Drive { model, map, split, beam, atlas, heldout, limit, robot, compare, json, logs } => {
+        Job::Split { text, verbose } => match text {
+            Some(t) => {
+                for (k, s) in sailnav::paragraph::sentences(&t).enumerate() {
+                    println!("{}\t{s}", k + 1);
+                }
+            }
+            None => {
+                let sail = Sail::load(&dir)?;
+                let all = sailnav::paragraph::load_all(&sail)?;
+                let r = sailnav::paragraph::splitter_report(&all);
+                for (m, e, c) in &r.per_map {
+                    println!("{m}: {e} of {c} paragraphs split exactly as SAIL did");
+                }
+                println!(
+                    "all: {} of {} ({:.2} %); {} of {} paragraphs have gaps in their P-k sentences and are not compared",
+                    r.exact, r.complete, r.share, r.with_gaps, r.paragraphs
+                );
+                if verbose {
+                    for p in all.iter().flatten().filter(|p| !p.gold_gaps && !p.split_matches_gold()) {
+                        println!("{} {}: SAIL {:?}\n  splitter {:?}", p.map, p.id, p.gold.iter().map(|g| &g.1).collect::<Vec<_>>(), p.split);
+                    }
+                }
+            }
+        },
+        Job::Drive { model, map, split, beam, atlas, heldout, limit, robot, compare, json, logs, paragraphs } => {
             let split = Split::parse(&split).with_context(|| format!("unknown split {split:?}: use train, dev or test"))?;
-            let o = sailnav::drive::DriveOptions { sail: dir.clone(), model: model.clone(), map, split, beam, atlas, heldout: heldout.clone(), limit, robot, logs, progress: true };
+            let o = sailnav::drive::DriveOptions { sail: dir.clone(), model: model.clone(), map, split, beam, atlas, heldout: heldout.clone(), limit, robot, logs, progress: true, paragraphs };
             let r = sailnav::drive::drive(&o)?;
             println!(
                 "drive {} on {} {:?} ({} episodes, beam {}, sim + daemon over iceoryx2): success {:.2} %, position only {:.2} %; step p50 {:.2} ms, p99 {:.2} ms; handoff p50 {:.1} us, p99 {:.1} us; {} frame sets rejected; {:.1} s",
                 r.model, r.map, r.split, r.episodes_run, r.beam, r.success, r.position_success, r.step_p50_ms, r.step_p99_ms, r.handoff_p50_us, r.handoff_p99_us, r.counters.rejected(), r.wall_s
             );
-            if compare {
+            if compare && paragraphs {
+                let sail = Sail::load(&dir)?;
+                let opts = sailnav::paragraph::ParagraphOptions { model, split, beam: r.beam, heldout, limit, carry: false };
+                let reports = sailnav::paragraph::eval_paragraphs(&sail, &opts)?;
+                let e = reports.iter().find(|x| x.segmentation == sailnav::paragraph::Segmentation::Split).context("eval --paragraphs gave no splitter report")?;
+                let diff = sailnav::drive::paragraph_differences(&r, e);
+                println!("eval --paragraphs (splitter) {} on {} {:?} ({} paragraphs, beam {}): success {:.2} %, position only {:.2} %", e.model, e.heldout, e.split, e.paragraphs_run, e.beam, e.success, e.position_success);
+                println!("{} of {} paragraphs have different action sequences or final poses ({} change success)", diff.len(), r.episodes_run, diff.iter().filter(|d| d.3 != d.4).count());
+                for (id, ea, da, _, _) in diff.iter().take(20) {
+                    let names = |v: &[sailnav::world::Action]| v.iter().map(|a| a.name()).collect::<Vec<_>>().join(" ");
+                    println!("  {id}: eval [{}], drive [{}]", names(ea), names(da));
+                }
+            } else if compare {
                 let sail = Sail::load(&dir)?;
                 let opts = eval::EvalOptions { model, split, beam: r.beam, heldout, limit, draw: None, progress: true, frames: None, perturb: None };
                 let e = eval::eval_model(&sail, &opts)?;
