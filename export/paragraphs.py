@@ -29,16 +29,8 @@ from pathlib import Path
 import torch
 
 from . import data
+from .agent import Agent
 from .beam import beam_search
-
-
-def _agent_class():
-    # The reference agent moved from train.py to agent.py on main (a148663); either works here.
-    try:
-        from .agent import Agent
-    except ImportError:
-        from .train import Agent
-    return Agent
 
 NUMBERS = {"1", "2", "3", "4", "5", "6", "7", "8", "9",
            "one", "two", "three", "four", "five", "six", "seven", "eight", "nine"}
@@ -139,7 +131,6 @@ def sentences_of(p, seg):
 
 def evaluate_model(model_dir, paragraphs, splits, K, worlds, say=print):
     from .fixtures import feature_table, load_reference
-    Agent = _agent_class()
     ck, model, vocab, backbone = load_reference(model_dir)
     heldout = json.loads((Path(model_dir) / "manifest.json").read_text())["heldout"]
     feats = feature_table(backbone, ck["image"], worlds) if ck["kind"] == "vg" else None

@@ -7,6 +7,7 @@ import subprocess
 import pytest
 
 from export import data
+from export.agent import Agent
 from export import paragraphs as P
 
 
@@ -42,7 +43,6 @@ def test_python_and_runtime_split_every_paragraph_alike_and_as_sail_did(paragrap
 @pytest.mark.parametrize("name,limit", [("lo-grid", 15), ("vg-l", 6)])
 def test_runtime_equals_reference_paragraph_by_paragraph(paragraphs, tmp_path, name, limit):
     from export.fixtures import feature_table, load_reference
-    Agent = P._agent_class()
     out = tmp_path / "p.json"
     subprocess.run([str(data.runtime_bin()), "eval", "--paragraphs", "--model", f"models/{name}", "--limit", str(limit),
                     "--json", str(out)], check=True, cwd=data.ROOT, capture_output=True)
