@@ -15,6 +15,7 @@ pub mod perturb;
 pub mod atlas;
 pub mod navigator;
 pub mod probe;
+pub mod heap;
 pub mod render;
 pub mod worlds;
 pub mod draw;

@@ -11,8 +11,9 @@ use sailnav::sail::{sail_dir, Sail};
 use sailnav::world::Split;
 
 
+// The fixed-footprint TLSF heap (heap.rs); its region is reserved in `main` once the job is known.
 #[global_allocator]
-static ALLOC: sailnav::probe::Counting = sailnav::probe::Counting;
+static HEAP: sailnav::heap::FixedHeap = sailnav::heap::FixedHeap::new();
 
 #[derive(Parser)]
 #[command(name = "runtime", about = "sailnav: follow route instructions from camera frames")]
@@ -20,6 +21,8 @@ struct Cli {
     /// SAIL data directory (default: $SAIL_DIR, else ../shared/sail).
     #[arg(long, global = true)]
     sail: Option<PathBuf>,
+    #[command(flatten)]
+    heap: sailnav::heap::HeapArgs,
     #[command(subcommand)]
     job: Job,
 }
@@ -277,14 +280,32 @@ enum Job {
 }
 
 fn main() {
-    if let Err(e) = run(Cli::parse()) {
+    let cli = Cli::parse();
+    let heap = cli.heap.clone();
+    let r = sailnav::heap::start(&HEAP, &heap, job_model(&cli.job)).and_then(|_| run(cli));
+    if heap.heap_report {
+        eprintln!("{}", sailnav::heap::report());
+    }
+    if let Err(e) = r {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }
 }
 
+/// The model (or folder of models) whose size sets the heap region's default.
+fn job_model(job: &Job) -> sailnav::heap::Sizing {
+    use sailnav::heap::Sizing;
+    match job {
+        Job::Eval { all: true, models, .. } | Job::Robustness { models, .. } => Sizing::Models(models.clone()),
+        Job::Eval { model, .. } | Job::Atlas { model, .. } | Job::Daemon { model, .. } | Job::Drive { model, .. } => Sizing::Model(model.clone()),
+        Job::Bench { model, .. } => Sizing::Model(model.clone().or_else(|| sailnav::bench::default_model(std::path::Path::new("models")).ok()).unwrap_or_default()),
+        Job::Worlds { .. } | Job::BenchRender { .. } | Job::Render { .. } | Job::Dataset { .. } => Sizing::Offline,
+        Job::Check | Job::Map { .. } | Job::Sim { .. } | Job::BenchIpc { .. } => Sizing::Small,
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
-    sailnav::probe::install();
+    sailnav::probe::install_counter(sailnav::heap::counted);
     let dir = sail_dir(cli.sail.as_deref());
     match cli.job {
         Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, ipc, json } => {
