@@ -1,80 +1,100 @@
-//! Fixed memory: a counting global allocator runs 10 000 navigator steps and shows that the
-//! runtime's own code allocates nothing in the steady-state loop and that total allocations per
-//! step (tract's included) do not grow.
+//! Fixed memory, on the runtime binary's own allocator: the TLSF heap (`sailnav::heap`) over a
+//! region reserved and faulted in at start. 10 000 navigator rounds per mode (greedy on live
+//! frames with and without view reuse, beam 10 over the atlas, language-only beam 10) after a
+//! warm-up; in the steady rounds:
+//! - the region's high-water mark (bytes in use at most) and its furthest offset reached do not
+//!   move;
+//! - the runtime's own code allocates nothing;
+//! - tract allocates the same number of blocks in every round of the same batch-ladder rung;
+//! - no round (nor the encoder run of a new instruction between rounds) takes a minor page fault
+//!   (`getrusage`).
+//!
+//! One #[test] only: the page-fault count is the process's, so no other test may run beside it.
 
 use std::path::Path;
 
 use sailnav::atlas::Atlas;
 use sailnav::beam::World;
+use sailnav::heap::{self, FixedHeap};
 use sailnav::model::{Kind, Model};
 use sailnav::navigator::Navigator;
 use sailnav::observe::{Live, Observer};
-use sailnav::probe::{counted as counter, live_bytes};
 use sailnav::sail::{sail_dir, Sail};
 use sailnav::world::Pose;
 
 #[global_allocator]
-static A: sailnav::probe::Counting = sailnav::probe::Counting;
+static HEAP: FixedHeap = FixedHeap::new();
 
+/// Steady rounds per mode, as issue 10 asks (about 10 s per mode on this 2-core machine).
 const STEPS: usize = 10_000;
-const WARMUP: usize = 50;
+/// Rounds before the steady window: enough for every instruction below to run to its end at least
+/// twice in every mode (a beam episode is at most 30 rounds).
+const WARMUP: usize = 300;
 
-/// Runs `STEPS` rounds, restarting the instruction whenever the beam is done, and returns per
-/// round (total allocations, tract's allocations, plan rung). Checks that the heap does not grow.
-fn run(nav: &mut Navigator, world: World, obs: &mut dyn Observer, start: Pose) -> Vec<(u64, u64, usize)> {
+#[derive(Clone, Copy)]
+struct Round {
+    /// All allocations in the round, and tract's part of them.
+    total: u64,
+    tract: u64,
+    rung: usize,
+    /// Minor page faults from the end of the previous round to the end of this one (the encoder
+    /// run of a new instruction included).
+    faults: u64,
+}
+
+/// Runs WARMUP + STEPS rounds, restarting the instruction whenever the beam is done. Returns the
+/// steady rounds; asserts that the heap's high-water mark and furthest offset do not move in them.
+fn run(label: &str, nav: &mut Navigator, world: World, obs: &mut dyn Observer, start: Pose) -> Vec<Round> {
     let texts = ["go forward to the chair and turn left", "turn right and walk down the brick hall to the lamp", "face the easel"];
-    let mut out = Vec::with_capacity(STEPS);
+    let mut out = Vec::with_capacity(WARMUP + STEPS);
     let mut k = 0;
     nav.begin(texts[0], start).unwrap();
-    let mut live_after_warmup = 0;
-    while out.len() < STEPS {
+    // The load's peak is far above the loop's: measure the loop's own high-water from here.
+    heap::reset_high_water(&HEAP);
+    let mut warm = heap::report();
+    let mut faults = heap::minor_faults();
+    while out.len() < WARMUP + STEPS {
         if out.len() == WARMUP {
-            live_after_warmup = live_bytes();
+            warm = heap::report();
         }
-        let (a0, _) = counter();
+        let (a0, _) = heap::counted();
         let done = nav.round(world, obs).unwrap();
-        let (a1, _) = counter();
-        out.push((a1 - a0, nav.stats().tract_allocs.0, nav.stats().rung));
+        let (a1, _) = heap::counted();
+        let st = nav.stats();
         if done {
             k += 1;
             nav.begin(texts[k % texts.len()], start).unwrap();
         }
+        let f = heap::minor_faults();
+        out.push(Round { total: a1 - a0, tract: st.tract_allocs.0, rung: st.rung, faults: f - faults });
+        faults = heap::minor_faults();
     }
-    let grown = live_bytes() - live_after_warmup;
-    eprintln!("  heap in use grew by {grown} bytes over {} rounds", STEPS - WARMUP);
-    assert!(grown < 64 * 1024, "the heap grew by {grown} bytes over {STEPS} rounds");
-    out
+    let end = heap::report();
+    eprintln!(
+        "{label}: loop high-water {} bytes after warm-up, {} at the end; furthest offset {} -> {}; {} instructions",
+        warm.high_water, end.high_water, warm.region_top, end.region_top, k
+    );
+    assert_eq!(end.high_water, warm.high_water, "{label}: the heap's high-water mark moved over {STEPS} steady rounds");
+    assert_eq!(end.region_top, warm.region_top, "{label}: the heap's furthest offset moved over {STEPS} steady rounds (fragmentation)");
+    out.split_off(WARMUP)
 }
 
-fn report(label: &str, rounds: &[(u64, u64, usize)]) {
-    let steady = &rounds[WARMUP..];
-    let own: Vec<u64> = steady.iter().map(|(t, tr, _)| t - tr).collect();
-    let total: Vec<u64> = steady.iter().map(|(t, _, _)| *t).collect();
-    let max_own = *own.iter().max().unwrap();
-    eprintln!(
-        "{label}: {} steady rounds: own allocations max {max_own}; total per round min {} max {} mean {:.1}",
-        steady.len(),
-        total.iter().min().unwrap(),
-        total.iter().max().unwrap(),
-        total.iter().sum::<u64>() as f64 / total.len() as f64
-    );
-    assert_eq!(max_own, 0, "{label}: the runtime's own code allocated in the step loop");
-    // tract's allocations per round are constant up to a few from its thread pool: they must
-    // not trend upwards.
-    let n = steady.len() / 4;
-    let first = total[..n].iter().sum::<u64>() as f64 / n as f64;
-    let last = total[total.len() - n..].iter().sum::<u64>() as f64 / n as f64;
-    assert!(last <= first * 1.01 + 1.0, "{label}: allocations per round grow: first quarter {first:.1}, last quarter {last:.1}");
-    // Each rung of the batch ladder is its own plan with its own allocation count; within a rung
-    // the count is constant up to a few from tract's thread pool.
-    let mut rungs: Vec<usize> = steady.iter().map(|r| r.2).collect();
+fn check(label: &str, steady: &[Round]) {
+    let own_max = steady.iter().map(|r| r.total - r.tract).max().unwrap();
+    let faults: u64 = steady.iter().map(|r| r.faults).sum();
+    let faulting = steady.iter().filter(|r| r.faults > 0).count();
+    eprintln!("{label}: {} steady rounds: own allocations at most {own_max}; {faults} minor page faults in {faulting} rounds", steady.len());
+    assert_eq!(own_max, 0, "{label}: the runtime's own code allocated in the step loop");
+    assert_eq!(faults, 0, "{label}: {faulting} of {} steady rounds took minor page faults ({faults} in all)", steady.len());
+    // Each rung of the batch ladder is its own plan; within a rung tract's count is exact.
+    let mut rungs: Vec<usize> = steady.iter().map(|r| r.rung).collect();
     rungs.sort();
     rungs.dedup();
     for rung in rungs {
-        let at: Vec<u64> = steady.iter().filter(|r| r.2 == rung).map(|r| r.0).collect();
+        let at: Vec<u64> = steady.iter().filter(|r| r.rung == rung).map(|r| r.tract).collect();
         let (min, max) = (*at.iter().min().unwrap(), *at.iter().max().unwrap());
-        eprintln!("  rung {rung}: {} rounds, {min}..={max} allocations per round", at.len());
-        assert!(max - min <= 16, "{label}: allocations per round at rung {rung} vary from {min} to {max}");
+        eprintln!("  rung {rung}: {} rounds, tract allocates {min}..={max} blocks per round", at.len());
+        assert_eq!(min, max, "{label}: tract's allocations per round at rung {rung} vary from {min} to {max}");
     }
 }
 
@@ -92,8 +112,10 @@ fn first_model(kind: Kind) -> Option<std::path::PathBuf> {
 }
 
 #[test]
-fn steady_state_loop_allocates_nothing_of_its_own() {
-    sailnav::probe::install();
+fn steady_state_loop_has_a_fixed_footprint() {
+    // What the runtime binary reserves for a vg model (heap::default_bytes), with room to spare.
+    heap::reserve(&HEAP, 256 << 20, false).unwrap();
+    sailnav::probe::install_counter(heap::counted);
     let sail = Sail::load(&sail_dir(None)).unwrap();
     let map = sail.map("jelly").unwrap();
     let start = Pose::new(18, 19, 90);
@@ -107,16 +129,23 @@ fn steady_state_loop_allocates_nothing_of_its_own() {
     // The same frames every step would be reused without a backbone run: measure the worst
     // case, the backbone on every step, and then the reusing path.
     nav.model.set_view_reuse(false);
-    report("vg greedy, live frames, backbone every step", &run(&mut nav, World::Unknown, &mut live, start));
+    let l = "vg greedy, live frames, backbone every round";
+    check(l, &run(l, &mut nav, World::Unknown, &mut live, start));
     nav.model.set_view_reuse(true);
-    report("vg greedy, live frames, views reused", &run(&mut nav, World::Unknown, &mut live, start));
+    let l = "vg greedy, live frames, views reused";
+    check(l, &run(l, &mut nav, World::Unknown, &mut live, start));
+    drop(nav);
 
     // Beam of 10 over the atlas: the paper's offline decoding.
     let mut nav = Navigator::new(Model::load(&vg, 10).unwrap()).unwrap();
     let mut atlas = Atlas::build(&mut nav.model, map).unwrap();
-    report("vg beam 10, atlas", &run(&mut nav, World::Known(map), &mut atlas, start));
+    let l = "vg beam 10, atlas";
+    check(l, &run(l, &mut nav, World::Known(map), &mut atlas, start));
+    drop((nav, atlas));
 
     let lo = first_model(Kind::Lo).expect("models/ holds no language-only model");
     let mut nav = Navigator::new(Model::load(&lo, 10).unwrap()).unwrap();
-    report("lo beam 10", &run(&mut nav, World::Known(map), &mut sailnav::eval::Blind, start));
+    let l = "lo beam 10";
+    check(l, &run(l, &mut nav, World::Known(map), &mut sailnav::eval::Blind, start));
+    eprintln!("{}", heap::report());
 }

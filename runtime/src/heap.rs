@@ -60,6 +60,9 @@ static BYTES: AtomicU64 = AtomicU64::new(0);
 /// Bytes requested and not yet freed through the Tlsf, and their highest value so far.
 static IN_USE: AtomicUsize = AtomicUsize::new(0);
 static PEAK: AtomicUsize = AtomicUsize::new(0);
+/// The furthest byte of the region any allocation has reached, as an offset from its start: the
+/// footprint actually used, fragmentation included.
+static TOP: AtomicUsize = AtomicUsize::new(0);
 static LOCKED: AtomicBool = AtomicBool::new(false);
 
 impl FixedHeap {
@@ -104,11 +107,17 @@ fn ours(p: *mut u8) -> bool {
     (a >= b && a < b + BOOTSTRAP_BYTES) || (a >= REGION.0.load(Relaxed) && a < REGION.1.load(Relaxed))
 }
 
-fn grow(n: usize) {
+/// Books an allocation of `n` bytes at `p` (called with the lock held).
+fn grow(p: NonNull<u8>, n: usize) {
     let now = IN_USE.load(Relaxed) + n;
     IN_USE.store(now, Relaxed);
     if now > PEAK.load(Relaxed) {
         PEAK.store(now, Relaxed);
+    }
+    let start = REGION.0.load(Relaxed);
+    let end = p.as_ptr() as usize + n;
+    if start != 0 && end > start && end - start > TOP.load(Relaxed) {
+        TOP.store(end - start, Relaxed);
     }
 }
 
@@ -158,7 +167,7 @@ unsafe impl GlobalAlloc for FixedHeap {
         if SYSTEM.load(Relaxed) {
             return unsafe { System.alloc(l) };
         }
-        match self.with(|t| t.allocate(l).inspect(|_| grow(l.size()))) {
+        match self.with(|t| t.allocate(l).inspect(|&p| grow(p, l.size()))) {
             Some(p) => p.as_ptr(),
             None => {
                 exhausted(l);
@@ -188,9 +197,9 @@ unsafe impl GlobalAlloc for FixedHeap {
         // Safety: the caller guarantees a valid new size for `l`'s alignment.
         let nl = unsafe { Layout::from_size_align_unchecked(n, l.align()) };
         // Safety: `p` came from this Tlsf with `l`'s alignment.
-        let r = self.with(|t| unsafe { t.reallocate(NonNull::new_unchecked(p), nl) }.inspect(|_| {
+        let r = self.with(|t| unsafe { t.reallocate(NonNull::new_unchecked(p), nl) }.inspect(|&q| {
             IN_USE.store(IN_USE.load(Relaxed) - l.size(), Relaxed);
-            grow(n);
+            grow(q, n);
         }));
         match r {
             Some(q) => q.as_ptr(),
@@ -277,6 +286,8 @@ pub struct HeapReport {
     /// what was allocated before the switch).
     pub in_use: usize,
     pub high_water: usize,
+    /// The furthest offset into the region any allocation has reached (fragmentation included).
+    pub region_top: usize,
     pub locked: bool,
 }
 
@@ -287,6 +298,7 @@ pub fn report() -> HeapReport {
         size: region + BOOTSTRAP_BYTES,
         in_use: IN_USE.load(Relaxed),
         high_water: PEAK.load(Relaxed),
+        region_top: TOP.load(Relaxed),
         locked: LOCKED.load(Relaxed),
     }
 }
@@ -296,15 +308,23 @@ impl std::fmt::Display for HeapReport {
         let mib = |b: usize| b as f64 / (1 << 20) as f64;
         write!(
             f,
-            "heap ({}): region {:.1} MiB, high-water {:.1} MiB ({:.0} %), in use {:.1} MiB{}",
+            "heap ({}): region {:.1} MiB, high-water {:.1} MiB ({:.0} %; furthest offset reached {:.1} MiB), in use {:.1} MiB{}",
             self.allocator,
             mib(self.size),
             mib(self.high_water),
             100.0 * self.high_water as f64 / self.size as f64,
+            mib(self.region_top),
             mib(self.in_use),
             if self.locked { ", locked" } else { "" }
         )
     }
+}
+
+/// Starts a new high-water window: the high-water mark becomes what is in use now (the furthest
+/// offset is not reset: it only records the footprint). Tests call it after loading, so that the
+/// step loop's own high-water is what they compare.
+pub fn reset_high_water(heap: &FixedHeap) {
+    heap.with(|_| PEAK.store(IN_USE.load(Relaxed), Relaxed));
 }
 
 /// Minor page faults of the whole process so far (`getrusage`).

@@ -1,0 +1,90 @@
+//! The fixed-footprint heap itself: its checks can fail, exhaustion names the flag, the report
+//! prints region size and high-water mark.
+
+use std::process::Command;
+
+use sailnav::heap::{self, FixedHeap};
+
+#[global_allocator]
+static HEAP: FixedHeap = FixedHeap::new();
+
+/// The tests share one heap and one fault counter: one at a time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn runtime(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_runtime")).args(args).current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/..")).output().unwrap()
+}
+
+/// The measures tests/fixed_memory.rs relies on move when they should: a loop that keeps what it
+/// allocates moves the high-water mark and the furthest offset; touching fresh pages counts as
+/// minor page faults. (All in one test: they share the process's heap and fault counter.)
+#[test]
+fn the_measures_move_when_memory_grows() {
+    let _one = serial();
+    heap::reserve(&HEAP, 64 << 20, false).unwrap();
+    heap::reset_high_water(&HEAP);
+    let before = heap::report();
+    let kept: Vec<Vec<u8>> = (0..100).map(|i| vec![i as u8; 100_000]).collect();
+    let after = heap::report();
+    assert!(after.high_water >= before.high_water + 100 * 100_000, "high-water {} -> {}", before.high_water, after.high_water);
+    assert!(after.region_top > before.region_top, "furthest offset {} -> {}", before.region_top, after.region_top);
+    drop(kept);
+    // Freed blocks are reused: the same allocations again move neither.
+    let again: Vec<Vec<u8>> = (0..100).map(|i| vec![i as u8; 100_000]).collect();
+    let r = heap::report();
+    assert_eq!((r.high_water, r.region_top), (after.high_water, after.region_top));
+    drop(again);
+
+    // Fresh anonymous pages fault on first touch; the region's pages were faulted in at reserve.
+    let n = 64 * 4096;
+    // Safety: a fresh private mapping, unmapped below.
+    let p = unsafe { libc::mmap(std::ptr::null_mut(), n, libc::PROT_READ | libc::PROT_WRITE, libc::MAP_PRIVATE | libc::MAP_ANONYMOUS, -1, 0) } as *mut u8;
+    assert_ne!(p as *mut libc::c_void, libc::MAP_FAILED);
+    let f0 = heap::minor_faults();
+    for off in (0..n).step_by(4096) {
+        // Safety: inside the mapping.
+        unsafe { std::ptr::write_volatile(p.add(off), 1) };
+    }
+    let f1 = heap::minor_faults();
+    // Safety: the mapping made above.
+    unsafe { libc::munmap(p.cast(), n) };
+    assert!(f1 - f0 >= 32, "touching 64 fresh pages counted {} minor faults", f1 - f0);
+    let big: Vec<u8> = vec![1; 8 << 20];
+    let f2 = heap::minor_faults();
+    assert_eq!(f2 - f1, 0, "an 8 MiB allocation from the pre-faulted region took page faults");
+    drop(big);
+}
+
+#[test]
+fn exhaustion_names_the_flag_and_never_falls_back() {
+    let _one = serial();
+    let o = runtime(&["--heap-mib", "2", "eval", "--model", "models/lo-grid", "--limit", "1"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "a 2 MiB heap ran a model load: {err}");
+    assert!(err.contains("the fixed heap is exhausted") && err.contains("--heap-mib"), "{err}");
+}
+
+#[test]
+fn heap_report_prints_region_and_high_water() {
+    let _one = serial();
+    let o = runtime(&["--heap-report", "--heap-mib", "96", "eval", "--model", "models/lo-grid", "--limit", "2"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let line = err.lines().find(|l| l.starts_with("heap (tlsf): region 97.0 MiB, high-water ")).unwrap_or_else(|| panic!("no heap report in: {err}"));
+    assert!(!line.contains("high-water 0.0 MiB"), "{line}");
+}
+
+#[test]
+fn bad_heap_settings_are_refused_by_name() {
+    let _one = serial();
+    let o = Command::new(env!("CARGO_BIN_EXE_runtime")).args(["check"]).env("SAILNAV_HEAP_MIB", "lots").output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("SAILNAV_HEAP_MIB"), "{err}");
+    let o = runtime(&["--heap-mib", "100000000", "check"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--heap-mib"), "{err}");
+}
