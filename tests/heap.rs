@@ -88,3 +88,58 @@ fn bad_heap_settings_are_refused_by_name() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("--heap-mib"), "{err}");
 }
+
+/// A benchmark, not a test (`cargo test --release --test heap -- --ignored --nocapture`): ns per
+/// allocate + free pair through the global TLSF heap (spin lock included), through a bare
+/// `rlsf::Tlsf` with no lock, and through the system allocator. Sizes cycle over what tract asks
+/// for in a step (64 B to 256 KiB), 64 blocks live at a time. Best of 7 trials of 200 000 pairs.
+#[test]
+#[ignore]
+fn bench_allocate_free_pairs() {
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::mem::MaybeUninit;
+    use std::time::Instant;
+    let _one = serial();
+    heap::reserve(&HEAP, 64 << 20, false).ok();
+    let sizes: Vec<Layout> = [64usize, 200, 1024, 4096, 800, 16 << 10, 96, 64 << 10, 3000, 256 << 10].iter().map(|&s| Layout::from_size_align(s, 64).unwrap()).collect();
+    const N: usize = 200_000;
+    fn trial(alloc: &mut dyn FnMut(Layout) -> *mut u8, free: &mut dyn FnMut(*mut u8, Layout), sizes: &[Layout]) -> f64 {
+        let mut live: [(*mut u8, Layout); 64] = [(std::ptr::null_mut(), sizes[0]); 64];
+        let t = Instant::now();
+        for i in 0..N {
+            let slot = &mut live[i % 64];
+            if !slot.0.is_null() {
+                free(slot.0, slot.1);
+            }
+            let l = sizes[i % sizes.len()];
+            let p = alloc(l);
+            assert!(!p.is_null());
+            // Safety: just allocated with at least one byte.
+            unsafe { p.write_volatile(1) };
+            *slot = (p, l);
+        }
+        for (p, l) in live {
+            if !p.is_null() {
+                free(p, l);
+            }
+        }
+        t.elapsed().as_secs_f64() * 1e9 / N as f64
+    }
+    let best = |f: &mut dyn FnMut() -> f64| (0..7).map(|_| f()).fold(f64::INFINITY, f64::min);
+    // Safety (all three): each pointer is freed once, with the layout it was allocated with.
+    let global = best(&mut || trial(&mut |l| unsafe { HEAP.alloc(l) }, &mut |p, l| unsafe { HEAP.dealloc(p, l) }, &sizes));
+    let system = best(&mut || trial(&mut |l| unsafe { System.alloc(l) }, &mut |p, l| unsafe { System.dealloc(p, l) }, &sizes));
+    let mut pool: Vec<MaybeUninit<u8>> = vec![MaybeUninit::uninit(); 32 << 20];
+    let mut bare: rlsf::Tlsf<'_, u32, u32, 28, 32> = rlsf::Tlsf::new();
+    bare.insert_free_block(&mut pool);
+    let bare = std::cell::RefCell::new(bare);
+    let unlocked = best(&mut || {
+        trial(
+            &mut |l| bare.borrow_mut().allocate(l).unwrap().as_ptr(),
+            // Safety: allocated by `bare` with this alignment.
+            &mut |p, l| unsafe { bare.borrow_mut().deallocate(std::ptr::NonNull::new_unchecked(p), l.align()) },
+            &sizes,
+        )
+    });
+    eprintln!("allocate + free pair, ns (best of 7 x {N}): global TLSF heap (spin lock + accounting) {global:.1}; bare rlsf::Tlsf {unlocked:.1}; system allocator {system:.1}");
+}

@@ -107,8 +107,11 @@ fn ours(p: *mut u8) -> bool {
     (a >= b && a < b + BOOTSTRAP_BYTES) || (a >= REGION.0.load(Relaxed) && a < REGION.1.load(Relaxed))
 }
 
-/// Books an allocation of `n` bytes at `p` (called with the lock held).
+/// Books an allocation of `n` bytes at `p`. Called with the lock held, so plain loads and stores
+/// do (a locked read-modify-write per counter would double the heap's cost per call).
 fn grow(p: NonNull<u8>, n: usize) {
+    COUNT.store(COUNT.load(Relaxed) + 1, Relaxed);
+    BYTES.store(BYTES.load(Relaxed) + n as u64, Relaxed);
     let now = IN_USE.load(Relaxed) + n;
     IN_USE.store(now, Relaxed);
     if now > PEAK.load(Relaxed) {
@@ -162,9 +165,9 @@ fn exhausted(l: Layout) {
 
 unsafe impl GlobalAlloc for FixedHeap {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        COUNT.fetch_add(1, Relaxed);
-        BYTES.fetch_add(l.size() as u64, Relaxed);
         if SYSTEM.load(Relaxed) {
+            COUNT.fetch_add(1, Relaxed);
+            BYTES.fetch_add(l.size() as u64, Relaxed);
             return unsafe { System.alloc(l) };
         }
         match self.with(|t| t.allocate(l).inspect(|&p| grow(p, l.size()))) {
@@ -188,9 +191,9 @@ unsafe impl GlobalAlloc for FixedHeap {
     }
 
     unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        COUNT.fetch_add(1, Relaxed);
-        BYTES.fetch_add(n as u64, Relaxed);
         if !ours(p) {
+            COUNT.fetch_add(1, Relaxed);
+            BYTES.fetch_add(n as u64, Relaxed);
             // Allocated by the system allocator in `--heap system` mode.
             return unsafe { System.realloc(p, l, n) };
         }
