@@ -50,7 +50,7 @@ fn run(label: &str, nav: &mut Navigator, world: World, obs: &mut dyn Observer, s
     let mut k = 0;
     nav.begin(texts[0], start).unwrap();
     // The load's peak is far above the loop's: measure the loop's own high-water from here.
-    heap::reset_high_water(&HEAP);
+    heap::reset_high_water();
     let mut warm = heap::report();
     let mut faults = heap::minor_faults();
     while out.len() < WARMUP + STEPS {

@@ -26,7 +26,7 @@ fn runtime(args: &[&str]) -> std::process::Output {
 fn the_measures_move_when_memory_grows() {
     let _one = serial();
     heap::reserve(&HEAP, 64 << 20, false).unwrap();
-    heap::reset_high_water(&HEAP);
+    heap::reset_high_water();
     let before = heap::report();
     let kept: Vec<Vec<u8>> = (0..100).map(|i| vec![i as u8; 100_000]).collect();
     let after = heap::report();
@@ -142,4 +142,30 @@ fn bench_allocate_free_pairs() {
         )
     });
     eprintln!("allocate + free pair, ns (best of 7 x {N}): global TLSF heap (spin lock + accounting) {global:.1}; bare rlsf::Tlsf {unlocked:.1}; system allocator {system:.1}");
+}
+
+/// The daemon's own loop, through `runtime drive` (sim + daemon as separate processes over
+/// iceoryx2): after 30 warm-up steps the daemon's high-water mark does not move and no step
+/// (model step + publishing the action) takes a minor page fault. 100 jelly test episodes (about
+/// 300 steps, 20 s here), not 10 000 steps: through two processes those would take about 10
+/// minutes on CI's 2 cores; the in-process test (tests/fixed_memory.rs) runs 10 000 per mode.
+#[test]
+fn daemon_loop_keeps_a_fixed_footprint() {
+    let _one = serial();
+    let logs = std::env::temp_dir().join(format!("sailnav-heap-drive-{}", std::process::id()));
+    let o = runtime(&["drive", "--model", "models/vg-jelly", "--map", "jelly", "--limit", "100", "--logs", logs.to_str().unwrap()]);
+    assert!(o.status.success(), "drive failed: {}", String::from_utf8_lossy(&o.stderr));
+    let log = std::fs::read_dir(&logs).unwrap().flatten().find(|e| e.file_name().to_string_lossy().ends_with("daemon.log")).expect("no daemon log");
+    let text = std::fs::read_to_string(log.path()).unwrap();
+    std::fs::remove_dir_all(&logs).ok();
+    let line = text.lines().find(|l| l.starts_with("daemon: heap (tlsf)")).unwrap_or_else(|| panic!("the daemon logged no heap line:\n{text}"));
+    eprintln!("{line}");
+    let num = |after: &str| -> u64 {
+        let rest = &line[line.find(after).unwrap_or_else(|| panic!("no {after:?} in {line}")) + after.len()..];
+        rest.split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
+    };
+    let steps = num("loop: ");
+    assert!(steps >= 200, "only {steps} steady daemon steps: {line}");
+    assert_eq!(num("high-water moved "), 0, "{line}");
+    assert_eq!(num("bytes, "), 0, "minor page faults in the daemon's steps: {line}");
 }

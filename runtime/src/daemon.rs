@@ -161,6 +161,8 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
     let mut blind = Blind;
     // Poll fast while an instruction runs, slower when idle.
     let poll = |busy: bool| if busy { Duration::from_micros(50) } else { Duration::from_millis(1) };
+    // The heap's check of this loop (heap.rs), logged at shutdown; warm-up: one instruction's worth.
+    let mut watch = crate::heap::LoopWatch::new(30);
 
     while node.wait(poll(running.is_some())).is_ok() {
         // Instructions.
@@ -244,6 +246,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
             }
             // A valid frame set: exactly one action.
             c.frames_valid += 1;
+            watch.begin();
             run.last_valid = Instant::now();
             let pose = nav.pose();
             let result = {
@@ -285,6 +288,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
                 Ok(_) => c.actions += 1,
                 Err(e) => log(&msg!("could not publish the action: {e:?}")),
             }
+            watch.end();
             if opts.log_steps {
                 let st = nav.stats();
                 log(&msg!(
@@ -339,6 +343,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
         c.actions, c.instructions_accepted, c.instructions_rejected, c.instructions_finished, c.instructions_dropped
     );
     log(&m);
+    eprintln!("daemon: {watch}");
     if let Some(run) = &running {
         c.instructions_dropped += 1;
         send_status(StatusMsg::new(StatusKind::Dropped, DROP_CANCELLED, run.id, 0, c, "the daemon is shutting down"));

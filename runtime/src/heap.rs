@@ -64,6 +64,8 @@ static PEAK: AtomicUsize = AtomicUsize::new(0);
 /// footprint actually used, fragmentation included.
 static TOP: AtomicUsize = AtomicUsize::new(0);
 static LOCKED: AtomicBool = AtomicBool::new(false);
+/// The heap `reserve` was given (the binary's global allocator), for `reset_high_water`.
+static INSTANCE: std::sync::atomic::AtomicPtr<FixedHeap> = std::sync::atomic::AtomicPtr::new(null_mut());
 
 impl FixedHeap {
     pub const fn new() -> FixedHeap {
@@ -253,6 +255,7 @@ pub fn reserve(heap: &FixedHeap, bytes: usize, lock: bool) -> Result<(), String>
     });
     REGION.0.store(p as usize, Relaxed);
     REGION.1.store(p as usize + bytes, Relaxed);
+    INSTANCE.store(heap as *const FixedHeap as *mut FixedHeap, Relaxed);
     if lock {
         // Safety: no preconditions.
         if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
@@ -326,8 +329,73 @@ impl std::fmt::Display for HeapReport {
 /// Starts a new high-water window: the high-water mark becomes what is in use now (the furthest
 /// offset is not reset: it only records the footprint). Tests call it after loading, so that the
 /// step loop's own high-water is what they compare.
-pub fn reset_high_water(heap: &FixedHeap) {
-    heap.with(|_| PEAK.store(IN_USE.load(Relaxed), Relaxed));
+/// Does nothing before `reserve` (or under `--heap system`).
+pub fn reset_high_water() {
+    let h = INSTANCE.load(Relaxed);
+    if !h.is_null() {
+        // Safety: set by `reserve` from a `&FixedHeap` that is the (static) global allocator.
+        unsafe { &*h }.with(|_| PEAK.store(IN_USE.load(Relaxed), Relaxed));
+    }
+}
+
+/// A long-running loop's check of its own footprint (the daemon's): after `warmup` steps, does
+/// the high-water mark move, and do steps take minor page faults? `begin` and `end` bracket each
+/// step; each costs one `getrusage`.
+#[derive(Debug, Default)]
+pub struct LoopWatch {
+    warmup: u64,
+    steps: u64,
+    at: u64,
+    /// The loop's high-water at the end of the warm-up (the load's peak excluded).
+    warm_high_water: usize,
+    pub steady_faults: u64,
+    pub faulting_steps: u64,
+}
+
+impl LoopWatch {
+    pub fn new(warmup: u64) -> LoopWatch {
+        LoopWatch { warmup, ..LoopWatch::default() }
+    }
+    pub fn begin(&mut self) {
+        self.at = minor_faults();
+    }
+    pub fn end(&mut self) {
+        let f = minor_faults() - self.at;
+        self.steps += 1;
+        if self.steps == 1 {
+            // The first step's peak stands for the loop's; what loading needed is left out.
+            reset_high_water();
+        }
+        if self.steps == self.warmup {
+            self.warm_high_water = PEAK.load(Relaxed);
+        } else if self.steps > self.warmup && f > 0 {
+            self.steady_faults += f;
+            self.faulting_steps += 1;
+        }
+    }
+    /// Steps after the warm-up.
+    pub fn steady_steps(&self) -> u64 {
+        self.steps.saturating_sub(self.warmup)
+    }
+    /// How far the high-water mark rose after the warm-up, bytes.
+    pub fn high_water_moved(&self) -> usize {
+        if self.steady_steps() == 0 { 0 } else { PEAK.load(Relaxed).saturating_sub(self.warm_high_water) }
+    }
+}
+
+impl std::fmt::Display for LoopWatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}; loop: {} steps after {} warm-up: high-water moved {} bytes, {} minor page faults in {} steps",
+            report(),
+            self.steady_steps(),
+            self.warmup.min(self.steps),
+            self.high_water_moved(),
+            self.steady_faults,
+            self.faulting_steps
+        )
+    }
 }
 
 /// Minor page faults of the whole process so far (`getrusage`).
