@@ -114,7 +114,8 @@ fn first_model(kind: Kind) -> Option<std::path::PathBuf> {
 #[test]
 fn steady_state_loop_has_a_fixed_footprint() {
     // What the runtime binary reserves for a vg model (heap::default_bytes), with room to spare.
-    heap::reserve(&HEAP, 256 << 20, false).unwrap();
+    // Room for a failing assertion's backtrace too (RUST_BACKTRACE=1 reads the debug info).
+    heap::reserve(&HEAP, 384 << 20, false).unwrap();
     sailnav::probe::install_counter(heap::counted);
     let sail = Sail::load(&sail_dir(None)).unwrap();
     let map = sail.map("jelly").unwrap();

@@ -60,6 +60,8 @@ static BYTES: AtomicU64 = AtomicU64::new(0);
 /// Bytes requested and not yet freed through the Tlsf, and their highest value so far.
 static IN_USE: AtomicUsize = AtomicUsize::new(0);
 static PEAK: AtomicUsize = AtomicUsize::new(0);
+/// The highest `IN_USE` since start (never reset): what sizing the region must cover.
+static PEAK_EVER: AtomicUsize = AtomicUsize::new(0);
 /// The furthest byte of the region any allocation has reached, as an offset from its start: the
 /// footprint actually used, fragmentation included.
 static TOP: AtomicUsize = AtomicUsize::new(0);
@@ -118,6 +120,9 @@ fn grow(p: NonNull<u8>, n: usize) {
     IN_USE.store(now, Relaxed);
     if now > PEAK.load(Relaxed) {
         PEAK.store(now, Relaxed);
+        if now > PEAK_EVER.load(Relaxed) {
+            PEAK_EVER.store(now, Relaxed);
+        }
     }
     let start = REGION.0.load(Relaxed);
     let end = p.as_ptr() as usize + n;
@@ -292,6 +297,8 @@ pub struct HeapReport {
     /// what was allocated before the switch).
     pub in_use: usize,
     pub high_water: usize,
+    /// The highest in use since start (`high_water` may have been reset for a loop's window).
+    pub high_water_since_start: usize,
     /// The furthest offset into the region any allocation has reached (fragmentation included).
     pub region_top: usize,
     pub locked: bool,
@@ -304,6 +311,7 @@ pub fn report() -> HeapReport {
         size: region + BOOTSTRAP_BYTES,
         in_use: IN_USE.load(Relaxed),
         high_water: PEAK.load(Relaxed),
+        high_water_since_start: PEAK_EVER.load(Relaxed),
         region_top: TOP.load(Relaxed),
         locked: LOCKED.load(Relaxed),
     }
@@ -317,8 +325,8 @@ impl std::fmt::Display for HeapReport {
             "heap ({}): region {:.1} MiB, high-water {:.1} MiB ({:.0} %; furthest offset reached {:.1} MiB), in use {:.1} MiB{}",
             self.allocator,
             mib(self.size),
-            mib(self.high_water),
-            100.0 * self.high_water as f64 / self.size as f64,
+            mib(self.high_water_since_start),
+            100.0 * self.high_water_since_start as f64 / self.size as f64,
             mib(self.region_top),
             mib(self.in_use),
             if self.locked { ", locked" } else { "" }
@@ -338,16 +346,20 @@ pub fn reset_high_water() {
     }
 }
 
-/// A long-running loop's check of its own footprint (the daemon's): after `warmup` steps, does
-/// the high-water mark move, and do steps take minor page faults? `begin` and `end` bracket each
-/// step; each costs one `getrusage`.
+/// A long-running loop's check of its own footprint (the daemon's): after `warmup` steps, does a
+/// step's high-water mark rise above the warm-up's, and do steps take minor page faults? `begin`
+/// and `end` bracket each step (one `getrusage` each). The window is the step only: what runs
+/// between steps (the encoder at an instruction's start) has a data-dependent peak of its own.
 #[derive(Debug, Default)]
 pub struct LoopWatch {
     warmup: u64,
     steps: u64,
     at: u64,
-    /// The loop's high-water at the end of the warm-up (the load's peak excluded).
-    warm_high_water: usize,
+    /// The high-water mark before this step's window, restored (raised) at its end.
+    outer_peak: usize,
+    /// The highest step high-water in the warm-up, and after it.
+    pub warm_step_peak: usize,
+    pub steady_step_peak: usize,
     pub steady_faults: u64,
     pub faulting_steps: u64,
 }
@@ -357,29 +369,36 @@ impl LoopWatch {
         LoopWatch { warmup, ..LoopWatch::default() }
     }
     pub fn begin(&mut self) {
+        self.outer_peak = PEAK.load(Relaxed);
+        reset_high_water();
         self.at = minor_faults();
     }
     pub fn end(&mut self) {
         let f = minor_faults() - self.at;
+        let peak = PEAK.load(Relaxed);
         self.steps += 1;
-        if self.steps == 1 {
-            // The first step's peak stands for the loop's; what loading needed is left out.
-            reset_high_water();
+        if self.steps <= self.warmup {
+            self.warm_step_peak = self.warm_step_peak.max(peak);
+        } else {
+            self.steady_step_peak = self.steady_step_peak.max(peak);
+            if f > 0 {
+                self.steady_faults += f;
+                self.faulting_steps += 1;
+            }
         }
-        if self.steps == self.warmup {
-            self.warm_high_water = PEAK.load(Relaxed);
-        } else if self.steps > self.warmup && f > 0 {
-            self.steady_faults += f;
-            self.faulting_steps += 1;
+        // Keep the process-wide high-water as if no window had been taken (racy only against
+        // another thread allocating in the same instant: the daemon's loop is one thread).
+        if self.outer_peak > peak {
+            PEAK.store(self.outer_peak, Relaxed);
         }
     }
     /// Steps after the warm-up.
     pub fn steady_steps(&self) -> u64 {
         self.steps.saturating_sub(self.warmup)
     }
-    /// How far the high-water mark rose after the warm-up, bytes.
+    /// How far a steady step's high-water rose above the warm-up steps', bytes.
     pub fn high_water_moved(&self) -> usize {
-        if self.steady_steps() == 0 { 0 } else { PEAK.load(Relaxed).saturating_sub(self.warm_high_water) }
+        self.steady_step_peak.saturating_sub(self.warm_step_peak)
     }
 }
 
@@ -387,8 +406,9 @@ impl std::fmt::Display for LoopWatch {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "{}; loop: {} steps after {} warm-up: high-water moved {} bytes, {} minor page faults in {} steps",
+            "{}; loop: step high-water {:.1} MiB, {} steps after {} warm-up: high-water moved {} bytes, {} minor page faults in {} steps",
             report(),
+            self.warm_step_peak as f64 / (1 << 20) as f64,
             self.steady_steps(),
             self.warmup.min(self.steps),
             self.high_water_moved(),
