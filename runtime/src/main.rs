@@ -299,8 +299,9 @@ fn job_model(job: &Job) -> sailnav::heap::Sizing {
         Job::Eval { all: true, models, .. } | Job::Robustness { models, .. } => Sizing::Models(models.clone()),
         Job::Eval { model, .. } | Job::Atlas { model, .. } | Job::Daemon { model, .. } | Job::Drive { model, .. } => Sizing::Model(model.clone()),
         Job::Bench { model, .. } => Sizing::Model(model.clone().or_else(|| sailnav::bench::default_model(std::path::Path::new("models")).ok()).unwrap_or_default()),
-        Job::Worlds { .. } | Job::BenchRender { .. } | Job::Render { .. } | Job::Dataset { .. } => Sizing::Offline,
         Job::Check | Job::Map { .. } | Job::Sim { .. } | Job::BenchIpc { .. } => Sizing::Small,
+        // render, worlds, dataset, bench-render, and any job added later: the roomy default.
+        _ => Sizing::Offline,
     }
 }
 
