@@ -25,7 +25,7 @@ use sailnav::world::Pose;
 #[global_allocator]
 static HEAP: FixedHeap = FixedHeap::new();
 
-/// Steady rounds per mode, as issue 10 asks (about 10 s per mode on this 2-core machine).
+/// Steady rounds per mode, as issue 10 asks (10–15 s per mode on this 2-core machine).
 const STEPS: usize = 10_000;
 /// Rounds before the steady window: enough for every instruction below to run to its end at least
 /// twice in every mode (a beam episode is at most 30 rounds).
