@@ -169,6 +169,9 @@ class Robot:
             .open_or_create()
         )
         self.frames = frames.publisher_builder().initial_max_slice_len(4 * width * height * 3).create()
+        # Wakes the daemon after each frame set (the `frames-ready` event; without it the daemon
+        # still finds the frames within its 1 ms fallback).
+        self.ready = self.node.service_builder(name("frames-ready")).event().open_or_create().notifier_builder().create()
         actions = (
             self.node.service_builder(name("actions")).publish_subscribe(ActionMsg).subscriber_max_buffer_size(ACTIONS_BUFFER).open_or_create()
         )
@@ -233,6 +236,7 @@ class Robot:
         h.timestamp_ns = timestamp_ns if timestamp_ns is not None else now_ns()
         ctypes.memmove(sample.payload().as_ptr(), data, len(data))
         sample.assume_init().send()
+        self.ready.notify()
         return sequence
 
     # -- actions and status --------------------------------------------------------------------

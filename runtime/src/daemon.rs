@@ -164,7 +164,18 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
     // The heap's check of this loop (heap.rs), logged at shutdown; warm-up: one instruction's worth.
     let mut watch = crate::heap::LoopWatch::new(30);
 
-    while node.wait(poll(running.is_some())).is_ok() {
+    // While an instruction runs the daemon sleeps in the frames-ready listener: a notifying camera
+    // wakes it at once; one that does not is drained every FRAMES_FALLBACK.
+    let ready = ctx(wakeup_service(&node, &names)?.listener_builder().create(), "frames-ready listener")?;
+    let wait = |busy: bool| {
+        if busy {
+            let _ = ready.timed_wait(|_| {}, FRAMES_FALLBACK);
+            node.wait(Duration::ZERO).is_ok()
+        } else {
+            node.wait(poll(false)).is_ok()
+        }
+    };
+    while wait(running.is_some()) {
         // Instructions.
         while let Some(req) = ctx(server.receive(), "instruction receive")? {
             let r = *req.payload();

@@ -438,6 +438,7 @@ pub type FramesSubscriber = iceoryx2::port::subscriber::Subscriber<ipc::Service,
 pub type ActionsService = PubSubFactory<ipc::Service, ActionMsg, ()>;
 pub type StatusService = PubSubFactory<ipc::Service, StatusMsg, ()>;
 pub type InstructionService = ReqResFactory<ipc::Service, InstructionRequest, (), InstructionResponse, ()>;
+pub type WakeupService = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 pub type SimService = ReqResFactory<ipc::Service, SimRequest, (), SimResponse, ()>;
 
 /// The names of one robot's services.
@@ -488,6 +489,16 @@ pub fn frames_service(node: &Node, names: &Names) -> Result<FramesService> {
         .open_or_create()
         .map_err(err("frames service"))
 }
+
+/// `P/frames-ready`: an event a camera notifies after publishing a frame set, so that the daemon
+/// sleeps in its listener instead of polling. A camera that does not notify is still served: the
+/// daemon also wakes every `FRAMES_FALLBACK` and drains the frames service.
+pub fn wakeup_service(node: &Node, names: &Names) -> Result<WakeupService> {
+    node.service_builder(&names.service("frames-ready")?).event().open_or_create().map_err(err("frames-ready event service"))
+}
+
+/// How long the daemon sleeps at most while an instruction runs when no camera notifies.
+pub const FRAMES_FALLBACK: std::time::Duration = std::time::Duration::from_millis(1);
 
 pub fn actions_service(node: &Node, names: &Names) -> Result<ActionsService> {
     node.service_builder(&names.service("actions")?)

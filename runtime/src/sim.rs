@@ -31,6 +31,8 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
     let names = Names::new(&opts.robot)?;
     let node = ipc::node(&format!("sailnav-sim-{}", std::process::id()))?;
     let publisher = frames_publisher(&frames_service(&node, &names)?, opts.size, opts.size)?;
+    // Wakes the daemon's listener after each frame set (ipc::wakeup_service).
+    let ready = wakeup_service(&node, &names)?.notifier_builder().create().map_err(|e| anyhow::anyhow!("frames-ready notifier: {e:?}"))?;
     let actions = ctx(actions_service(&node, &names)?.subscriber_builder().create(), "actions subscriber")?;
     let status = ctx(status_service(&node, &names)?.subscriber_builder().create(), "status subscriber")?;
     let server = ctx(sim_service(&node, &names)?.server_builder().create(), "sim server")?;
@@ -116,6 +118,7 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
             let frames = render(pose);
             seq += 1;
             let h = publish_frames(&publisher, seq, pose.heading as u32, opts.size, opts.size, &frames)?;
+            let _ = ready.notify();
             last_pub_ns = h.timestamp_ns;
             last_pub = Instant::now();
             published += 1;
