@@ -174,8 +174,21 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
     let mut scratch = vec![0i64; nav.model.manifest.max_tokens];
     // Poll fast while an instruction runs, slower when idle.
     let poll = |busy: bool| if busy { Duration::from_micros(50) } else { Duration::from_millis(1) };
+    // The heap's check of this loop (heap.rs), logged at shutdown; warm-up: one instruction's worth.
+    let mut watch = crate::heap::LoopWatch::new(30);
 
-    while node.wait(poll(running.is_some())).is_ok() {
+    // While an instruction runs the daemon sleeps in the frames-ready listener: a notifying camera
+    // wakes it at once; one that does not is drained every FRAMES_FALLBACK.
+    let ready = ctx(wakeup_service(&node, &names)?.listener_builder().create(), "frames-ready listener")?;
+    let wait = |busy: bool| {
+        if busy {
+            let _ = ready.timed_wait(|_| {}, FRAMES_FALLBACK);
+            node.wait(Duration::ZERO).is_ok()
+        } else {
+            node.wait(poll(false)).is_ok()
+        }
+    };
+    while wait(running.is_some()) {
         // Instructions.
         while let Some(req) = ctx(server.receive(), "instruction receive")? {
             let r = *req.payload();
@@ -257,6 +270,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
             }
             // A valid frame set: exactly one action.
             c.frames_valid += 1;
+            watch.begin();
             run.last_valid = Instant::now();
             let pose = nav.pose();
             let result = {
@@ -316,6 +330,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
                 Ok(_) => c.actions += 1,
                 Err(e) => log(&msg!("could not publish the action: {e:?}")),
             }
+            watch.end();
             if opts.log_steps {
                 let st = nav.stats();
                 log(&msg!(
@@ -384,6 +399,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
         c.actions, c.instructions_accepted, c.instructions_rejected, c.instructions_finished, c.instructions_dropped
     );
     log(&m);
+    eprintln!("daemon: {watch}");
     if let Some(run) = &running {
         c.instructions_dropped += 1;
         send_status(StatusMsg::new(StatusKind::Dropped, DROP_CANCELLED, run.id, 0, c, "the daemon is shutting down"));
