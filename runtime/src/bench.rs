@@ -343,7 +343,7 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     };
     Ok(BenchReport {
         schema: SCHEMA,
-        engine: "tract 0.23.10 (sailnav runtime)".to_string(),
+        engine: format!("tract {} (sailnav runtime)", env!("TRACT_VERSION")),
         threads: opts.threads,
         model: nav.model.manifest.name.clone(),
         model_dir: dir.display().to_string(),
