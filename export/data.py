@@ -78,10 +78,12 @@ class World:
         self.items = [n["item"] for n in obj["nodes"]]
         self.node_index = {p: i for i, p in enumerate(self.nodes)}
         self.edges = set()
+        self.floor, self.wall = {}, {}  # (a, b) -> the segment's floor and wall painting, both directions
         for e in obj["edges"]:
             a, b = e["a"], e["b"]
-            self.edges.add((a, b))
-            self.edges.add((b, a))
+            for k in ((a, b), (b, a)):
+                self.edges.add(k)
+                self.floor[k], self.wall[k] = e["floor"], e["wall"]
 
     def can_move(self, pose):
         return self.ahead(pose) is not None

@@ -34,6 +34,9 @@ CONFIGS = {
                                    "--modality-dropout", "0.3", "--no-heading", "--late"],
     "oracle-swap-md5-nohead": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
                                "--modality-dropout", "0.5", "--no-heading"],
+    # + templated sentences on the training maps that can only be followed by looking (export/templates.py)
+    "oracle-swap-md-nohead-t2k": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
+                                  "--modality-dropout", "0.3", "--no-heading", "--templates", "2000"],
     # pixels: the perception backbone (generated worlds only) gives label posteriors, swapped like the oracle's labels
     "px-swap-md-nohead": ["--kind", "vg", "--features", "perception", *SHIPPED, "--swap", "1",
                           "--modality-dropout", "0.3", "--no-heading"],

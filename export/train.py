@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from . import data
 from .data import MAX_STEPS, STOP
 from .agent import Agent, Features, evaluate, normalise, one_hot
+from .templates import episodes as templated
 from .model import CNN_KERNEL, CompactCNN, Navigator, Perception
 
 TRAIN_DIR = data.ROOT / "build" / "train"
@@ -255,7 +256,7 @@ class EntitySwap:
 
 def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=0.0, word_dropout=0.0,
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
-              features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact"):
+              features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0):
     set_seed(seed)
     name = name or f"{kind}-{heldout}"
     out = Path(out_dir) / name
@@ -267,6 +268,9 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     if max_train:
         train, dev = train[:max_train], dev[:max_train]
     vocab = data.Vocab.build(e["text"] for e in train)
+    if templates:  # after the vocabulary: templated sentences add no word (export/templates.py)
+        train = train + templated(worlds, [m for m in data.MAPS if m != heldout], templates,
+                                  np.random.default_rng(10_000 + seed))
     for e in train + dev + test:
         vocab.encode(e["text"])  # asserts 1..64 tokens
     feats = load_features(heldout, worlds, features, cnn) if kind == "vg" else None
@@ -289,7 +293,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     cfg = dict(kind=kind, heldout=heldout, epochs=epochs, patience=patience, batch=batch, seed=seed,
                dropout=dropout, word_dropout=word_dropout, feat_dropout=feat_dropout, n_train=len(train), n_dev=len(dev), n_test=len(test))
     if kind == "vg":
-        cfg.update(features=features, swap=swap, modality_dropout=modality_dropout, heading=heading, late=late)
+        cfg.update(features=features, swap=swap, modality_dropout=modality_dropout, heading=heading, late=late,
+                   templates=templates)
         if features == "perception":
             cfg.update(cnn=cnn)
     if state["epoch"] == 0:
@@ -583,6 +588,8 @@ def main():
     ap.add_argument("--modality-dropout", type=float, default=0.0, help="share of sequences trained blind")
     ap.add_argument("--no-heading", action="store_true", help="drop the absolute heading from the decoder input")
     ap.add_argument("--late", action="store_true", help="the decoder input also scores the actions (bilinear with ĥ)")
+    ap.add_argument("--templates", type=int, default=0,
+                    help="templated episodes on the training maps added to the training half (export/templates.py)")
     ap.add_argument("--name")
     ap.add_argument("--out-dir", type=Path, default=TRAIN_DIR)
     ap.add_argument("--threads", type=int, default=1)
@@ -601,7 +608,8 @@ def main():
         return
     r = train_nav(a.kind, a.heldout, a.epochs, a.patience, a.batch, a.seed, a.dropout, a.word_dropout, a.name,
                   out_dir=a.out_dir, feat_dropout=a.feat_dropout, features=a.features, swap=a.swap,
-                  modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn)
+                  modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn,
+                  templates=a.templates)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 
