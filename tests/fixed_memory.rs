@@ -5,7 +5,8 @@
 //! - the region's high-water mark (bytes in use at most) and its furthest offset reached do not
 //!   move;
 //! - the runtime's own code allocates nothing;
-//! - tract allocates the same number of blocks in every round of the same batch-ladder rung;
+//! - tract allocates the same number of blocks in every round of the same batch-ladder rungs
+//!   (the decoder's, and the head's or none when every head output was cached);
 //! - no round (nor the encoder run of a new instruction between rounds) takes a minor page fault
 //!   (`getrusage`).
 //!
@@ -36,7 +37,8 @@ struct Round {
     /// All allocations in the round, and tract's part of them.
     total: u64,
     tract: u64,
-    rung: usize,
+    /// The decoder's rung and the head's (None: every head output came from the cache).
+    rung: (usize, Option<usize>),
     /// Minor page faults from the end of the previous round to the end of this one (the encoder
     /// run of a new instruction included).
     faults: u64,
@@ -66,7 +68,7 @@ fn run(label: &str, nav: &mut Navigator, world: World, obs: &mut dyn Observer, s
             nav.begin(texts[k % texts.len()], start).unwrap();
         }
         let f = heap::minor_faults();
-        out.push(Round { total: a1 - a0, tract: st.tract_allocs.0, rung: st.rung, faults: f - faults });
+        out.push(Round { total: a1 - a0, tract: st.tract_allocs.0, rung: (st.rung, st.head_rung), faults: f - faults });
         faults = heap::minor_faults();
     }
     let end = heap::report();
@@ -86,15 +88,18 @@ fn check(label: &str, steady: &[Round]) {
     eprintln!("{label}: {} steady rounds: own allocations at most {own_max}; {faults} minor page faults in {faulting} rounds", steady.len());
     assert_eq!(own_max, 0, "{label}: the runtime's own code allocated in the step loop");
     assert_eq!(faults, 0, "{label}: {faulting} of {} steady rounds took minor page faults ({faults} in all)", steady.len());
-    // Each rung of the batch ladder is its own plan; within a rung tract's count is exact.
-    let mut rungs: Vec<usize> = steady.iter().map(|r| r.rung).collect();
+    // Each rung of the batch ladder is its own plan; within a pair of rungs (decoder, head) tract's
+    // count is exact.
+    let mut rungs: Vec<(usize, Option<usize>)> = steady.iter().map(|r| r.rung).collect();
     rungs.sort();
     rungs.dedup();
     for rung in rungs {
         let at: Vec<u64> = steady.iter().filter(|r| r.rung == rung).map(|r| r.tract).collect();
         let (min, max) = (*at.iter().min().unwrap(), *at.iter().max().unwrap());
-        eprintln!("  rung {rung}: {} rounds, tract allocates {min}..={max} blocks per round", at.len());
-        assert_eq!(min, max, "{label}: tract's allocations per round at rung {rung} vary from {min} to {max}");
+        let (d, h) = rung;
+        let h = h.map_or("none".to_string(), |h| h.to_string());
+        eprintln!("  rungs decoder {d} head {h}: {} rounds, tract allocates {min}..={max} blocks per round", at.len());
+        assert_eq!(min, max, "{label}: tract's allocations per round at rungs decoder {d} head {h} vary from {min} to {max}");
     }
 }
 

@@ -28,8 +28,10 @@ pub struct StepStats {
     pub backbone_reused: u32,
     /// Allocations (count, bytes) inside tract calls, when a counter is installed (`probe`).
     pub tract_allocs: (u64, u64),
-    /// The batch-ladder rung (index into `Model::batches`) of the last head and decoder run.
+    /// The batch-ladder rung (index into `Model::batches`) of the last decoder run.
     pub rung: usize,
+    /// The rung of the last round's head run; None when every pose's head output was cached.
+    pub head_rung: Option<usize>,
 }
 
 struct DecoderInputs {
@@ -59,10 +61,80 @@ struct Core {
     next_h: Vec<f32>,
     next_c: Vec<f32>,
     attention: Vec<f32>,
+    /// This round's distinct poses (`cache`), their features u and head outputs v by slot; which
+    /// slots the head must run on (`fresh`); each unfinished row's slot.
     feats: Vec<f32>,
+    v: Vec<f32>,
     cache: HVec<Pose, MAX_BEAM>,
+    fresh: HVec<usize, MAX_BEAM>,
+    slot_of_row: HVec<usize, MAX_BEAM>,
     rows: HVec<usize, MAX_BEAM>,
+    /// Head outputs of the poses seen since `begin`.
+    seen: HeadCache,
     stats: StepStats,
+}
+
+/// The head's output v for the last features u seen at each pose since `begin`. A beam revisits
+/// the same imagined poses round after round and the atlas never changes, so most rounds need no
+/// head run. An entry serves only when its u is bit for bit the one observed now (a live frame set
+/// at a pose replaces the entry); when the table is full, new poses are computed and not kept.
+struct HeadCache {
+    poses: Vec<Option<Pose>>,
+    u: Vec<f32>,
+    v: Vec<f32>,
+    len: usize,
+    f4: usize,
+    dv: usize,
+}
+
+impl HeadCache {
+    /// Table slots (a power of two); at most half are filled, so probes stay short.
+    const SLOTS: usize = 512;
+
+    fn new(f4: usize, dv: usize) -> HeadCache {
+        let n = if f4 == 0 { 0 } else { Self::SLOTS };
+        HeadCache { poses: vec![None; n], u: vec![0.0; n * f4], v: vec![0.0; n * dv], len: 0, f4, dv }
+    }
+
+    fn clear(&mut self) {
+        self.poses.fill(None);
+        self.len = 0;
+    }
+
+    /// The slot holding `pose`, else the empty slot where it would go.
+    fn slot(&self, pose: Pose) -> usize {
+        let mask = Self::SLOTS - 1;
+        let mut i = (pose.x as u32).wrapping_mul(0x9E37_79B1) ^ (pose.y as u32).wrapping_mul(0x85EB_CA77) ^ u32::from(pose.heading);
+        loop {
+            let k = i as usize & mask;
+            match self.poses[k] {
+                Some(p) if p != pose => i = i.wrapping_add(1),
+                _ => return k,
+            }
+        }
+    }
+
+    fn get(&self, pose: Pose, u: &[f32]) -> Option<&[f32]> {
+        if self.poses.is_empty() {
+            return None;
+        }
+        let k = self.slot(pose);
+        let same = self.poses[k].is_some() && self.u[k * self.f4..(k + 1) * self.f4].iter().zip(u).all(|(a, b)| a.to_bits() == b.to_bits());
+        same.then(|| &self.v[k * self.dv..(k + 1) * self.dv])
+    }
+
+    fn put(&mut self, pose: Pose, u: &[f32], v: &[f32]) {
+        let k = self.slot(pose);
+        if self.poses[k].is_none() {
+            if self.len >= Self::SLOTS / 2 {
+                return;
+            }
+            self.len += 1;
+            self.poses[k] = Some(pose);
+        }
+        self.u[k * self.f4..(k + 1) * self.f4].copy_from_slice(u);
+        self.v[k * self.dv..(k + 1) * self.dv].copy_from_slice(v);
+    }
 }
 
 /// Times `f` into `slot` and counts the allocations it makes into `allocs`.
@@ -97,7 +169,12 @@ impl Scorer for Scoring<'_> {
         let rung = model.rung(n);
         core.stats.rung = rung;
         if model.kind() == Kind::Vg {
+            // Each distinct pose of the round gets its features u (backbone or atlas), then its head
+            // output v from the cache when the same u was seen at that pose since `begin`; the head
+            // runs on the rest only, in one batch of the smallest rung that holds them.
             core.cache.clear();
+            core.fresh.clear();
+            core.slot_of_row.clear();
             for r in 0..n {
                 let pose = beam[core.rows[r]].pose;
                 let slot = match core.cache.iter().position(|p| *p == pose) {
@@ -128,16 +205,39 @@ impl Scorer for Scoring<'_> {
                                 dst.copy_from_slice(x);
                             }
                         }
+                        match core.seen.get(pose, &core.feats[s * f4..(s + 1) * f4]) {
+                            Some(v) => core.v[s * dv..(s + 1) * dv].copy_from_slice(v),
+                            None => {
+                                let _ = core.fresh.push(s);
+                            }
+                        }
                         s
                     }
                 };
-                model.heads[rung].input_f32(0)?[r * f4..(r + 1) * f4].copy_from_slice(&core.feats[slot * f4..(slot + 1) * f4]);
+                let _ = core.slot_of_row.push(slot);
             }
-            let head = &mut model.heads[rung];
-            let stats = &mut core.stats;
-            tract_call(&mut stats.head, &mut stats.tract_allocs, || head.run())?;
-            let v = head.output_f32(0)?;
-            model.decoders[rung].input_f32(core.ix.v.unwrap())?[..n * dv].copy_from_slice(&v[..n * dv]);
+            core.stats.head_rung = None;
+            if !core.fresh.is_empty() {
+                let hr = model.rung(core.fresh.len());
+                core.stats.head_rung = Some(hr);
+                let head = &mut model.heads[hr];
+                let input = head.input_f32(0)?;
+                for (k, &s) in core.fresh.iter().enumerate() {
+                    input[k * f4..(k + 1) * f4].copy_from_slice(&core.feats[s * f4..(s + 1) * f4]);
+                }
+                let stats = &mut core.stats;
+                tract_call(&mut stats.head, &mut stats.tract_allocs, || head.run())?;
+                let out = head.output_f32(0)?;
+                for (k, &s) in core.fresh.iter().enumerate() {
+                    let v = &out[k * dv..(k + 1) * dv];
+                    core.v[s * dv..(s + 1) * dv].copy_from_slice(v);
+                    core.seen.put(core.cache[s], &core.feats[s * f4..(s + 1) * f4], v);
+                }
+            }
+            let input = model.decoders[rung].input_f32(core.ix.v.unwrap())?;
+            for (r, &s) in core.slot_of_row.iter().enumerate() {
+                input[r * dv..(r + 1) * dv].copy_from_slice(&core.v[s * dv..(s + 1) * dv]);
+            }
         }
         let dec = &mut model.decoders[rung];
         if let Some(ix) = core.ix.heading {
@@ -258,8 +358,12 @@ impl Navigator {
             next_c: vec![0.0; k * hd],
             attention: vec![0.0; k * t],
             feats: vec![0.0; k * f4],
+            v: vec![0.0; k * m.dims.visual],
             cache: HVec::new(),
+            fresh: HVec::new(),
+            slot_of_row: HVec::new(),
             rows: HVec::new(),
+            seen: HeadCache::new(f4, m.dims.visual),
             stats: StepStats::default(),
         };
         let beam = Beam::new(k, m.max_steps);
@@ -293,6 +397,7 @@ impl Navigator {
         self.core.h[..hd].copy_from_slice(enc.output_f32(hi)?);
         self.core.c[..hd].copy_from_slice(enc.output_f32(ci)?);
         self.core.n_tokens = n;
+        self.core.seen.clear();
         self.beam.max_steps = self.model.manifest.max_steps;
         self.beam.reset(start);
         self.live.pose = start;
