@@ -78,7 +78,7 @@ fn splitter_matches_sails_segmentation() {
 #[test]
 fn a_paragraph_runs_its_sentences_one_after_the_other() {
     let sail = sail();
-    let opts = paragraph::ParagraphOptions { model: root().join("models/lo-grid"), split: Split::Test, beam: 10, heldout: None, limit: Some(12), carry: false };
+    let opts = paragraph::ParagraphOptions { model: root().join("models/lo-grid"), split: Split::Test, beam: 10, heldout: None, limit: Some(12) };
     let reports = paragraph::eval_paragraphs(&sail, &opts).unwrap();
     assert_eq!(reports.len(), 2);
     let map = sail.map("grid").unwrap();

@@ -81,9 +81,6 @@ enum Job {
         /// SAIL's P-k sentences and with the splitter (issue 11); with --all the six models.
         #[arg(long)]
         paragraphs: bool,
-        /// With --paragraphs: carry the decoder state from sentence to sentence (experiment).
-        #[arg(long)]
-        carry_state: bool,
     },
     /// Every vg-* model under --models on its test half, clean and under each camera change
     /// (dark, bright, tint, blur, noise): success and the drop from clean.
@@ -370,15 +367,15 @@ fn run(cli: Cli) -> Result<()> {
             print_check(&sail, &gold);
             println!("wrote {}", out.display());
         }
-        Job::Eval { model, split, beam, heldout, limit, json, draw, all, models, frames, perturb, seed, paragraphs, carry_state } => {
+        Job::Eval { model, split, beam, heldout, limit, json, draw, all, models, frames, perturb, seed, paragraphs } => {
             let split = Split::parse(&split).with_context(|| format!("unknown split {split:?}: use train, dev or test"))?;
             if paragraphs {
                 anyhow::ensure!(frames.is_none() && perturb.is_none() && draw.is_none(), "--paragraphs runs on the renderer's clean frames: it takes no --frames, --perturb or --draw");
                 let sail = Sail::load(&dir)?;
                 let reports = if all {
-                    sailnav::paragraph::eval_paragraphs_all(&sail, &models, split, beam, carry_state)?
+                    sailnav::paragraph::eval_paragraphs_all(&sail, &models, split, beam)?
                 } else {
-                    sailnav::paragraph::eval_paragraphs(&sail, &sailnav::paragraph::ParagraphOptions { model, split, beam, heldout, limit, carry: carry_state })?
+                    sailnav::paragraph::eval_paragraphs(&sail, &sailnav::paragraph::ParagraphOptions { model, split, beam, heldout, limit })?
                 };
                 print!("{}", sailnav::paragraph::table(&reports));
                 if let Some(path) = json {
@@ -516,7 +513,7 @@ fn run(cli: Cli) -> Result<()> {
             );
             if compare && paragraphs {
                 let sail = Sail::load(&dir)?;
-                let opts = sailnav::paragraph::ParagraphOptions { model, split, beam: r.beam, heldout, limit, carry: false };
+                let opts = sailnav::paragraph::ParagraphOptions { model, split, beam: r.beam, heldout, limit };
                 let reports = sailnav::paragraph::eval_paragraphs(&sail, &opts)?;
                 let e = reports.iter().find(|x| x.segmentation == sailnav::paragraph::Segmentation::Split).context("eval --paragraphs gave no splitter report")?;
                 let diff = sailnav::drive::paragraph_differences(&r, e);

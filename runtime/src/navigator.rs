@@ -341,21 +341,6 @@ impl Navigator {
         Ok(action)
     }
 
-    /// The robot's recurrent decoder state (h, c) after its last committed step (after `begin`:
-    /// the encoder's initial state).
-    pub fn live_state(&self) -> (&[f32], &[f32]) {
-        (&self.live.h, &self.live.c)
-    }
-
-    /// Replaces the robot's recurrent state after `begin` (an experiment of issue 11: carry the
-    /// decoder state of one sentence into the next instead of the encoder's initial state).
-    pub fn set_live_state(&mut self, h: &[f32], c: &[f32]) -> Result<()> {
-        ensure!(h.len() == self.live.h.len() && c.len() == self.live.c.len(), "state of {} / {} values, the decoder has {}", h.len(), c.len(), self.live.h.len());
-        self.live.h.copy_from_slice(h);
-        self.live.c.copy_from_slice(c);
-        Ok(())
-    }
-
     /// The robot's pose as the navigator tracks it (after `begin` and each `step`).
     pub fn pose(&self) -> Pose {
         self.live.pose

@@ -227,37 +227,18 @@ pub fn run_paragraph(
     nav: &mut Navigator,
     world: World,
     frames: Option<&MapFrameSet>,
-    atlas: Option<&mut Atlas>,
+    mut atlas: Option<&mut Atlas>,
     start: Pose,
     sentences: &[&str],
 ) -> Result<(Vec<Vec<Action>>, Pose, End, Option<usize>)> {
-    run_paragraph_with(nav, world, frames, atlas, start, sentences, false)
-}
-
-/// `run_paragraph`; with `carry`, every sentence after the first starts from the decoder state
-/// the one before ended in (the encoder's initial state is replaced), an experiment.
-pub fn run_paragraph_with(
-    nav: &mut Navigator,
-    world: World,
-    frames: Option<&MapFrameSet>,
-    atlas: Option<&mut Atlas>,
-    start: Pose,
-    sentences: &[&str],
-    carry: bool,
-) -> Result<(Vec<Vec<Action>>, Pose, End, Option<usize>)> {
-    let mut atlas = atlas;
     let mut pose = start;
     let mut out = Vec::new();
-    let mut state: Option<(Vec<f32>, Vec<f32>)> = None;
     for (k, s) in sentences.iter().enumerate() {
         if let Err(e) = nav.begin(s, pose) {
             if e.downcast_ref::<crate::tokenizer::TokenError>().is_some() {
                 return Ok((out, pose, End::Unreadable, Some(k + 1)));
             }
             return Err(e);
-        }
-        if let (true, Some((h, c))) = (carry, &state) {
-            nav.set_live_state(h, c)?;
         }
         let mut acts = Vec::new();
         while !nav.stopped() {
@@ -273,10 +254,6 @@ pub fn run_paragraph_with(
             acts.push(a);
         }
         pose = nav.pose();
-        if carry {
-            let (h, c) = nav.live_state();
-            state = Some((h.to_vec(), c.to_vec()));
-        }
         let stopped = acts.last() == Some(&Action::Stop);
         out.push(acts);
         if !stopped {
@@ -294,8 +271,6 @@ pub struct ParagraphReport {
     pub split: Split,
     pub beam: usize,
     pub segmentation: Segmentation,
-    /// The decoder state was carried across sentences (experiment), not the encoder's.
-    pub carry: bool,
     pub paragraphs_run: usize,
     /// Percent, position and heading.
     pub success: f64,
@@ -318,8 +293,6 @@ pub struct ParagraphOptions {
     pub beam: usize,
     pub heldout: Option<String>,
     pub limit: Option<usize>,
-    /// Carry the decoder state across sentences (`run_paragraph_with`), an experiment.
-    pub carry: bool,
 }
 
 /// The paragraphs of one half of the held-out map (`split` = dev or test).
@@ -362,7 +335,7 @@ pub fn eval_paragraphs(sail: &Sail, opts: &ParagraphOptions) -> Result<Vec<Parag
         let mut results = Vec::with_capacity(paragraphs.len());
         for p in &paragraphs {
             let sents = p.sentences(seg);
-            let (actions, final_pose, end, ended_at) = run_paragraph_with(&mut nav, World::Known(map), frames.as_ref(), atlas.as_mut(), p.start, &sents, opts.carry)
+            let (actions, final_pose, end, ended_at) = run_paragraph(&mut nav, World::Known(map), frames.as_ref(), atlas.as_mut(), p.start, &sents)
                 .with_context(|| format!("paragraph {} ({}), {} segmentation", p.id, p.map, seg.name()))?;
             results.push(ParagraphResult {
                 id: p.id.clone(),
@@ -386,7 +359,6 @@ pub fn eval_paragraphs(sail: &Sail, opts: &ParagraphOptions) -> Result<Vec<Parag
             split: opts.split,
             beam: opts.beam,
             segmentation: seg,
-            carry: opts.carry,
             paragraphs_run: results.len(),
             success: 100.0 * results.iter().filter(|r| r.success).count() as f64 / n,
             position_success: 100.0 * results.iter().filter(|r| r.position_success).count() as f64 / n,
@@ -402,7 +374,7 @@ pub fn eval_paragraphs(sail: &Sail, opts: &ParagraphOptions) -> Result<Vec<Parag
 }
 
 /// The six fold models `models/{lo,vg}-{grid,jelly,l}`, both segmentations, on `split`.
-pub fn eval_paragraphs_all(sail: &Sail, models: &Path, split: Split, beam: usize, carry: bool) -> Result<Vec<ParagraphReport>> {
+pub fn eval_paragraphs_all(sail: &Sail, models: &Path, split: Split, beam: usize) -> Result<Vec<ParagraphReport>> {
     let mut out = Vec::new();
     for kind in ["lo", "vg"] {
         for map in MAP_NAMES {
@@ -410,7 +382,7 @@ pub fn eval_paragraphs_all(sail: &Sail, models: &Path, split: Split, beam: usize
             if !dir.join("manifest.json").exists() {
                 bail!("{} is missing: --all needs the six fold models (train them with export/)", dir.display());
             }
-            let opts = ParagraphOptions { model: dir, split, beam, heldout: None, limit: None, carry };
+            let opts = ParagraphOptions { model: dir, split, beam, heldout: None, limit: None };
             out.extend(eval_paragraphs(sail, &opts)?);
         }
     }
@@ -424,7 +396,7 @@ pub fn table(reports: &[ParagraphReport]) -> String {
     let half = format!("{split:?}").to_lowercase();
     s.push_str(&format!(
         "{:<34} {:>8} {:>8} {:>8} {:>8}   {:>10}   {}\n",
-        format!("paragraphs, {half} half, K={k}{}", if reports.iter().any(|r| r.carry) { ", state carried" } else { "" }),
+        format!("paragraphs, {half} half, K={k}"),
         "grid",
         "jelly",
         "l",
