@@ -17,11 +17,12 @@ use serde::Serialize;
 use crate::atlas::{Atlas, LiveWithAtlas};
 use crate::beam::World;
 use crate::dataset::gold;
-use crate::model::{Kind, Model};
+use crate::model::Kind;
 use crate::navigator::Navigator;
 use crate::observe::{FrameSource, MapFrameSet, MapFrames, Observation, Observer};
 use crate::perturb::Perturb;
-use crate::sail::{check_map_name, Sail, MAP_NAMES};
+use crate::run::Run;
+use crate::sail::{Sail, MAP_NAMES};
 use crate::world::{position_success, split_of, success, Action, Episode, Pose, Split};
 
 /// The paper's Table 1 (success, position and heading, averaged over the three folds).
@@ -179,15 +180,7 @@ pub fn eval_model(sail: &Sail, opts: &EvalOptions) -> Result<EvalReport> {
 /// length and message (else the caller does, e.g. one bar over many runs).
 pub fn eval_model_with(sail: &Sail, opts: &EvalOptions, bar: &indicatif::ProgressBar, own_bar: bool) -> Result<EvalReport> {
     let t_start = Instant::now();
-    let model = Model::load(&opts.model, opts.beam)?;
-    let heldout = match (&opts.heldout, &model.manifest.heldout) {
-        (Some(h), _) | (None, Some(h)) => check_map_name(h)?,
-        (None, None) => bail!("{} names no held-out map; pass --heldout MAP", opts.model.display()),
-    };
-    let mut episodes = split_episodes(sail, heldout, opts.split)?;
-    if let Some(n) = opts.limit {
-        episodes.truncate(n);
-    }
+    let Run { model, heldout, episodes } = Run::resolve(&opts.model, opts.beam, opts.heldout.as_deref(), opts.split, opts.limit, |h, split| split_episodes(sail, h, split))?;
     let kind = model.kind();
     let name = model.manifest.name.clone();
     let size = model.image().map(|i| i.width);

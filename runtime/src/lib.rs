@@ -19,6 +19,7 @@ pub mod heap;
 pub mod render;
 pub mod worlds;
 pub mod draw;
+pub mod run;
 pub mod eval;
 pub mod paragraph;
 pub mod robustness;

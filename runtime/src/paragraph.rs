@@ -34,10 +34,11 @@ use serde::Serialize;
 use crate::atlas::{Atlas, LiveWithAtlas};
 use crate::beam::World;
 use crate::eval::Blind;
-use crate::model::{Kind, Model};
+use crate::model::Kind;
 use crate::navigator::Navigator;
 use crate::observe::{FrameSource, MapFrameSet, MapFrames, Observer};
-use crate::sail::{check_map_name, load_paragraphs, Instruction, Sail, MAP_NAMES};
+use crate::run::Run;
+use crate::sail::{load_paragraphs, Instruction, Sail, MAP_NAMES};
 use crate::tokenizer::words;
 use crate::world::{position_success, split_of, success, Action, Pose, Split};
 
@@ -306,15 +307,8 @@ pub fn split_paragraphs(sail: &Sail, heldout: &str, split: Split) -> Result<Vec<
 
 /// One model on one half, both segmentations (one model load and atlas for both).
 pub fn eval_paragraphs(sail: &Sail, opts: &ParagraphOptions) -> Result<Vec<ParagraphReport>> {
-    let model = Model::load(&opts.model, opts.beam)?;
-    let heldout = match (&opts.heldout, &model.manifest.heldout) {
-        (Some(h), _) | (None, Some(h)) => check_map_name(h)?,
-        (None, None) => bail!("{} names no held-out map; pass --heldout MAP", opts.model.display()),
-    };
-    let mut paragraphs = split_paragraphs(sail, heldout, opts.split)?;
-    if let Some(n) = opts.limit {
-        paragraphs.truncate(n);
-    }
+    let Run { model, heldout, episodes: paragraphs } =
+        Run::resolve(&opts.model, opts.beam, opts.heldout.as_deref(), opts.split, opts.limit, |h, split| split_paragraphs(sail, h, split))?;
     let kind = model.kind();
     let name = model.manifest.name.clone();
     let map = sail.map(heldout)?;
