@@ -446,6 +446,59 @@ fn vg_daemon_with_atlas_drives_the_sim() {
     let _ = load_map;
 }
 
+/// A ready daemon under a fresh robot prefix and the operator that watched it come up: the
+/// set-up the paragraph tests share.
+struct Rig {
+    // Dropped first: the daemon gets SIGTERM while the operator still exists, as with locals.
+    d: Daemon,
+    op: Operator,
+    seen: Vec<StatusMsg>,
+    robot: String,
+}
+
+impl Rig {
+    fn new(test: &str, model: &str, map: &str, extra: &[&str]) -> Rig {
+        let robot = robot(test);
+        let op = operator(&robot);
+        let mut seen = Vec::new();
+        let t0 = now_ns();
+        let mut d = daemon(&robot, model, map, extra);
+        wait_ready(&op, &mut d, &mut seen, t0);
+        Rig { d, op, seen, robot }
+    }
+
+    /// `runtime sim` on `map` at `start`, once it serves.
+    fn sim(&self, map: &str, start: Pose) -> Proc {
+        let s = sim(&self.robot, map, &["--start", &format!("{},{},{}", start.x, start.y, start.heading)]);
+        wait_for_server(&self.op.node, &sim_service(&self.op.node, &self.op.names).unwrap(), T, "sim").unwrap();
+        s
+    }
+
+    /// A camera the test controls (see `lock_step`).
+    fn camera(&self) -> FramesPublisher {
+        frames_publisher(&self.op.frames, SIZE, SIZE).unwrap()
+    }
+
+    /// Starts `text` at `start`, which must be accepted; its instruction id.
+    fn start(&self, text: &str, start: Pose) -> u64 {
+        let resp = self.op.start(text, Some(start), T).unwrap();
+        assert_eq!(resp.accepted, 1, "{}", resp.message());
+        resp.instruction_id
+    }
+
+    /// Waits for instruction `id` to end, which must be FINISHED (not DROPPED).
+    fn finished(&mut self, id: u64, timeout: Duration) -> StatusMsg {
+        let end = self.op.wait_status(&mut self.seen, timeout, |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
+        assert_eq!(end.kind(), Some(StatusKind::Finished), "{}", end.message());
+        end
+    }
+
+    /// The SENTENCE events of instruction `id` seen so far.
+    fn sentences(&self, id: u64) -> Vec<&StatusMsg> {
+        self.seen.iter().filter(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence)).collect()
+    }
+}
+
 /// Publishes lock-step frame sets (a camera the test controls) until `until` says stop, given
 /// each action; returns the actions.
 fn lock_step(op: &Operator, camera: &FramesPublisher, seq: &mut u64, acts: &mut Vec<ActionMsg>, mut until: impl FnMut(&ActionMsg) -> bool) -> Vec<ActionMsg> {
@@ -477,21 +530,12 @@ fn a_paragraph_runs_sentence_by_sentence_through_the_sim_as_eval_does() {
     let (want, want_pose, _, _) = run_paragraph(&mut nav, World::Known(map), None, None, p.start, &sents).unwrap();
     let want_flat: Vec<u32> = want.iter().flatten().map(|a| a.index() as u32).collect();
 
-    let r = robot("paragraph");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let t0 = now_ns();
-    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet"]);
-    wait_ready(&op, &mut d, &mut seen, t0);
-    let _s = sim(&r, "grid", &["--start", &format!("{},{},{}", p.start.x, p.start.y, p.start.heading)]);
-    wait_for_server(&op.node, &sim_service(&op.node, &op.names).unwrap(), T, "sim").unwrap();
-    let resp = op.start(&p.text, Some(p.start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
-    let id = resp.instruction_id;
-    let end = op.wait_status(&mut seen, Duration::from_secs(120), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
-    assert_eq!(end.kind(), Some(StatusKind::Finished), "{}", end.message());
+    let mut rig = Rig::new("paragraph", "models/lo-grid", "grid", &["--quiet"]);
+    let _s = rig.sim("grid", p.start);
+    let id = rig.start(&p.text, p.start);
+    let end = rig.finished(id, Duration::from_secs(120));
     // One SENTENCE event per sentence run, in order, each naming its sentence.
-    let events: Vec<&StatusMsg> = seen.iter().filter(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence)).collect();
+    let events = rig.sentences(id);
     assert_eq!(events.len(), want.len(), "{:?}", events.iter().map(|e| e.message()).collect::<Vec<_>>());
     for (k, e) in events.iter().enumerate() {
         assert_eq!(e.code as usize, k + 1);
@@ -500,7 +544,7 @@ fn a_paragraph_runs_sentence_by_sentence_through_the_sim_as_eval_does() {
     let mut acts = Vec::new();
     let t = Instant::now();
     while !acts.iter().any(|a: &ActionMsg| a.instruction_id == id && a.last == 1) {
-        op.drain_actions(&mut acts).unwrap();
+        rig.op.drain_actions(&mut acts).unwrap();
         assert!(t.elapsed() < T);
         std::thread::sleep(Duration::from_millis(1));
     }
@@ -516,12 +560,8 @@ fn a_paragraph_runs_sentence_by_sentence_through_the_sim_as_eval_does() {
 
 #[test]
 fn a_sentence_over_64_words_is_rejected_naming_it_and_the_daemon_keeps_serving() {
-    let r = robot("longsentence");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let t0 = now_ns();
-    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet"]);
-    wait_ready(&op, &mut d, &mut seen, t0);
+    let mut rig = Rig::new("longsentence", "models/lo-grid", "grid", &["--quiet"]);
+    let op = &rig.op;
     let (_, start) = grid_episode();
     // 3 sentences, the second 65 words: the paragraph fits the 1024-byte request.
     let text = format!("turn left. {}. turn right.", "go ".repeat(65).trim());
@@ -532,36 +572,27 @@ fn a_sentence_over_64_words_is_rejected_naming_it_and_the_daemon_keeps_serving()
     // The same 65 words as three sentences are fine (no sentence over 64), and so is the
     // whole 1024-byte request.
     let ok = format!("{}. {}. {}.", "go ".repeat(30).trim(), "go ".repeat(30).trim(), "go ".repeat(5).trim());
-    let _camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
-    let resp = op.start(&ok, Some(start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let _camera = rig.camera();
+    rig.start(&ok, start);
     let c = op.request(InstructionRequest::cancel(), T).unwrap();
     assert_eq!(c.accepted, 1, "{}", c.message());
     let mut full = "turn left. ".repeat(MAX_TEXT / 11);
     full.push_str(&" ".repeat(MAX_TEXT - full.len()));
     assert_eq!(full.len(), MAX_TEXT);
-    let resp = op.start(&full, Some(start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
-    assert!(d.proc.alive());
+    rig.start(&full, start);
+    assert!(rig.d.proc.alive());
 }
 
 #[test]
 fn an_empty_sentence_between_two_dots_is_skipped() {
-    let r = robot("emptysentence");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let t0 = now_ns();
-    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--beam", "1"]);
-    wait_ready(&op, &mut d, &mut seen, t0);
-    let camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
+    let mut rig = Rig::new("emptysentence", "models/lo-grid", "grid", &["--quiet", "--beam", "1"]);
+    let camera = rig.camera();
     let (_, start) = grid_episode();
-    let resp = op.start("turn left. . turn right.", Some(start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
-    let id = resp.instruction_id;
+    let id = rig.start("turn left. . turn right.", start);
     let (mut seq, mut acts) = (0, Vec::new());
-    let mine = lock_step(&op, &camera, &mut seq, &mut acts, |a| a.last == 1);
-    let end = op.wait_status(&mut seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Finished)).unwrap();
-    let events: Vec<String> = seen.iter().filter(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence)).map(|s| format!("{} {}", s.code, s.message())).collect();
+    let mine = lock_step(&rig.op, &camera, &mut seq, &mut acts, |a| a.last == 1);
+    let end = rig.finished(id, T);
+    let events: Vec<String> = rig.sentences(id).iter().map(|s| format!("{} {}", s.code, s.message())).collect();
     // Two sentences, not three, and the second is "turn right".
     assert_eq!(events.len(), 2, "{events:?}");
     assert!(events[1].starts_with("2 sentence 2 of 2: turn right"), "{events:?}");
@@ -574,40 +605,32 @@ fn an_empty_sentence_between_two_dots_is_skipped() {
 
 #[test]
 fn cancel_between_sentences_ends_the_paragraph_and_the_daemon_keeps_serving() {
-    let r = robot("cancelsentence");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let t0 = now_ns();
-    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--beam", "1"]);
-    wait_ready(&op, &mut d, &mut seen, t0);
-    let camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
+    let mut rig = Rig::new("cancelsentence", "models/lo-grid", "grid", &["--quiet", "--beam", "1"]);
+    let camera = rig.camera();
     let (text, start) = grid_episode();
-    let resp = op.start("turn left. turn right. turn left. turn right.", Some(start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
-    let id = resp.instruction_id;
+    let id = rig.start("turn left. turn right. turn left. turn right.", start);
     let (mut seq, mut acts) = (0, Vec::new());
     // Up to the STOP that ends sentence 1.
-    let first = lock_step(&op, &camera, &mut seq, &mut acts, |a| a.action == 3 || a.last == 1);
+    let first = lock_step(&rig.op, &camera, &mut seq, &mut acts, |a| a.action == 3 || a.last == 1);
     assert_eq!(first.last().unwrap().last, 0, "sentence 1 ended the paragraph: {first:?}");
-    let s2 = op.wait_status(&mut seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence) && s.code == 2).unwrap();
+    let s2 = rig.op.wait_status(&mut rig.seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence) && s.code == 2).unwrap();
     assert_eq!(s2.frame_sequence, seq, "{}", s2.message());
-    let c = op.request(InstructionRequest::cancel(), T).unwrap();
+    let c = rig.op.request(InstructionRequest::cancel(), T).unwrap();
     assert_eq!((c.accepted, c.instruction_id), (1, id), "{}", c.message());
-    let dropped = op.wait_status(&mut seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Dropped)).unwrap();
+    let dropped = rig.op.wait_status(&mut rig.seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Dropped)).unwrap();
     assert_eq!(dropped.code, DROP_CANCELLED);
     // A frame set after the cancel is idle: no action, and no SENTENCE 3.
     seq += 1;
     publish_frames_with(&camera, header(seq), &frames(100)).unwrap();
     std::thread::sleep(Duration::from_millis(300));
-    op.drain_actions(&mut acts).unwrap();
+    rig.op.drain_actions(&mut acts).unwrap();
     assert!(!acts.iter().any(|a| a.frame_sequence == seq), "an action after CANCEL");
-    op.drain_status(&mut seen).unwrap();
-    assert!(!seen.iter().any(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence) && s.code == 3));
+    rig.op.drain_status(&mut rig.seen).unwrap();
+    assert!(!rig.sentences(id).iter().any(|s| s.code == 3));
     // Serving: a new instruction runs to the end.
-    let again = op.start(&text, Some(start), T).unwrap();
-    assert_eq!(again.accepted, 1, "{}", again.message());
-    lock_step(&op, &camera, &mut seq, &mut acts, |a| a.last == 1);
-    let end = op.wait_status(&mut seen, T, |s| s.instruction_id == again.instruction_id && s.kind() == Some(StatusKind::Finished)).unwrap();
+    let again = rig.start(&text, start);
+    lock_step(&rig.op, &camera, &mut seq, &mut acts, |a| a.last == 1);
+    let end = rig.finished(again, T);
     assert_eq!(end.counters.instructions_dropped, 1, "{:?}", end.counters);
 }
 
@@ -624,21 +647,14 @@ fn a_sentence_that_hits_max_steps_ends_the_paragraph_with_its_own_code() {
     let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
     m["max_steps"] = 2.into();
     std::fs::write(dir.join("manifest.json"), serde_json::to_vec_pretty(&m).unwrap()).unwrap();
-    let r = robot("maxsteps");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let t0 = now_ns();
-    let mut d = daemon(&r, dir.to_str().unwrap(), "grid", &["--quiet", "--beam", "1"]);
-    wait_ready(&op, &mut d, &mut seen, t0);
-    let camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
+    let mut rig = Rig::new("maxsteps", dir.to_str().unwrap(), "grid", &["--quiet", "--beam", "1"]);
+    let camera = rig.camera();
     let start = Pose::new(3, 5, 180);
-    let resp = op.start("go forward two segments to the end of the hall and turn left. turn right.", Some(start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
-    let id = resp.instruction_id;
+    let id = rig.start("go forward two segments to the end of the hall and turn left. turn right.", start);
     let (mut seq, mut acts) = (0, Vec::new());
-    let mine = lock_step(&op, &camera, &mut seq, &mut acts, |a| a.last == 1);
-    let end = op.wait_status(&mut seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Finished)).unwrap();
-    let sentences = seen.iter().filter(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence)).count();
+    let mine = lock_step(&rig.op, &camera, &mut seq, &mut acts, |a| a.last == 1);
+    let end = rig.finished(id, T);
+    let sentences = rig.sentences(id).len();
     // lo-grid's first action for this sentence is MOVE (a STOP here would run sentence 2).
     assert_eq!(mine.len(), 2, "{mine:?}");
     assert_ne!(mine[1].action, 3, "{mine:?}");
