@@ -154,7 +154,7 @@ fn sim_and_daemon_run_an_instruction_to_the_end() {
     let mut d = daemon(&r, "models/lo-grid", "grid", &[]);
     wait_ready(&op, &mut d, &mut seen, t0);
     let ready = seen.iter().find(|s| s.kind() == Some(StatusKind::Ready)).unwrap();
-    assert_eq!(ready.code, MODE_RECEDING_HORIZON, "{}", ready.message());
+    assert_eq!(Mode::from_u32(ready.code), Some(Mode::RecedingHorizon), "{}", ready.message());
     let (text, start) = grid_episode();
     let s = sim(&r, "grid", &["--start", &format!("{},{},{}", start.x, start.y, start.heading)]);
     let simc = ctx(sim_service(&op.node, &op.names).unwrap().client_builder().create(), "sim client").unwrap();
@@ -183,7 +183,7 @@ fn sim_and_daemon_run_an_instruction_to_the_end() {
     let last = mine.last().unwrap();
     let t = Instant::now();
     loop {
-        let w = call(&op.node, &simc, SimRequest { op: SIM_WHERE, ..Default::default() }, T).unwrap();
+        let w = call(&op.node, &simc, SimRequest { op: SimOp::Where as u32, ..Default::default() }, T).unwrap();
         if w.actions_applied >= mine.len() as u64 {
             assert_eq!((w.x, w.y, w.heading), (last.x, last.y, last.heading));
             break;
@@ -227,7 +227,7 @@ fn camera_death_mid_instruction_drops_it_and_the_daemon_keeps_serving() {
     let _ = cam.child.wait();
     let end = op.wait_status(&mut seen, Duration::from_secs(60), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
     assert_eq!(end.kind(), Some(StatusKind::Dropped), "{}", end.message());
-    assert_eq!(end.code, DROP_CAMERA_GONE, "{}", end.message());
+    assert_eq!(DropReason::from_u32(end.code), Some(DropReason::CameraGone), "{}", end.message());
     // Still serving: a new camera, a new instruction, to the end.
     let _cam2 = sim(&r, "grid", &["--start", &pose]);
     let t = Instant::now();
@@ -255,9 +255,9 @@ fn daemon_restarts_while_the_camera_keeps_publishing() {
     let simsvc = sim_service(&op.node, &op.names).unwrap();
     let simc = ctx(simsvc.client_builder().create(), "sim client").unwrap();
     wait_for_server(&op.node, &simsvc, T, "sim").unwrap();
-    let published = || call(&op.node, &simc, SimRequest { op: SIM_WHERE, ..Default::default() }, T).unwrap().frames_published;
+    let published = || call(&op.node, &simc, SimRequest { op: SimOp::Where as u32, ..Default::default() }, T).unwrap().frames_published;
     let teleport = || {
-        let r = call(&op.node, &simc, SimRequest { op: SIM_TELEPORT, x: start.x, y: start.y, heading: start.heading as u32 }, T).unwrap();
+        let r = call(&op.node, &simc, SimRequest { op: SimOp::Teleport as u32, x: start.x, y: start.y, heading: start.heading as u32 }, T).unwrap();
         assert_eq!(r.ok, 1);
     };
     for round in 0..3 {
@@ -413,7 +413,7 @@ fn bad_instructions_are_rejected_in_the_response() {
     let c = op.request(InstructionRequest::cancel(), T).unwrap();
     assert_eq!((c.accepted, c.instruction_id), (1, resp.instruction_id));
     let dropped = op.wait_status(&mut seen, T, |s| s.instruction_id == resp.instruction_id && s.kind() == Some(StatusKind::Dropped)).unwrap();
-    assert_eq!(dropped.code, DROP_CANCELLED);
+    assert_eq!(DropReason::from_u32(dropped.code), Some(DropReason::Cancelled));
     // Serving again.
     let again = op.start(&text, Some(start), T).unwrap();
     assert_eq!(again.accepted, 1, "{}", again.message());
@@ -597,7 +597,7 @@ fn an_empty_sentence_between_two_dots_is_skipped() {
     assert_eq!(events.len(), 2, "{events:?}");
     assert!(events[1].starts_with("2 sentence 2 of 2: turn right"), "{events:?}");
     let stops = mine.iter().filter(|a| a.action == 3).count();
-    if end.code == FINISH_STOP {
+    if Finish::from_u32(end.code) == Some(Finish::Stop) {
         assert_eq!(stops, 2, "{mine:?}");
     }
     assert_eq!(mine.iter().filter(|a| a.last == 1).count(), 1);
@@ -618,7 +618,7 @@ fn cancel_between_sentences_ends_the_paragraph_and_the_daemon_keeps_serving() {
     let c = rig.op.request(InstructionRequest::cancel(), T).unwrap();
     assert_eq!((c.accepted, c.instruction_id), (1, id), "{}", c.message());
     let dropped = rig.op.wait_status(&mut rig.seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Dropped)).unwrap();
-    assert_eq!(dropped.code, DROP_CANCELLED);
+    assert_eq!(DropReason::from_u32(dropped.code), Some(DropReason::Cancelled));
     // A frame set after the cancel is idle: no action, and no SENTENCE 3.
     seq += 1;
     publish_frames_with(&camera, header(seq), &frames(100)).unwrap();
@@ -658,7 +658,7 @@ fn a_sentence_that_hits_max_steps_ends_the_paragraph_with_its_own_code() {
     // lo-grid's first action for this sentence is MOVE (a STOP here would run sentence 2).
     assert_eq!(mine.len(), 2, "{mine:?}");
     assert_ne!(mine[1].action, 3, "{mine:?}");
-    assert_eq!(end.code, FINISH_SENTENCE_MAX_STEPS, "{}", end.message());
+    assert_eq!(Finish::from_u32(end.code), Some(Finish::SentenceMaxSteps), "{}", end.message());
     assert!(end.message().contains("sentence 1 of 2 reached max steps"), "{}", end.message());
     assert_eq!(sentences, 1, "sentence 2 must not run");
     let _ = std::fs::remove_dir_all(&dir);

@@ -150,11 +150,11 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
         Some(m) => World::Known(m),
         None => World::Unknown,
     };
-    let mode = if width > 1 { MODE_RECEDING_HORIZON } else { MODE_GREEDY };
+    let mode = if width > 1 { Mode::RecedingHorizon } else { Mode::Greedy };
     let mode_text = match (mode, opts.map.as_ref(), vg) {
-        (MODE_RECEDING_HORIZON, Some(m), true) => msg!("receding-horizon beam (width {width}) on map {} with the atlas for imagined poses, live frames at the robot's", m.name),
-        (MODE_RECEDING_HORIZON, Some(m), false) => msg!("receding-horizon beam (width {width}) on map {} (language only: frames are not looked at)", m.name),
-        (MODE_RECEDING_HORIZON, None, _) => msg!("receding-horizon beam (width {width}) without a map (language only, dead reckoning)"),
+        (Mode::RecedingHorizon, Some(m), true) => msg!("receding-horizon beam (width {width}) on map {} with the atlas for imagined poses, live frames at the robot's", m.name),
+        (Mode::RecedingHorizon, Some(m), false) => msg!("receding-horizon beam (width {width}) on map {} (language only: frames are not looked at)", m.name),
+        (Mode::RecedingHorizon, None, _) => msg!("receding-horizon beam (width {width}) without a map (language only, dead reckoning)"),
         (_, Some(m), _) => msg!("greedy (width 1) on map {}", m.name),
         _ => msg!("greedy (width 1) without a map: live frames only, dead-reckoned pose"),
     };
@@ -163,7 +163,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
         let _ = status.send_copy(s);
     };
     log(&msg!("model {name}, robot {:?}, frames {fw}x{fh} ({frame_bytes} bytes); mode: {}", opts.robot, mode_text.as_str()));
-    send_status(StatusMsg::new(StatusKind::Ready, mode, 0, 0, c, mode_text.as_str()));
+    send_status(StatusMsg::new(StatusKind::Ready, mode as u32, 0, 0, c, mode_text.as_str()));
 
     let mut running: Option<Running> = None;
     let mut next_id = 1u64;
@@ -196,7 +196,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
             if req.send_copy(resp).is_err() {
                 log(&msg!("could not answer an instruction request (client gone)"));
             }
-            if resp.accepted == 1 && r.op == OP_START {
+            if resp.accepted == 1 && r.op == Op::Start as u32 {
                 log(&msg!("instruction {} accepted at {}: {:?}", resp.instruction_id, nav.pose(), text_prefix(&r)));
             } else if resp.accepted == 0 {
                 log(&msg!("instruction request rejected ({:?}): {}", resp.reject(), resp.message()));
@@ -284,7 +284,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
                     let m = msg!("step failed: {e:#}");
                     log(&m);
                     c.instructions_dropped += 1;
-                    send_status(StatusMsg::new(StatusKind::Dropped, DROP_ERROR, run.id, h.sequence, c, m.as_str()));
+                    send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Error as u32, run.id, h.sequence, c, m.as_str()));
                     running = None;
                     continue;
                 }
@@ -304,7 +304,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
                     let m = msg!("sentence {} of {} failed to begin: {e:#}", run.sentence + 1, run.sentences);
                     log(&m);
                     c.instructions_dropped += 1;
-                    send_status(StatusMsg::new(StatusKind::Dropped, DROP_ERROR, run.id, h.sequence, c, m.as_str()));
+                    send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Error as u32, run.id, h.sequence, c, m.as_str()));
                     running = None;
                     continue;
                 }
@@ -353,21 +353,21 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
             }
             if last {
                 let code = if action == Action::Stop {
-                    FINISH_STOP
+                    Finish::Stop
                 } else if run.sentence + 1 < run.sentences {
-                    FINISH_SENTENCE_MAX_STEPS
+                    Finish::SentenceMaxSteps
                 } else {
-                    FINISH_MAX_STEPS
+                    Finish::MaxSteps
                 };
                 c.instructions_finished += 1;
                 let why = match code {
-                    FINISH_STOP => msg!("STOP"),
-                    FINISH_MAX_STEPS => msg!("max steps"),
-                    _ => msg!("sentence {} of {} reached max steps; sentences {}..{} not run", run.sentence + 1, run.sentences, run.sentence + 2, run.sentences),
+                    Finish::Stop => msg!("STOP"),
+                    Finish::MaxSteps => msg!("max steps"),
+                    Finish::SentenceMaxSteps => msg!("sentence {} of {} reached max steps; sentences {}..{} not run", run.sentence + 1, run.sentences, run.sentence + 2, run.sentences),
                 };
                 let m = msg!("instruction {} finished after {} steps at {} ({})", run.id, run.steps, after, why.as_str());
                 log(&m);
-                send_status(StatusMsg::new(StatusKind::Finished, code, run.id, h.sequence, c, m.as_str()));
+                send_status(StatusMsg::new(StatusKind::Finished, code as u32, run.id, h.sequence, c, m.as_str()));
                 running = None;
             }
         }
@@ -377,16 +377,16 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
             if let Some(run) = &running {
                 node.try_cleanup_dead_nodes();
                 let drop = if frames_svc.dynamic_config().number_of_publishers() == 0 {
-                    Some((DROP_CAMERA_GONE, msg!("instruction {} dropped after {} steps: the camera is gone (no frames publisher)", run.id, run.steps)))
+                    Some((DropReason::CameraGone, msg!("instruction {} dropped after {} steps: the camera is gone (no frames publisher)", run.id, run.steps)))
                 } else if run.last_valid.elapsed() > opts.frame_timeout {
-                    Some((DROP_FRAME_TIMEOUT, msg!("instruction {} dropped after {} steps: no valid frame set for {} ms", run.id, run.steps, opts.frame_timeout.as_millis())))
+                    Some((DropReason::FrameTimeout, msg!("instruction {} dropped after {} steps: no valid frame set for {} ms", run.id, run.steps, opts.frame_timeout.as_millis())))
                 } else {
                     None
                 };
                 if let Some((code, m)) = drop {
                     log(&m);
                     c.instructions_dropped += 1;
-                    send_status(StatusMsg::new(StatusKind::Dropped, code, run.id, 0, c, m.as_str()));
+                    send_status(StatusMsg::new(StatusKind::Dropped, code as u32, run.id, 0, c, m.as_str()));
                     running = None;
                     stream = Stream::default();
                 }
@@ -402,7 +402,7 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
     eprintln!("daemon: {watch}");
     if let Some(run) = &running {
         c.instructions_dropped += 1;
-        send_status(StatusMsg::new(StatusKind::Dropped, DROP_CANCELLED, run.id, 0, c, "the daemon is shutting down"));
+        send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Cancelled as u32, run.id, 0, c, "the daemon is shutting down"));
     }
     send_status(StatusMsg::new(StatusKind::Shutdown, 0, 0, 0, c, m.as_str()));
     Ok(DaemonSummary { counters: c })
@@ -444,20 +444,20 @@ fn handle_request(
         send_status(StatusMsg::new(StatusKind::InstructionRejected, why as u32, 0, 0, *c, m.as_str()));
         InstructionResponse::new(0, false, why, m.as_str())
     };
-    match r.op {
-        OP_CANCEL => {
+    match Op::from_u32(r.op) {
+        Some(Op::Cancel) => {
             return match running.take() {
                 Some(run) => {
                     c.instructions_dropped += 1;
                     let m = msg!("instruction {} cancelled after {} steps", run.id, run.steps);
-                    send_status(StatusMsg::new(StatusKind::Dropped, DROP_CANCELLED, run.id, 0, *c, m.as_str()));
+                    send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Cancelled as u32, run.id, 0, *c, m.as_str()));
                     InstructionResponse::new(run.id, true, Reject::None, m.as_str())
                 }
                 None => reject(Reject::NotRunning, msg!("nothing to cancel: no instruction is running")),
             };
         }
-        OP_START => {}
-        op => return reject(Reject::BadOp, msg!("unknown op {op} (1 = start, 2 = cancel)")),
+        Some(Op::Start) => {}
+        None => return reject(Reject::BadOp, msg!("unknown op {} (1 = start, 2 = cancel)", r.op)),
     }
     if let Some(run) = running.as_ref() {
         return reject(Reject::Busy, msg!("instruction {} is running (step {}); instructions are not queued: cancel it or wait until it finishes", run.id, run.steps));

@@ -201,7 +201,7 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
     let mut counters = Counters::default();
     let t = Duration::from_secs(30);
     for (ep_id, ep_text, ep_start, ep_goal) in &episodes {
-        let tp = SimRequest { op: SIM_TELEPORT, x: ep_start.x, y: ep_start.y, heading: ep_start.heading as u32 };
+        let tp = SimRequest { op: SimOp::Teleport as u32, x: ep_start.x, y: ep_start.y, heading: ep_start.heading as u32 };
         let r = ipc::call(&op.node, &sim_client.1, tp, t)?;
         if r.ok != 1 {
             bail!("the sim refused to teleport to {ep_start}");
@@ -238,7 +238,7 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
         let final_pose = loop {
             op.drain_actions(&mut acts)?;
             let mine = acts.iter().filter(|a| a.instruction_id == id).count() as u64;
-            let r = ipc::call(&op.node, &sim_client.1, SimRequest { op: SIM_WHERE, ..Default::default() }, t)?;
+            let r = ipc::call(&op.node, &sim_client.1, SimRequest { op: SimOp::Where as u32, ..Default::default() }, t)?;
             let done = acts.iter().any(|a| a.instruction_id == id && a.last == 1) || end.kind() == Some(StatusKind::Dropped);
             if (done && r.actions_applied >= applied_before + mine) || t0.elapsed() > Duration::from_secs(10) {
                 break pose_of(r.x, r.y, r.heading);

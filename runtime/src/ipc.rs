@@ -43,6 +43,23 @@ pub const FRAMES_BUFFER: usize = 8;
 pub const ACTIONS_BUFFER: usize = 32;
 pub const STATUS_BUFFER: usize = 256;
 
+/// A `u32` wire code declared once: the enum, its values, `ALL` and `from_u32`. The values are
+/// the wire format (README, `export/ipc_client.py`): never renumber one.
+macro_rules! wire_enum {
+    ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $v:literal),* $(,)? }) => {
+        $(#[$m])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+        #[repr(u32)]
+        pub enum $name { $($(#[$vm])* $var = $v),* }
+        impl $name {
+            pub const ALL: &'static [$name] = &[$($name::$var),*];
+            pub fn from_u32(v: u32) -> ::core::option::Option<$name> {
+                match v { $($v => ::core::option::Option::Some($name::$var),)* _ => ::core::option::Option::None }
+            }
+        }
+    };
+}
+
 // ---------------------------------------------------------------------------------------------
 // Sample types. All `repr(C)`, little-endian on the machines we run on, no implicit padding.
 
@@ -88,15 +105,21 @@ pub struct ActionMsg {
     pub last: u32,
 }
 
-pub const OP_START: u32 = 1;
-pub const OP_CANCEL: u32 = 2;
+wire_enum!(
+    /// `InstructionRequest::op`.
+    Op {
+        Start = 1,
+        /// Cancels the running instruction; the text is ignored.
+        Cancel = 2,
+    }
+);
 
 /// Request of `P/instruction`. 1048 bytes.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[type_name("SailnavInstructionRequest")]
 #[repr(C)]
 pub struct InstructionRequest {
-    /// `OP_START` or `OP_CANCEL` (cancels the running instruction; text ignored).
+    /// `Op`.
     pub op: u32,
     /// Bytes of `text` used.
     pub text_len: u32,
@@ -111,7 +134,7 @@ pub struct InstructionRequest {
 
 impl Default for InstructionRequest {
     fn default() -> Self {
-        InstructionRequest { op: OP_START, text_len: 0, has_start: 0, start_x: 0, start_y: 0, start_heading: 0, text: [0; MAX_TEXT] }
+        InstructionRequest { op: Op::Start as u32, text_len: 0, has_start: 0, start_x: 0, start_y: 0, start_heading: 0, text: [0; MAX_TEXT] }
     }
 }
 
@@ -132,14 +155,13 @@ impl InstructionRequest {
     }
 
     pub fn cancel() -> Self {
-        InstructionRequest { op: OP_CANCEL, ..Default::default() }
+        InstructionRequest { op: Op::Cancel as u32, ..Default::default() }
     }
 }
 
+wire_enum!(
 /// Why an instruction request was refused (`InstructionResponse::reason`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum Reject {
+Reject {
     None = 0,
     Empty = 1,
     TooLong = 2,
@@ -154,13 +176,7 @@ pub enum Reject {
     NotRunning = 8,
     Error = 9,
 }
-
-impl Reject {
-    pub fn from_u32(v: u32) -> Option<Reject> {
-        use Reject::*;
-        [None, Empty, TooLong, NotUtf8, ControlCharacter, Busy, BadStart, BadOp, NotRunning, Error].into_iter().find(|r| *r as u32 == v)
-    }
-}
+);
 
 /// Response of `P/instruction`. 280 bytes.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
@@ -227,18 +243,17 @@ impl Counters {
     }
 }
 
+wire_enum!(
 /// `StatusMsg::kind`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum StatusKind {
-    /// The daemon serves; `code` = `MODE_*`.
+StatusKind {
+    /// The daemon serves; `code` = `Mode`.
     Ready = 1,
     /// An instruction began (`instruction_id`); `timestamp_ns` is the acceptance time: frame sets
     /// captured before it are stale.
     Accepted = 2,
-    /// The instruction ended normally; `code` = `FINISH_*`.
+    /// The instruction ended normally; `code` = `Finish`.
     Finished = 3,
-    /// The instruction was abandoned; `code` = `DROP_*`.
+    /// The instruction was abandoned; `code` = `DropReason`.
     Dropped = 4,
     /// A frame set was refused; `code` = `Refusal`; `frame_sequence` names it.
     FrameRejected = 5,
@@ -251,30 +266,30 @@ pub enum StatusKind {
     /// sentence before (0 for the first).
     Sentence = 8,
 }
+);
 
-impl StatusKind {
-    pub fn from_u32(v: u32) -> Option<StatusKind> {
-        use StatusKind::*;
-        [Ready, Accepted, Finished, Dropped, FrameRejected, Shutdown, InstructionRejected, Sentence].into_iter().find(|k| *k as u32 == v)
+wire_enum!(
+    /// `StatusMsg::code` of `Ready`.
+    Mode { Greedy = 1, RecedingHorizon = 2 }
+);
+wire_enum!(
+    /// `StatusMsg::code` of `Finished`.
+    Finish {
+        Stop = 1,
+        MaxSteps = 2,
+        /// A sentence before the last one reached max steps without STOP: the paragraph ends
+        /// there and the sentences after it are not run.
+        SentenceMaxSteps = 3,
     }
-}
+);
+wire_enum!(
+    /// `StatusMsg::code` of `Dropped`.
+    DropReason { CameraGone = 1, FrameTimeout = 2, Cancelled = 3, Error = 4 }
+);
 
-pub const MODE_GREEDY: u32 = 1;
-pub const MODE_RECEDING_HORIZON: u32 = 2;
-pub const FINISH_STOP: u32 = 1;
-pub const FINISH_MAX_STEPS: u32 = 2;
-/// A sentence before the last one reached max steps without STOP: the paragraph ends there and
-/// the sentences after it are not run.
-pub const FINISH_SENTENCE_MAX_STEPS: u32 = 3;
-pub const DROP_CAMERA_GONE: u32 = 1;
-pub const DROP_FRAME_TIMEOUT: u32 = 2;
-pub const DROP_CANCELLED: u32 = 3;
-pub const DROP_ERROR: u32 = 4;
-
+wire_enum!(
 /// Why a frame set was refused (`StatusMsg::code` of `FrameRejected`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum Refusal {
+Refusal {
     Size = 1,
     Layout = 2,
     /// Sequence number not above the last one of this camera (repeated or old).
@@ -284,13 +299,7 @@ pub enum Refusal {
     Stale = 4,
     Heading = 5,
 }
-
-impl Refusal {
-    pub fn from_u32(v: u32) -> Option<Refusal> {
-        use Refusal::*;
-        [Size, Layout, Sequence, Stale, Heading].into_iter().find(|r| *r as u32 == v)
-    }
-}
+);
 
 /// One event of `P/status`. 424 bytes.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
@@ -325,15 +334,22 @@ impl StatusMsg {
     }
 }
 
-pub const SIM_WHERE: u32 = 1;
-pub const SIM_TELEPORT: u32 = 2;
+wire_enum!(
+    /// `SimRequest::op`.
+    SimOp {
+        /// Report the pose.
+        Where = 1,
+        /// Put the robot at x, y, heading.
+        Teleport = 2,
+    }
+);
 
 /// Request of `P/sim` (the simulated robot). 16 bytes.
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[type_name("SailnavSimRequest")]
 #[repr(C)]
 pub struct SimRequest {
-    /// `SIM_WHERE` (report the pose) or `SIM_TELEPORT` (put the robot at x, y, heading).
+    /// `SimOp`.
     pub op: u32,
     pub x: i32,
     pub y: i32,
@@ -685,4 +701,39 @@ pub fn pose_of(x: i32, y: i32, heading: u32) -> Pose {
 /// An error for iceoryx2 results, with context.
 pub fn ctx<T, E: std::fmt::Debug>(r: std::result::Result<T, E>, what: &str) -> Result<T> {
     r.map_err(|e| anyhow!("{what}: {e:?}")).context("iceoryx2")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every variant with its value, as the README and `export/ipc_client.py` have them, and
+    /// `from_u32` the inverse (unknown values: None).
+    fn pin<E: Copy + PartialEq + std::fmt::Debug>(all: &[E], wire: fn(E) -> u32, from: fn(u32) -> Option<E>, want: &[(E, u32)]) {
+        assert_eq!(all, want.iter().map(|w| w.0).collect::<Vec<_>>());
+        for &(e, v) in want {
+            assert_eq!((wire(e), from(v)), (v, Some(e)), "{e:?}");
+        }
+        assert_eq!(from(99), None);
+    }
+
+    #[test]
+    fn wire_codes_are_the_documented_ones() {
+        use {DropReason as D, Finish as F, Refusal as R, Reject as J, StatusKind as K};
+        pin(Op::ALL, |e| e as u32, Op::from_u32, &[(Op::Start, 1), (Op::Cancel, 2)]);
+        assert_eq!(Op::from_u32(0), None);
+        pin(J::ALL, |e| e as u32, J::from_u32, &[
+            (J::None, 0), (J::Empty, 1), (J::TooLong, 2), (J::NotUtf8, 3), (J::ControlCharacter, 4),
+            (J::Busy, 5), (J::BadStart, 6), (J::BadOp, 7), (J::NotRunning, 8), (J::Error, 9),
+        ]);
+        pin(K::ALL, |e| e as u32, K::from_u32, &[
+            (K::Ready, 1), (K::Accepted, 2), (K::Finished, 3), (K::Dropped, 4),
+            (K::FrameRejected, 5), (K::Shutdown, 6), (K::InstructionRejected, 7), (K::Sentence, 8),
+        ]);
+        pin(Mode::ALL, |e| e as u32, Mode::from_u32, &[(Mode::Greedy, 1), (Mode::RecedingHorizon, 2)]);
+        pin(F::ALL, |e| e as u32, F::from_u32, &[(F::Stop, 1), (F::MaxSteps, 2), (F::SentenceMaxSteps, 3)]);
+        pin(D::ALL, |e| e as u32, D::from_u32, &[(D::CameraGone, 1), (D::FrameTimeout, 2), (D::Cancelled, 3), (D::Error, 4)]);
+        pin(R::ALL, |e| e as u32, R::from_u32, &[(R::Size, 1), (R::Layout, 2), (R::Sequence, 3), (R::Stale, 4), (R::Heading, 5)]);
+        pin(SimOp::ALL, |e| e as u32, SimOp::from_u32, &[(SimOp::Where, 1), (SimOp::Teleport, 2)]);
+    }
 }

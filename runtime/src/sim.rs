@@ -67,7 +67,7 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
         while let Some(req) = ctx(server.receive(), "sim receive")? {
             let r = *req.payload();
             let mut ok = 1;
-            if r.op == SIM_TELEPORT {
+            if r.op == SimOp::Teleport as u32 {
                 let p = pose_of(r.x, r.y, r.heading);
                 if map.node_at(p.x, p.y).is_some() && world::HEADINGS.contains(&p.heading) {
                     pose = p;
