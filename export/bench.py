@@ -11,7 +11,8 @@ python -m export.bench --model models/vg-jelly --flops              # FLOPs per 
 Stages of one step: frame_receive (the four views into the input buffer), preprocess (u8 -> normalised f32
 NCHW), backbone, head, decoder (summed over the beam rounds), decoder_beam (step minus preprocess, backbone
 and head: decoder calls, atlas look-ups, beam bookkeeping), total. The peer computes the live frames'
-features once per step (the straightforward implementation); heap allocations are not counted in Python.
+features once per step (no view reuse) and, like the runtime, the head once per pose and instruction (the
+runtime's head cache); heap allocations are not counted in Python.
 """
 import argparse
 import json
@@ -156,6 +157,7 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
     img = manifest["image"]
     H, W = img["height"], img["width"]
     F = manifest["dims"]["feature"]
+    V = manifest["dims"]["visual"]
     mean = np.array(img["mean"], np.float32).reshape(1, 3, 1, 1)
     std = np.array(img["std"], np.float32).reshape(1, 3, 1, 1)
     scale = np.float32(img["scale"])
@@ -179,7 +181,7 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
               "beam": K, "heldout": heldout, "split": "test", "warmup_steps": warmup, "steps": steps,
               "view_reuse": False}
     total_steps = warmup + steps
-    rounds = runs = 0
+    rounds = runs = head_rows = decoder_rows = 0
     actions_all = []
     wall = 0.0
 
@@ -222,6 +224,7 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
             states, h0, c0 = eng.encoder(tok)
             mask = (tok != 0).astype(np.float32)
             pose, prev, h, c, n_steps = ep["start_pose"], None, h0[0], c0[0], 0
+            seen = {}  # pose -> (features, head output) since this instruction began
             taken = []
             while True:
                 tm = dict.fromkeys(STAGES, 0.0)
@@ -233,7 +236,7 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
                 first = []
 
                 def score(poses, prevs, hs, cs):
-                    nonlocal live_u, n_rounds
+                    nonlocal live_u, n_rounds, n_head_rows, n_dec_rows
                     n_rounds += 1
                     u = np.empty((len(poses), 4 * F), np.float32)
                     for r, p in enumerate(poses):
@@ -249,7 +252,23 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
                         else:
                             u[r] = np.concatenate([atlas[(p[0], p[1], dr)] for dr in data.view_directions(p[2])])
                     a = time.perf_counter()
-                    v = eng.head(u)
+                    # The runtime's head cache (navigator.rs HeadCache): the head runs once per pose whose
+                    # features were not seen at that pose since the instruction began.
+                    v = np.empty((len(poses), V), np.float32)
+                    fresh = {}
+                    for r, p in enumerate(poses):
+                        hit = seen.get(p)
+                        if hit is not None and np.array_equal(hit[0], u[r]):
+                            v[r] = hit[1]
+                        else:
+                            fresh.setdefault(p, []).append(r)
+                    if fresh:
+                        out = eng.head(u[[rs[0] for rs in fresh.values()]])
+                        for (p, rs), o in zip(fresh.items(), out):
+                            v[rs] = o
+                            seen[p] = (u[rs[0]].copy(), o)
+                    n_head_rows += len(fresh)
+                    n_dec_rows += len(poses)
                     b = time.perf_counter()
                     feeds = {"states": states, "mask": mask, "v": v,
                              "heading": eye[[data.HEADINGS.index(p[2]) for p in poses]],
@@ -263,7 +282,7 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
                         first.append((ho[0], co[0]))
                     return lp, ho, co
 
-                n_rounds = 0
+                n_rounds = n_head_rows = n_dec_rows = 0
                 ans = beam_search(score, world.can_move, world.step, pose, h, c, K, data.MAX_STEPS - n_steps, prev)
                 t2 = time.perf_counter()
                 action = ans.actions[0]
@@ -280,6 +299,8 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
                         samples[k].append(tm[k])
                     wall += t2 - t0
                     rounds += n_rounds
+                    head_rows += n_head_rows
+                    decoder_rows += n_dec_rows
                     runs += 1 if live_u is not None else 0
                 done += 1
                 if action == data.STOP or n_steps >= data.MAX_STEPS or done >= total_steps:
@@ -291,6 +312,8 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
     report["stages"] = {k: stage(samples[k]) for k in STAGES}
     report["steps_per_s"] = steps / wall if wall else 0.0
     report["rounds_per_step"] = rounds / steps
+    report["head_rows_per_step"] = head_rows / steps
+    report["decoder_rows_per_step"] = decoder_rows / steps
     report["backbone_runs_per_step"] = runs / steps
     report["backbone_reused_per_step"] = 0.0
     report["allocations"] = {"counted": False, "per_step_mean": None, "per_step_min": None, "per_step_max": None,
@@ -389,11 +412,10 @@ def flops_report(model_dir, beam=None, runtime_report=None, threads=None):
     out = {"flops": per, "theoretical": theoretical_peak(), "measured": measure_peak(threads or 2)}
     if runtime_report:
         r = runtime_report
-        rows = K  # the runtime plans head and decoder for K rows; every round runs all K
-        out["per_step"] = {
+        out["per_step"] = {  # the rows actually computed (a plan rung's padding rows not counted)
             "backbone": per["backbone"] * r["backbone_runs_per_step"],
-            "head": per["head_row"] * rows * r["rounds_per_step"],
-            "decoder": per["decoder_row"] * rows * r["rounds_per_step"]}
+            "head": per["head_row"] * r["head_rows_per_step"],
+            "decoder": per["decoder_row"] * r["decoder_rows_per_step"]}
         out["per_step"]["total"] = sum(out["per_step"].values())
     return out
 
@@ -443,7 +465,8 @@ def format_one(r):
         lines.append(f"{k:<14} {s['p50_ms']:>9.3f} {s['p90_ms']:>9.3f} {s['p99_ms']:>9.3f} {s['max_ms']:>9.3f} "
                      f"{s['mean_ms']:>9.3f}")
     lines.append(f"{r['steps_per_s']:.1f} steps/s; {r['rounds_per_step']:.2f} rounds, "
-                 f"{r['backbone_runs_per_step']:.2f} backbone runs per step; peak RSS {r['peak_rss_mib']:.1f} MiB")
+                 f"{r['backbone_runs_per_step']:.2f} backbone runs, {r['head_rows_per_step']:.1f} head rows, "
+                 f"{r['decoder_rows_per_step']:.1f} decoder rows per step; peak RSS {r['peak_rss_mib']:.1f} MiB")
     return "\n".join(lines)
 
 

@@ -10,7 +10,9 @@
 //! - no round (nor the encoder run of a new instruction between rounds) takes a minor page fault
 //!   (`getrusage`).
 //!
-//! One #[test] only: the page-fault count is the process's, so no other test may run beside it.
+//! No test harness (`harness = false`): the allocation and page-fault counts are the process's, and
+//! libtest's own threads allocate (its "has been running for over 60 seconds" notice landed inside
+//! a measured round once), so this runs alone on the main thread.
 
 use std::path::Path;
 
@@ -116,7 +118,11 @@ fn first_model(kind: Kind) -> Option<std::path::PathBuf> {
     })
 }
 
-#[test]
+fn main() {
+    steady_state_loop_has_a_fixed_footprint();
+    eprintln!("fixed_memory: ok");
+}
+
 fn steady_state_loop_has_a_fixed_footprint() {
     // What the runtime binary reserves for a vg model (heap::default_bytes), with room to spare.
     // Room for a failing assertion's backtrace too (RUST_BACKTRACE=1 reads the debug info).

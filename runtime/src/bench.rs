@@ -152,6 +152,9 @@ pub struct BenchReport {
     pub stages: Stages,
     pub steps_per_s: f64,
     pub rounds_per_step: f64,
+    /// Rows the head and the decoder computed per step (the head's are distinct unseen poses).
+    pub head_rows_per_step: f64,
+    pub decoder_rows_per_step: f64,
     pub backbone_runs_per_step: f64,
     pub backbone_reused_per_step: f64,
     pub view_reuse: bool,
@@ -263,7 +266,7 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
         s.reserve(total_steps);
     }
     let mut allocs: Vec<(u64, u64, u64)> = Vec::with_capacity(total_steps);
-    let (mut rounds, mut runs, mut reused) = (0usize, 0usize, 0usize);
+    let (mut rounds, mut runs, mut reused, mut head_rows, mut decoder_rows) = (0usize, 0usize, 0usize, 0usize, 0usize);
     let mut actions: Vec<Vec<&'static str>> = Vec::new();
     let mut measured_wall = Duration::ZERO;
     let counted = crate::probe::allocs() != (0, 0);
@@ -317,6 +320,8 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
                     measured_wall += wall;
                     allocs.push((a1.0 - a0.0, a1.1 - a0.1, st.tract_allocs.0));
                     rounds += nav.beam.rounds();
+                    head_rows += st.head_rows as usize;
+                    decoder_rows += st.decoder_rows as usize;
                     runs += st.backbone_runs as usize;
                     reused += st.backbone_reused as usize;
                 }
@@ -367,6 +372,8 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
         stages: Stages { frame_receive, preprocess, backbone, head, decoder, decoder_beam, total },
         steps_per_s: n / measured_wall.as_secs_f64().max(1e-9),
         rounds_per_step: rounds as f64 / n,
+        head_rows_per_step: head_rows as f64 / n,
+        decoder_rows_per_step: decoder_rows as f64 / n,
         backbone_runs_per_step: runs as f64 / n,
         backbone_reused_per_step: reused as f64 / n,
         view_reuse: opts.view_reuse && !opts.backbone_only,
@@ -401,8 +408,8 @@ pub fn format_report(r: &BenchReport) -> String {
         s.push_str(&format!("{name:<14} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3}\n", x.p50_ms, x.p90_ms, x.p99_ms, x.max_ms, x.mean_ms));
     }
     s.push_str(&format!(
-        "{:.1} steps/s; {:.2} beam rounds, {:.2} backbone runs, {:.2} reused frame sets per step\n",
-        r.steps_per_s, r.rounds_per_step, r.backbone_runs_per_step, r.backbone_reused_per_step
+        "{:.1} steps/s; {:.2} beam rounds, {:.2} backbone runs, {:.2} reused frame sets, {:.1} head rows, {:.1} decoder rows per step\n",
+        r.steps_per_s, r.rounds_per_step, r.backbone_runs_per_step, r.backbone_reused_per_step, r.head_rows_per_step, r.decoder_rows_per_step
     ));
     let a = &r.allocations;
     if a.counted {

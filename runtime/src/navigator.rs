@@ -32,6 +32,10 @@ pub struct StepStats {
     pub rung: usize,
     /// The rung of the last round's head run; None when every pose's head output was cached.
     pub head_rung: Option<usize>,
+    /// Rows (hypotheses, or distinct poses for the head) the head and the decoder ran on, summed
+    /// over the rounds; a rung's padding rows not counted.
+    pub head_rows: u32,
+    pub decoder_rows: u32,
 }
 
 struct DecoderInputs {
@@ -220,6 +224,7 @@ impl Scorer for Scoring<'_> {
             if !core.fresh.is_empty() {
                 let hr = model.rung(core.fresh.len());
                 core.stats.head_rung = Some(hr);
+                core.stats.head_rows += core.fresh.len() as u32;
                 let head = &mut model.heads[hr];
                 let input = head.input_f32(0)?;
                 for (k, &s) in core.fresh.iter().enumerate() {
@@ -261,6 +266,7 @@ impl Scorer for Scoring<'_> {
             }
         }
         let stats = &mut core.stats;
+        stats.decoder_rows += n as u32;
         tract_call(&mut stats.decoder, &mut stats.tract_allocs, || dec.run())?;
         let lp = dec.output_f32(core.ix.log_probs)?;
         let ho = dec.output_f32(core.ix.h_out)?;
