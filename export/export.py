@@ -7,6 +7,7 @@ python -m export.export --checkpoint build/train/vg-jelly.pt --out models/vg-jel
 import argparse
 import hashlib
 import json
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -266,6 +267,19 @@ def export_checkpoint(ckpt_path, out):
                          reference=reference)
 
 
+def reexport(model_dir, out):
+    """Exports a shipped model folder again from its reference.pt and training.json (after an exporter change:
+    the same weights, the graphs as export_folder now writes them)."""
+    model_dir = Path(model_dir)
+    ck = torch.load(model_dir / "reference.pt", map_location="cpu", weights_only=False)
+    ck["training"] = json.loads((model_dir / "training.json").read_text())
+    ck["backbone_weights"] = (json.loads((model_dir / "manifest.json").read_text()).get("backbone") or {}).get("weights", "")
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "reference.pt"
+        torch.save(ck, path)
+        return export_checkpoint(path, out)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--random", action="store_true")
@@ -275,12 +289,15 @@ def main():
     ap.add_argument("--size", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint")
+    ap.add_argument("--reexport", metavar="MODEL_DIR", help="a shipped model folder, exported again from its reference.pt")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
     torch.set_num_threads(1)
     if a.random:
         size = a.size or (64 if a.backbone in ("compact", "patch") else 224)
         diffs = export_random(a.kind, a.out, a.backbone, size, a.seed, a.resnet_checkpoint)
+    elif a.reexport:
+        diffs = reexport(a.reexport, a.out)
     else:
         diffs = export_checkpoint(a.checkpoint, a.out)
     sizes = {p.name: p.stat().st_size for p in sorted(Path(a.out).iterdir())}
