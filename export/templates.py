@@ -100,8 +100,8 @@ def one(m, pose, kind, rng):
         acts = _turn(h, t)
         if kind == "face_floor":
             return acts + [STOP], {"F": f}
-        got = next(((j, it) for j, p in enumerate(m.corridor((x, y, t))) if (it := m.item(p))), None)
-        if got is None or any(m.item(p) == got[1] for p in m.corridor((x, y, t))[:got[0]]):
+        got = next(((j, it) for j, p in enumerate(m.corridor((x, y, t))) if (it := m.item(p))), None)  # the first item
+        if got is None:
             return None
         return acts + [MOVE] * (got[0] + 1) + [STOP], {"F": f, "I": got[1]}
     if kind == "turn_onto":
