@@ -67,7 +67,7 @@ impl Scene {
         // Pitched camera basis.
         let f = fwd * cp as f32 - up * sp as f32;
         let u = fwd * sp as f32 + up * cp as f32;
-        let half = 1.0f32; // tan(FOV / 2) for 90°
+        let half = (FOV_DEG.to_radians() / 2.0).tan() as f32; // 1.0 in f32 for 90°
         let ss = supersampling(size);
         let n = size * ss;
         let pix = 2.0 * half / n as f32;
@@ -81,7 +81,7 @@ impl Scene {
                     for si in 0..ss {
                         let px = (i * ss + si) as f32 + 0.5;
                         let py = (j * ss + sj) as f32 + 0.5;
-                        let sx = (px * pix - half) * 1.0;
+                        let sx = px * pix - half;
                         let syy = half - py * pix;
                         let d = (f + right * sx + u * syy).norm();
                         let (c, hit) = self.trace_hit(o, d, pix);
