@@ -155,7 +155,6 @@ fn eval_over_a_perturbed_render_equals_eval_perturb() {
     let clean = tmp("c");
     render_map_job(map, &clean, 64, 0, 0).unwrap();
     let base = eval(&sail, "vg-jelly", 12, None, None).unwrap();
-    let mut any_change = false;
     for &kind in Perturbation::ALL {
         let p = Perturb::new(kind, 5);
         let dir = tmp(kind.name());
@@ -171,10 +170,12 @@ fn eval_over_a_perturbed_render_equals_eval_perturb() {
         assert_eq!(actions(&a), actions(&b), "{kind}: eval --frames over render --perturb differs from eval --perturb");
         assert_eq!(b.perturb.as_deref(), Some(p.label().as_str()));
         assert_eq!(b.reference_success, None, "export/ has no figure for perturbed frames");
-        any_change |= actions(&b) != actions(&base)[..n];
+        // The changed frames reach the backbone: the answers' scores move (a robust model may keep
+        // every action, so actions alone cannot tell).
+        let scores = |r: &EvalReport| r.episodes.iter().map(|e| e.score).collect::<Vec<_>>();
+        assert_ne!(scores(&b), scores(&base)[..n], "{kind}: no episode's score changed: the frames may not reach the backbone");
         let _ = std::fs::remove_dir_all(&dir);
     }
-    assert!(any_change, "no change altered any action on these episodes: the frames may not reach the backbone");
     let _ = std::fs::remove_dir_all(&clean);
 }
 
