@@ -663,3 +663,225 @@ fn a_sentence_that_hits_max_steps_ends_the_paragraph_with_its_own_code() {
     assert_eq!(sentences, 1, "sentence 2 must not run");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+// ---------------------------------------------------------------------------------------------
+// Start-up, state and the protocol's edges (issue 10 item 7).
+
+/// The daemon's command line for `model` on `map` under `robot`.
+fn daemon_args(robot: &str, model: &str, map: &str, extra: &[&str]) -> Vec<String> {
+    let model = root().join(model).display().to_string();
+    let mut args: Vec<String> = vec!["--sail".into(), sail(), "daemon".into(), "--model".into(), model, "--map".into(), map.into(), "--robot".into(), robot.into(), "--size".into(), SIZE.to_string()];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
+
+/// Waits for a child to exit (SIGKILL after `timeout`, which fails the test).
+fn exit_status(p: &mut Proc, timeout: Duration, log: &Path) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = p.child.try_wait().unwrap() {
+            return s;
+        }
+        if t0.elapsed() > timeout {
+            let _ = p.child.kill();
+            panic!("the daemon did not exit within {timeout:?}; log:\n{}", std::fs::read_to_string(log).unwrap_or_default());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Asks STATE until `pred` holds for the answer (once the server exists), reading status events
+/// into `seen` meanwhile, as a client that listens does.
+fn state_until(op: &Operator, d: &mut Daemon, seen: &mut Vec<StatusMsg>, pred: impl Fn(&InstructionResponse) -> bool) -> InstructionResponse {
+    let t0 = Instant::now();
+    loop {
+        op.drain_status(seen).unwrap();
+        if op.instruction.dynamic_config().number_of_servers() > 0 {
+            let r = op.state(T).unwrap();
+            assert_eq!(r.accepted, 1, "STATE is always answered: {}", r.message());
+            if pred(&r) {
+                return r;
+            }
+        }
+        assert!(t0.elapsed() < Duration::from_secs(180) && d.proc.alive(), "no such STATE answer; log:\n{}", std::fs::read_to_string(&d.log).unwrap_or_default());
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// A FIFO for `--atlas`: the daemon's start-up blocks reading it until the test writes, so the
+/// test holds the daemon in start-up for as long as it needs.
+fn fifo(name: &str) -> PathBuf {
+    let p = std::env::temp_dir().join(format!("sailnav-fifo-{}-{}-{name}", std::process::id(), COUNTER.fetch_add(1, Ordering::SeqCst)));
+    let _ = std::fs::remove_file(&p);
+    let c = std::ffi::CString::new(p.to_str().unwrap()).unwrap();
+    // SAFETY: mkfifo(3) on a NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0, "mkfifo {}", p.display());
+    p
+}
+
+#[test]
+fn a_signal_right_after_spawn_ends_the_daemon_with_exit_0_and_the_documented_line() {
+    use std::os::unix::process::CommandExt;
+    // The child starts with SIGINT/SIGTERM blocked (the mask survives exec), so the signal sent
+    // right after spawn is pending from the process's first instruction on: it arrives the moment
+    // the daemon's handler is in place, before the status service exists.
+    for (sig, name) in [(libc::SIGTERM, "SIGTERM"), (libc::SIGINT, "SIGINT")] {
+        let r = robot("earlysignal");
+        let log = log_path(&r, "daemon");
+        let mut cmd = std::process::Command::new(exe());
+        cmd.args(daemon_args(&r, "models/lo-grid", "grid", &[])).stdin(std::process::Stdio::null()).stdout(std::process::Stdio::null()).stderr(std::fs::File::create(&log).unwrap());
+        // SAFETY: only async-signal-safe calls between fork and exec.
+        unsafe {
+            cmd.pre_exec(|| {
+                let mut set: libc::sigset_t = std::mem::zeroed();
+                libc::sigemptyset(&mut set);
+                libc::sigaddset(&mut set, libc::SIGINT);
+                libc::sigaddset(&mut set, libc::SIGTERM);
+                libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut());
+                Ok(())
+            });
+        }
+        let mut p = Proc { child: cmd.spawn().unwrap(), what: "daemon".into() };
+        p.signal(sig);
+        let st = exit_status(&mut p, T, &log);
+        let text = std::fs::read_to_string(&log).unwrap();
+        assert_eq!(st.code(), Some(0), "{name}: {st:?}; log:\n{text}");
+        assert!(text.contains(&format!("daemon: shutting down ({name}) during start-up, before the status service existed")), "{name}: log:\n{text}");
+    }
+}
+
+#[test]
+fn start_up_answers_state_refuses_start_and_a_signal_while_the_model_loads_sends_shutdown() {
+    // vg-jelly's model takes seconds to load, and the atlas is a FIFO nobody writes: the daemon
+    // stays in start-up until the signal.
+    let atlas = fifo("atlas");
+    let r = robot("loading");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let mut d = daemon(&r, "models/vg-jelly", "jelly", &["--quiet", "--atlas", atlas.to_str().unwrap()]);
+    let st = state_until(&op, &mut d, &mut seen, |_| true);
+    assert_eq!(st.state(), Some(DaemonState::Starting), "{}", st.message());
+    assert!(st.message().starts_with("starting: "), "{}", st.message());
+    // The first status event says start-up began.
+    let first = op.wait_status(&mut seen, T, |_| true).unwrap();
+    assert_eq!(first.kind(), Some(StatusKind::Starting), "{}", first.message());
+    assert!(first.message().contains(&format!("pid {}", d.proc.child.id())), "{}", first.message());
+    // START and CANCEL before READY: refused at once, naming the state; unknown ops: BAD_OP.
+    let (text, start) = grid_episode();
+    let resp = op.start(&text, Some(start), T).unwrap();
+    assert_eq!((resp.accepted, resp.reject(), resp.state()), (0, Some(Reject::NotReady), Some(DaemonState::Starting)), "{}", resp.message());
+    assert!(resp.message().contains("starting") && resp.message().contains("READY"), "{}", resp.message());
+    let resp = op.request(InstructionRequest::cancel(), T).unwrap();
+    assert_eq!(resp.reject(), Some(Reject::NotReady), "{}", resp.message());
+    let resp = op.request(InstructionRequest { op: 77, ..InstructionRequest::state() }, T).unwrap();
+    assert_eq!(resp.reject(), Some(Reject::BadOp), "{}", resp.message());
+    let rejected = op.wait_status(&mut seen, T, |s| s.kind() == Some(StatusKind::InstructionRejected) && Reject::from_u32(s.code) == Some(Reject::NotReady)).unwrap();
+    assert!(rejected.message().contains("starting"), "{}", rejected.message());
+    // SIGTERM while STATE says the model loads (or, if it finished loading meanwhile, while the
+    // daemon waits for the atlas): SHUTDOWN, exit 0, never READY.
+    let st = state_until(&op, &mut d, &mut seen, |_| true);
+    assert!(st.message().contains("loading the model") || st.message().contains("reading the atlas"), "{}", st.message());
+    d.proc.signal(libc::SIGTERM);
+    let sd = op.wait_status(&mut seen, T, |s| s.kind() == Some(StatusKind::Shutdown)).unwrap();
+    assert_eq!(ShutdownCode::from_u32(sd.code), Some(ShutdownCode::Signal), "{}", sd.message());
+    assert!(sd.message().starts_with("shutting down (SIGTERM) during start-up, while "), "{}", sd.message());
+    assert_eq!(sd.counters.instructions_rejected, 3, "{:?}", sd.counters);
+    let code = exit_status(&mut d.proc, T, &d.log).code();
+    assert_eq!(code, Some(0), "log:\n{}", std::fs::read_to_string(&d.log).unwrap_or_default());
+    op.drain_status(&mut seen).unwrap();
+    assert!(!seen.iter().any(|s| s.kind() == Some(StatusKind::Ready)), "READY during start-up");
+    let _ = std::fs::remove_file(&atlas);
+}
+
+#[test]
+fn a_signal_while_the_atlas_is_read_or_built_sends_shutdown_and_exit_0() {
+    // Reading: the daemon blocks on the FIFO once the model has loaded.
+    let atlas = fifo("atlas-read");
+    let r = robot("atlasread");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let mut d = daemon(&r, "models/vg-jelly", "jelly", &["--quiet", "--atlas", atlas.to_str().unwrap()]);
+    state_until(&op, &mut d, &mut seen, |s| s.message().contains("reading the atlas"));
+    d.proc.signal(libc::SIGINT);
+    let sd = op.wait_status(&mut seen, T, |s| s.kind() == Some(StatusKind::Shutdown)).unwrap();
+    assert!(sd.message().starts_with("shutting down (SIGINT) during start-up, while reading the atlas"), "{}", sd.message());
+    assert_eq!(exit_status(&mut d.proc, T, &d.log).code(), Some(0));
+    let _ = std::fs::remove_file(&atlas);
+
+    // Building (no --atlas): the build stops between two nodes; no READY.
+    let r = robot("atlasbuild");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let mut d = daemon(&r, "models/vg-jelly", "jelly", &["--quiet"]);
+    state_until(&op, &mut d, &mut seen, |s| s.message().contains("building the atlas"));
+    d.proc.signal(libc::SIGTERM);
+    let sd = op.wait_status(&mut seen, T, |s| matches!(s.kind(), Some(StatusKind::Shutdown | StatusKind::Ready))).unwrap();
+    assert_eq!(sd.kind(), Some(StatusKind::Shutdown), "the atlas build finished before the signal was handled: {}", sd.message());
+    assert!(sd.message().starts_with("shutting down (SIGTERM) during start-up, while building the atlas of map jelly"), "{}", sd.message());
+    assert_eq!(exit_status(&mut d.proc, T, &d.log).code(), Some(0));
+}
+
+#[test]
+fn a_start_up_that_fails_says_so_on_status_and_exits_1() {
+    // An atlas that is not one: SHUTDOWN with START_FAILED naming the file, exit status 1.
+    let atlas = fifo("atlas-bad");
+    let r = robot("badatlas");
+    let op = operator(&r);
+    let mut seen = Vec::new();
+    let mut d = daemon(&r, "models/vg-jelly", "jelly", &["--quiet", "--atlas", atlas.to_str().unwrap()]);
+    state_until(&op, &mut d, &mut seen, |s| s.message().contains("reading the atlas"));
+    // The daemon has the FIFO open for reading (or is about to): a non-blocking open for writing
+    // succeeds once it has.
+    let c = std::ffi::CString::new(atlas.to_str().unwrap()).unwrap();
+    let t0 = Instant::now();
+    let fd = loop {
+        // SAFETY: open(2) on a NUL-terminated path.
+        let fd = unsafe { libc::open(c.as_ptr(), libc::O_WRONLY | libc::O_NONBLOCK) };
+        if fd >= 0 {
+            break fd;
+        }
+        assert!(t0.elapsed() < T, "the daemon never opened the atlas");
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    // SAFETY: write(2)/close(2) on the descriptor opened above.
+    unsafe {
+        libc::write(fd, b"garbage\n".as_ptr().cast(), 8);
+        libc::close(fd);
+    }
+    let sd = op.wait_status(&mut seen, T, |s| s.kind() == Some(StatusKind::Shutdown)).unwrap();
+    assert_eq!(ShutdownCode::from_u32(sd.code), Some(ShutdownCode::StartFailed), "{}", sd.message());
+    assert!(sd.message().contains("not a sailnav atlas") && sd.message().contains(atlas.file_name().unwrap().to_str().unwrap()), "{}", sd.message());
+    assert_eq!(exit_status(&mut d.proc, T, &d.log).code(), Some(1));
+    let _ = std::fs::remove_file(&atlas);
+}
+
+#[test]
+fn a_late_client_learns_the_daemon_state_at_once() {
+    let mut rig = Rig::new("state", "models/lo-grid", "grid", &["--quiet", "--beam", "1"]);
+    // A client that starts after READY was sent: it never sees READY, STATE tells it.
+    let late = operator(&rig.robot);
+    let mut seen = Vec::new();
+    let st = late.state(T).unwrap();
+    assert_eq!((st.accepted, st.reject(), st.state(), st.instruction_id), (1, Some(Reject::None), Some(DaemonState::Idle), 0), "{}", st.message());
+    assert!(st.message().starts_with("idle, ready for an instruction; mode: greedy (width 1) on map grid"), "{}", st.message());
+    let _camera = rig.camera();
+    let (text, start) = long_grid_episode(4);
+    let resp = late.start(&text, Some(start), T).unwrap();
+    assert_eq!((resp.accepted, resp.state()), (1, Some(DaemonState::Running)), "{}", resp.message());
+    let st = late.state(T).unwrap();
+    assert_eq!((st.state(), st.instruction_id), (Some(DaemonState::Running), resp.instruction_id), "{}", st.message());
+    assert!(st.message().starts_with(&format!("running instruction {}: 0 steps, sentence 1 of 1", resp.instruction_id)), "{}", st.message());
+    let c = late.request(InstructionRequest::cancel(), T).unwrap();
+    assert_eq!((c.accepted, c.state()), (1, Some(DaemonState::Idle)), "{}", c.message());
+    assert_eq!(late.state(T).unwrap().state(), Some(DaemonState::Idle));
+    // STATE is a question, not an instruction: no status event, no counter.
+    late.drain_status(&mut seen).unwrap();
+    let dropped = late.wait_status(&mut seen, T, |s| s.kind() == Some(StatusKind::Dropped)).unwrap();
+    assert_eq!((dropped.counters.instructions_accepted, dropped.counters.instructions_rejected), (1, 0), "{:?}", dropped.counters);
+    assert!(rig.d.proc.alive());
+    // No daemon at all: the request is refused at once, naming the service.
+    let nobody = operator(&robot("nodaemon"));
+    let e = nobody.state(T).unwrap_err().to_string();
+    assert!(e.contains("no daemon serves") && e.contains("/instruction"), "{e}");
+}
+

@@ -29,14 +29,26 @@ pub struct Atlas {
 impl Atlas {
     /// Renders every node × direction of `map` at the model's image size and runs the backbone.
     pub fn build(model: &mut Model, map: &Map) -> Result<Atlas> {
+        Atlas::build_with(model, map, &mut |_, _| true)
+    }
+
+    /// `build`, telling `progress` (nodes done, nodes) before the render and after each node;
+    /// when it returns false the build stops with an error (the daemon's start-up, cancelled by a
+    /// signal).
+    pub fn build_with(model: &mut Model, map: &Map, progress: &mut dyn FnMut(usize, usize) -> bool) -> Result<Atlas> {
         let img = model.image().context("a language-only model needs no atlas")?.clone();
         ensure!(img.height == img.width, "the renderer makes square frames; the model wants {}x{}", img.width, img.height);
-        Atlas::from_frames(model, &MapFrames::rendered(map, img.width).read()?)
+        ensure!(progress(0, map.nodes.len()), "the atlas build of map {} was cancelled before it began", map.name);
+        Atlas::from_frames_with(model, &MapFrames::rendered(map, img.width).read()?, progress)
     }
 
     /// Runs the backbone over every node × direction of `frames` (rendered or read from a folder,
     /// perturbed or not), four at a time.
     pub fn from_frames(model: &mut Model, frames: &MapFrameSet) -> Result<Atlas> {
+        Atlas::from_frames_with(model, frames, &mut |_, _| true)
+    }
+
+    fn from_frames_with(model: &mut Model, frames: &MapFrameSet, progress: &mut dyn FnMut(usize, usize) -> bool) -> Result<Atlas> {
         let img = model.image().context("a language-only model needs no atlas")?.clone();
         ensure!(
             img.height == frames.size && img.width == frames.size,
@@ -58,6 +70,7 @@ impl Atlas {
                 set[d * n..(d + 1) * n].copy_from_slice(&all[i * 4 + d]);
             }
             model.backbone_features(&set, &mut data[i * 4 * f..(i + 1) * 4 * f])?;
+            ensure!(progress(i + 1, map.nodes.len()), "the atlas build of map {} was cancelled after {} of {} nodes", map.name, i + 1, map.nodes.len());
         }
         let backbone = &model.manifest.graphs["backbone"].file;
         Ok(Atlas::from_parts(map, model.manifest.files[backbone].clone(), f, data))

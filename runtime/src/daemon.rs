@@ -9,6 +9,12 @@
 //!   published shows the robot where it no longer is: it is rejected as stale;
 //! - a second instruction while one runs is rejected (`Busy`), not queued: cancel first.
 //!
+//! Start-up: the services exist first (within milliseconds of the process starting); the model
+//! and the atlas load in a worker thread while the main thread answers STATE (`Starting`),
+//! refuses START and CANCEL (`NotReady`) and watches for SIGINT/SIGTERM, which end start-up with
+//! a SHUTDOWN event and exit status 0 (an atlas build stops between two nodes). READY follows
+//! once everything is loaded.
+//!
 //! Paragraphs: an instruction is split into sentences (`paragraph::sentences`); every sentence
 //! is checked before acceptance; they run in order, each from where the robot is, with a
 //! SENTENCE event as each begins; a STOP that ends a sentence before the last has `last` = 0.
@@ -22,6 +28,8 @@
 //! sets are read in place from shared memory; messages are formatted into stack buffers.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering::SeqCst};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -37,7 +45,8 @@ use crate::observe::Observer;
 use crate::sail::Map;
 use crate::tokenizer::TokenError;
 use crate::world::{Action, Pose, HEADINGS};
-use crate::msg;
+use crate::{msg, signal};
+use iceoryx2::node::NodeWaitFailure;
 use iceoryx2::service::port_factory::PortFactory as _;
 
 #[derive(Clone, Debug)]
@@ -101,50 +110,215 @@ struct Stream {
     last_sequence: Option<u64>,
 }
 
+/// Where start-up is, for STATE answers; shared with the loader thread.
+#[derive(Default)]
+struct Startup {
+    stage: AtomicU32,
+    /// Atlas build: nodes done, nodes.
+    done: AtomicU32,
+    total: AtomicU32,
+    /// Set on a signal: an atlas build stops at the next node.
+    cancel: AtomicBool,
+}
+
+const STAGE_MODEL: u32 = 0;
+const STAGE_ATLAS_READ: u32 = 1;
+const STAGE_ATLAS_BUILD: u32 = 2;
+
+impl Startup {
+    fn describe(&self, opts: &DaemonOptions) -> ipc::Msg {
+        let map = opts.map.as_ref().map_or("?", |m| m.name);
+        match self.stage.load(SeqCst) {
+            STAGE_MODEL => msg!("loading the model {}", opts.model.display()),
+            STAGE_ATLAS_READ => msg!("reading the atlas {} of map {map}", opts.atlas.as_deref().unwrap_or(std::path::Path::new("?")).display()),
+            _ => msg!("building the atlas of map {map} (node {} of {})", self.done.load(SeqCst), self.total.load(SeqCst)),
+        }
+    }
+}
+
+/// What start-up makes.
+struct Loaded {
+    model: Model,
+    atlas: Option<Atlas>,
+    width: usize,
+    fw: u32,
+    fh: u32,
+}
+
+/// The daemon's iceoryx2 ports, made first thing at start.
+struct Ports {
+    node: Node,
+    frames_svc: FramesService,
+    frames: FramesSubscriber,
+    actions: ActionsPublisher,
+    status: StatusPublisher,
+    server: InstructionServer,
+    ready: WakeupListener,
+    status_svc: StatusService,
+}
+
+impl Ports {
+    fn new(names: &Names) -> Result<Ports> {
+        let node = ipc::node(&format!("sailnav-daemon-{}", std::process::id()))?;
+        let frames_svc = frames_service(&node, names)?;
+        let frames = ctx(frames_svc.subscriber_builder().create(), "frames subscriber")?;
+        let actions = ctx(actions_service(&node, names)?.publisher_builder().create(), "actions publisher")?;
+        let status_svc = status_service(&node, names)?;
+        let status = ctx(status_svc.publisher_builder().create(), "status publisher")?;
+        let server = ctx(instruction_service(&node, names)?.server_builder().create(), "instruction server")?;
+        let ready = ctx(wakeup_service(&node, names)?.listener_builder().create(), "frames-ready listener")?;
+        Ok(Ports { node, frames_svc, frames, actions, status, server, ready, status_svc })
+    }
+
+    fn send_status(&self, s: StatusMsg) {
+        let _ = self.status.send_copy(s);
+    }
+}
+
+/// After SHUTDOWN: keeps the ports a moment for status subscribers that have not received from
+/// this daemon yet (`SHUTDOWN_LINGER`).
+fn linger(status_svc_subscribers: usize) {
+    if status_svc_subscribers > 0 {
+        std::thread::sleep(SHUTDOWN_LINGER);
+    }
+}
+
+/// The signal that ends the daemon, if one came: the flag of `signal::install`, or iceoryx2's
+/// own record of SIGINT/SIGTERM (a process that did not install the flag's handler).
+fn stop_signal(wait: std::result::Result<(), NodeWaitFailure>) -> Option<&'static str> {
+    if let Some(s) = signal::requested() {
+        return Some(signal::name(s));
+    }
+    match wait {
+        Err(NodeWaitFailure::TerminationRequest) => Some("SIGINT or SIGTERM"),
+        _ => None,
+    }
+}
+
 fn log(m: &ipc::Msg) {
     eprintln!("daemon: {}", m.as_str());
 }
 
 pub fn run_daemon(opts: &DaemonOptions) -> Result<DaemonSummary> {
+    let mut c = Counters::default();
+    if let Some(sig) = signal::requested() {
+        eprintln!("daemon: shutting down ({}) during start-up, before the status service existed: no SHUTDOWN event; exit status 0", signal::name(sig));
+        return Ok(DaemonSummary { counters: c });
+    }
+    let names = Names::new(&opts.robot)?;
+    let p = Ports::new(&names)?;
+    let m = msg!("pid {}, robot {:?}: starting (loading the model {}); STATE is answered, START waits for READY", std::process::id(), opts.robot, opts.model.display());
+    log(&m);
+    p.send_status(StatusMsg::new(StatusKind::Starting, 0, 0, 0, c, m.as_str()));
+    let startup = Arc::new(Startup::default());
+    let loader = {
+        let (o, s) = (opts.clone(), startup.clone());
+        std::thread::Builder::new()
+            .name("daemon-start".into())
+            .spawn(move || {
+                signal::block_in_this_thread();
+                load(&o, &s)
+            })
+            .context("cannot start the loader thread")?
+    };
+    // Start-up: serve STATE, refuse the rest, watch for signals, until the loader is done.
+    let mut wait = Ok(());
+    let joined = loop {
+        if let Some(sig) = stop_signal(wait) {
+            startup.cancel.store(true, SeqCst);
+            let m = msg!("shutting down ({sig}) during start-up, while {}; no instruction ran", startup.describe(opts).as_str());
+            log(&m);
+            p.send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::Signal as u32, 0, 0, c, m.as_str()));
+            linger(p.status_svc.dynamic_config().number_of_subscribers());
+            // The loader is not waited for: it may be inside tract or a read that cannot be cut
+            // short; the process ends with it.
+            return Ok(DaemonSummary { counters: c });
+        }
+        while let Some(req) = ctx(p.server.receive(), "instruction receive")? {
+            let r = *req.payload();
+            let what = startup.describe(opts);
+            let mut resp = match Op::from_u32(r.op) {
+                Some(Op::State) => InstructionResponse::new(0, true, Reject::None, msg!("starting: {}", what.as_str()).as_str()),
+                op => {
+                    let (why, m) = match op {
+                        None => (Reject::BadOp, msg!("unknown op {} (1 = start, 2 = cancel, 3 = state)", r.op)),
+                        _ => (Reject::NotReady, msg!("the daemon is starting ({}): nothing is queued; send it again after READY (STATE tells)", what.as_str())),
+                    };
+                    c.instructions_rejected += 1;
+                    p.send_status(StatusMsg::new(StatusKind::InstructionRejected, why as u32, 0, 0, c, m.as_str()));
+                    log(&msg!("instruction request rejected ({why:?}): {}", m.as_str()));
+                    InstructionResponse::new(0, false, why, m.as_str())
+                }
+            };
+            resp.state = DaemonState::Starting as u32;
+            if req.send_copy(resp).is_err() {
+                log(&msg!("could not answer an instruction request (client gone)"));
+            }
+        }
+        if loader.is_finished() {
+            break loader.join();
+        }
+        wait = p.node.wait(Duration::from_millis(1));
+    };
+    let loaded = match joined {
+        Ok(Ok(l)) => l,
+        Ok(Err(e)) => {
+            p.send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::StartFailed as u32, 0, 0, c, msg!("start-up failed: {e:#}").as_str()));
+            linger(p.status_svc.dynamic_config().number_of_subscribers());
+            return Err(e);
+        }
+        Err(_) => {
+            let m = "start-up failed: the loader thread panicked";
+            p.send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::StartFailed as u32, 0, 0, c, m));
+            linger(p.status_svc.dynamic_config().number_of_subscribers());
+            bail!("{m}");
+        }
+    };
+    serve(opts, p, loaded, c)
+}
+
+/// Start-up's work, in the loader thread: the manifest, the model and (with a map, for a
+/// visually grounded model) the atlas.
+fn load(opts: &DaemonOptions, startup: &Startup) -> Result<Loaded> {
     let manifest = Manifest::load(&opts.model)?;
     let vg = manifest.kind == Kind::Vg;
     let width = opts.beam.unwrap_or(if opts.map.is_some() { manifest.beam_width } else { 1 });
     if width > 1 && opts.map.is_none() && vg {
         bail!("--beam {width} plans over imagined poses: it needs --map (and its atlas); without a map the daemon is greedy");
     }
-    let model = Model::load(&opts.model, width)?;
+    let mut model = Model::load(&opts.model, width)?;
     let (fw, fh) = match model.image() {
         Some(img) => (img.width as u32, img.height as u32),
         None => (opts.frame_size, opts.frame_size),
     };
-    let frame_bytes = 4 * fw as usize * fh as usize * 3;
-    let mut atlas = match (&opts.map, vg) {
+    let atlas = match (&opts.map, vg) {
         (Some(map), true) => Some(match &opts.atlas {
-            Some(path) => Atlas::load(path, &model, map)?,
+            Some(path) => {
+                startup.stage.store(STAGE_ATLAS_READ, SeqCst);
+                Atlas::load(path, &model, map)?
+            }
             None => {
+                startup.stage.store(STAGE_ATLAS_BUILD, SeqCst);
                 eprintln!("daemon: no --atlas given; building the atlas of map {} (render + backbone)", map.name);
-                let mut m = model;
-                let a = Atlas::build(&mut m, map)?;
-                return serve(opts, m, Some(a), width, fw, fh, frame_bytes);
+                Atlas::build_with(&mut model, map, &mut |done, total| {
+                    startup.done.store(done as u32, SeqCst);
+                    startup.total.store(total as u32, SeqCst);
+                    !startup.cancel.load(SeqCst)
+                })?
             }
         }),
         _ => None,
     };
-    serve(opts, model, atlas.take(), width, fw, fh, frame_bytes)
+    Ok(Loaded { model, atlas, width, fw, fh })
 }
 
-#[allow(clippy::too_many_arguments)]
-fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: usize, fw: u32, fh: u32, frame_bytes: usize) -> Result<DaemonSummary> {
+fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Result<DaemonSummary> {
+    let Loaded { model, mut atlas, width, fw, fh } = loaded;
+    let frame_bytes = 4 * fw as usize * fh as usize * 3;
     let vg = model.kind() == Kind::Vg;
     let name = model.manifest.name.clone();
     let mut nav = Navigator::new(model)?;
-    let names = Names::new(&opts.robot)?;
-    let node = ipc::node(&format!("sailnav-daemon-{}", std::process::id()))?;
-    let frames_svc = frames_service(&node, &names)?;
-    let frames = ctx(frames_svc.subscriber_builder().create(), "frames subscriber")?;
-    let actions = ctx(actions_service(&node, &names)?.publisher_builder().create(), "actions publisher")?;
-    let status = ctx(status_service(&node, &names)?.publisher_builder().create(), "status publisher")?;
-    let server = ctx(instruction_service(&node, &names)?.server_builder().create(), "instruction server")?;
+    let Ports { node, frames_svc, frames, actions, status, server, ready, status_svc } = p;
 
     let world = match &opts.map {
         Some(m) => World::Known(m),
@@ -158,7 +332,6 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
         (_, Some(m), _) => msg!("greedy (width 1) on map {}", m.name),
         _ => msg!("greedy (width 1) without a map: live frames only, dead-reckoned pose"),
     };
-    let mut c = Counters::default();
     let send_status = |s: StatusMsg| {
         let _ = status.send_copy(s);
     };
@@ -179,20 +352,23 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
 
     // While an instruction runs the daemon sleeps in the frames-ready listener: a notifying camera
     // wakes it at once; one that does not is drained every FRAMES_FALLBACK.
-    let ready = ctx(wakeup_service(&node, &names)?.listener_builder().create(), "frames-ready listener")?;
     let wait = |busy: bool| {
         if busy {
             let _ = ready.timed_wait(|_| {}, FRAMES_FALLBACK);
-            node.wait(Duration::ZERO).is_ok()
+            stop_signal(node.wait(Duration::ZERO))
         } else {
-            node.wait(poll(false)).is_ok()
+            stop_signal(node.wait(poll(false)))
         }
     };
-    while wait(running.is_some()) {
+    let sig = loop {
+        if let Some(sig) = wait(running.is_some()) {
+            break sig;
+        }
         // Instructions.
         while let Some(req) = ctx(server.receive(), "instruction receive")? {
             let r = *req.payload();
-            let resp = handle_request(&r, &mut nav, &opts.map, &mut running, &mut next_id, &mut c, &send_status, &mut scratch);
+            let mut resp = handle_request(&r, &mut nav, &opts.map, &mut running, &mut next_id, &mut c, &send_status, &mut scratch, mode_text.as_str());
+            resp.state = if running.is_some() { DaemonState::Running } else { DaemonState::Idle } as u32;
             if req.send_copy(resp).is_err() {
                 log(&msg!("could not answer an instruction request (client gone)"));
             }
@@ -392,9 +568,9 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
                 }
             }
         }
-    }
+    };
     let m = msg!(
-        "shutting down (signal); frames {} received, {} valid, {} idle, {} rejected (size {}, layout {}, sequence {}, stale {}, heading {}), {} gaps; {} actions; instructions {} accepted, {} rejected, {} finished, {} dropped",
+        "shutting down ({sig}); frames {} received, {} valid, {} idle, {} rejected (size {}, layout {}, sequence {}, stale {}, heading {}), {} gaps; {} actions; instructions {} accepted, {} rejected, {} finished, {} dropped",
         c.frames_received, c.frames_valid, c.frames_idle, c.rejected(), c.rejected_size, c.rejected_layout, c.rejected_sequence, c.rejected_stale, c.rejected_heading, c.sequence_gaps,
         c.actions, c.instructions_accepted, c.instructions_rejected, c.instructions_finished, c.instructions_dropped
     );
@@ -404,7 +580,8 @@ fn serve(opts: &DaemonOptions, model: Model, mut atlas: Option<Atlas>, width: us
         c.instructions_dropped += 1;
         send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Cancelled as u32, run.id, 0, c, "the daemon is shutting down"));
     }
-    send_status(StatusMsg::new(StatusKind::Shutdown, 0, 0, 0, c, m.as_str()));
+    send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::Signal as u32, 0, 0, c, m.as_str()));
+    linger(status_svc.dynamic_config().number_of_subscribers());
     Ok(DaemonSummary { counters: c })
 }
 
@@ -438,6 +615,7 @@ fn handle_request(
     c: &mut Counters,
     send_status: &dyn Fn(StatusMsg),
     scratch: &mut [i64],
+    mode: &str,
 ) -> InstructionResponse {
     let mut reject = |why: Reject, m: ipc::Msg| {
         c.instructions_rejected += 1;
@@ -445,6 +623,12 @@ fn handle_request(
         InstructionResponse::new(0, false, why, m.as_str())
     };
     match Op::from_u32(r.op) {
+        Some(Op::State) => {
+            return match running.as_ref() {
+                Some(run) => InstructionResponse::new(run.id, true, Reject::None, msg!("running instruction {}: {} steps, sentence {} of {}", run.id, run.steps, run.sentence + 1, run.sentences).as_str()),
+                None => InstructionResponse::new(0, true, Reject::None, msg!("idle, ready for an instruction; mode: {mode}").as_str()),
+            };
+        }
         Some(Op::Cancel) => {
             return match running.take() {
                 Some(run) => {
@@ -457,7 +641,7 @@ fn handle_request(
             };
         }
         Some(Op::Start) => {}
-        None => return reject(Reject::BadOp, msg!("unknown op {} (1 = start, 2 = cancel)", r.op)),
+        None => return reject(Reject::BadOp, msg!("unknown op {} (1 = start, 2 = cancel, 3 = state)", r.op)),
     }
     if let Some(run) = running.as_ref() {
         return reject(Reject::Busy, msg!("instruction {} is running (step {}); instructions are not queued: cancel it or wait until it finishes", run.id, run.steps));

@@ -43,6 +43,12 @@ pub const FRAMES_BUFFER: usize = 8;
 pub const ACTIONS_BUFFER: usize = 32;
 pub const STATUS_BUFFER: usize = 256;
 
+/// How long the daemon keeps its ports after SHUTDOWN (when the status service has subscribers).
+/// iceoryx2 connects a subscriber to a publisher when the subscriber receives, and the samples of
+/// a publisher that is gone cannot be read: a subscriber that never received from this daemon
+/// gets SHUTDOWN only if it receives within this time.
+pub const SHUTDOWN_LINGER: Duration = Duration::from_millis(100);
+
 /// A `u32` wire code declared once: the enum, its values, `ALL` and `from_u32`. The values are
 /// the wire format (README, `export/ipc_client.py`): never renumber one.
 macro_rules! wire_enum {
@@ -111,6 +117,9 @@ wire_enum!(
         Start = 1,
         /// Cancels the running instruction; the text is ignored.
         Cancel = 2,
+        /// Answers at once with the daemon's state (`InstructionResponse::state`), also while it
+        /// starts; the text is ignored. A client that starts after the daemon asks this.
+        State = 3,
     }
 );
 
@@ -157,6 +166,10 @@ impl InstructionRequest {
     pub fn cancel() -> Self {
         InstructionRequest { op: Op::Cancel as u32, ..Default::default() }
     }
+
+    pub fn state() -> Self {
+        InstructionRequest { op: Op::State as u32, ..Default::default() }
+    }
 }
 
 wire_enum!(
@@ -175,7 +188,22 @@ Reject {
     /// CANCEL with nothing running.
     NotRunning = 8,
     Error = 9,
+    /// The daemon is still starting (loading the model or the atlas): START and CANCEL are
+    /// refused until READY; ask STATE.
+    NotReady = 10,
 }
+);
+
+wire_enum!(
+    /// `InstructionResponse::state`: the daemon's state once it has handled the request.
+    DaemonState {
+        /// Start-up: the model or the atlas is loading; only STATE is served.
+        Starting = 1,
+        /// Ready, no instruction running.
+        Idle = 2,
+        /// An instruction runs (`instruction_id` names it in a STATE response).
+        Running = 3,
+    }
 );
 
 /// Response of `P/instruction`. 280 bytes.
@@ -191,12 +219,14 @@ pub struct InstructionResponse {
     pub reason: u32,
     pub message_len: u32,
     pub message: [u8; MAX_MESSAGE],
-    pub _reserved: u32,
+    /// `DaemonState` once the request was handled (0 from a daemon older than the field, which
+    /// was reserved).
+    pub state: u32,
 }
 
 impl InstructionResponse {
     pub fn new(instruction_id: u64, accepted: bool, reason: Reject, message: &str) -> Self {
-        let mut r = InstructionResponse { instruction_id, accepted: accepted as u32, reason: reason as u32, message_len: 0, message: [0; MAX_MESSAGE], _reserved: 0 };
+        let mut r = InstructionResponse { instruction_id, accepted: accepted as u32, reason: reason as u32, message_len: 0, message: [0; MAX_MESSAGE], state: 0 };
         r.message_len = copy_text(&mut r.message, message) as u32;
         r
     }
@@ -207,6 +237,10 @@ impl InstructionResponse {
 
     pub fn reject(&self) -> Option<Reject> {
         Reject::from_u32(self.reason)
+    }
+
+    pub fn state(&self) -> Option<DaemonState> {
+        DaemonState::from_u32(self.state)
     }
 }
 
@@ -257,7 +291,8 @@ StatusKind {
     Dropped = 4,
     /// A frame set was refused; `code` = `Refusal`; `frame_sequence` names it.
     FrameRejected = 5,
-    /// The daemon is going down (signal).
+    /// The daemon is going down; `code` = `ShutdownCode`. Also sent when a signal or a failure
+    /// ends start-up (the status service exists from the first moments of start-up).
     Shutdown = 6,
     /// A request was refused (`code` = `Reject`).
     InstructionRejected = 7,
@@ -265,6 +300,9 @@ StatusKind {
     /// says "sentence k of n: text"); `frame_sequence` = the frame set whose action ended the
     /// sentence before (0 for the first).
     Sentence = 8,
+    /// The daemon's first event: start-up began (the message names the pid and the model);
+    /// READY, or SHUTDOWN, follows.
+    Starting = 9,
 }
 );
 
@@ -280,6 +318,15 @@ wire_enum!(
         /// A sentence before the last one reached max steps without STOP: the paragraph ends
         /// there and the sentences after it are not run.
         SentenceMaxSteps = 3,
+    }
+);
+wire_enum!(
+    /// `StatusMsg::code` of `Shutdown`.
+    ShutdownCode {
+        /// SIGINT or SIGTERM (exit status 0).
+        Signal = 0,
+        /// Start-up failed (the message says why; exit status 1).
+        StartFailed = 1,
     }
 );
 wire_enum!(
@@ -384,7 +431,7 @@ const _: () = assert!(std::mem::size_of::<SimResponse>() == 40);
 const _: () = assert!(std::mem::offset_of!(FrameHeader, width) == 24);
 const _: () = assert!(std::mem::offset_of!(ActionMsg, step) == 32 && std::mem::offset_of!(ActionMsg, last) == 52);
 const _: () = assert!(std::mem::offset_of!(InstructionRequest, text) == 24);
-const _: () = assert!(std::mem::offset_of!(InstructionResponse, message) == 20 && std::mem::offset_of!(InstructionResponse, _reserved) == 276);
+const _: () = assert!(std::mem::offset_of!(InstructionResponse, message) == 20 && std::mem::offset_of!(InstructionResponse, state) == 276);
 const _: () = assert!(std::mem::offset_of!(StatusMsg, counters) == 32 && std::mem::offset_of!(StatusMsg, message_len) == 160 && std::mem::offset_of!(StatusMsg, message) == 168);
 const _: () = assert!(std::mem::offset_of!(SimResponse, frames_published) == 16 && std::mem::offset_of!(SimResponse, blocked_moves) == 32);
 
@@ -463,6 +510,10 @@ pub type StatusService = PubSubFactory<ipc::Service, StatusMsg, ()>;
 pub type InstructionService = ReqResFactory<ipc::Service, InstructionRequest, (), InstructionResponse, ()>;
 pub type WakeupService = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 pub type SimService = ReqResFactory<ipc::Service, SimRequest, (), SimResponse, ()>;
+pub type ActionsPublisher = iceoryx2::port::publisher::Publisher<ipc::Service, ActionMsg, ()>;
+pub type StatusPublisher = iceoryx2::port::publisher::Publisher<ipc::Service, StatusMsg, ()>;
+pub type InstructionServer = iceoryx2::port::server::Server<ipc::Service, InstructionRequest, (), InstructionResponse, ()>;
+pub type WakeupListener = iceoryx2::port::listener::Listener<ipc::Service>;
 
 /// The names of one robot's services.
 #[derive(Clone, Debug)]
@@ -640,11 +691,37 @@ impl Operator {
         Ok(Operator { node, names, instruction, client, status, actions, frames })
     }
 
+    /// Waits until the daemon serves and is ready (STATE answers Idle or Running): a server
+    /// exists from the first moments of the daemon's start-up, READY comes once it has loaded.
     pub fn wait_for_daemon(&self, timeout: Duration) -> Result<()> {
-        wait_for_server(&self.node, &self.instruction, timeout, "the daemon")
+        let t0 = Instant::now();
+        wait_for_server(&self.node, &self.instruction, timeout, "the daemon")?;
+        loop {
+            let left = timeout.saturating_sub(t0.elapsed());
+            let r = self.request(InstructionRequest::state(), left.min(Duration::from_secs(5)))?;
+            match r.state() {
+                Some(DaemonState::Starting) => {}
+                Some(_) => return Ok(()),
+                None => bail!("the daemon answered STATE without a state ({}): an older daemon?", r.message()),
+            }
+            if t0.elapsed() > timeout {
+                bail!("the daemon did not become ready within {timeout:?}: {}", r.message());
+            }
+            self.node.wait(Duration::from_millis(5)).map_err(err("interrupted"))?;
+        }
     }
 
+    /// The daemon's state, at once (a STATE request).
+    pub fn state(&self, timeout: Duration) -> Result<InstructionResponse> {
+        self.request(InstructionRequest::state(), timeout)
+    }
+
+    /// Sends one request; refused at once, naming the service, when no daemon serves it (a
+    /// request without a server reaches nobody).
     pub fn request(&self, req: InstructionRequest, timeout: Duration) -> Result<InstructionResponse> {
+        if self.instruction.dynamic_config().number_of_servers() == 0 {
+            bail!("no daemon serves {}/instruction (no server): start one, or wait for it (Operator::wait_for_daemon)", self.names.robot);
+        }
         call(&self.node, &self.client, req, timeout)
     }
 
@@ -720,20 +797,22 @@ mod tests {
     #[test]
     fn wire_codes_are_the_documented_ones() {
         use {DropReason as D, Finish as F, Refusal as R, Reject as J, StatusKind as K};
-        pin(Op::ALL, |e| e as u32, Op::from_u32, &[(Op::Start, 1), (Op::Cancel, 2)]);
+        pin(Op::ALL, |e| e as u32, Op::from_u32, &[(Op::Start, 1), (Op::Cancel, 2), (Op::State, 3)]);
         assert_eq!(Op::from_u32(0), None);
         pin(J::ALL, |e| e as u32, J::from_u32, &[
             (J::None, 0), (J::Empty, 1), (J::TooLong, 2), (J::NotUtf8, 3), (J::ControlCharacter, 4),
-            (J::Busy, 5), (J::BadStart, 6), (J::BadOp, 7), (J::NotRunning, 8), (J::Error, 9),
+            (J::Busy, 5), (J::BadStart, 6), (J::BadOp, 7), (J::NotRunning, 8), (J::Error, 9), (J::NotReady, 10),
         ]);
         pin(K::ALL, |e| e as u32, K::from_u32, &[
             (K::Ready, 1), (K::Accepted, 2), (K::Finished, 3), (K::Dropped, 4),
-            (K::FrameRejected, 5), (K::Shutdown, 6), (K::InstructionRejected, 7), (K::Sentence, 8),
+            (K::FrameRejected, 5), (K::Shutdown, 6), (K::InstructionRejected, 7), (K::Sentence, 8), (K::Starting, 9),
         ]);
         pin(Mode::ALL, |e| e as u32, Mode::from_u32, &[(Mode::Greedy, 1), (Mode::RecedingHorizon, 2)]);
         pin(F::ALL, |e| e as u32, F::from_u32, &[(F::Stop, 1), (F::MaxSteps, 2), (F::SentenceMaxSteps, 3)]);
         pin(D::ALL, |e| e as u32, D::from_u32, &[(D::CameraGone, 1), (D::FrameTimeout, 2), (D::Cancelled, 3), (D::Error, 4)]);
         pin(R::ALL, |e| e as u32, R::from_u32, &[(R::Size, 1), (R::Layout, 2), (R::Sequence, 3), (R::Stale, 4), (R::Heading, 5)]);
         pin(SimOp::ALL, |e| e as u32, SimOp::from_u32, &[(SimOp::Where, 1), (SimOp::Teleport, 2)]);
+        pin(DaemonState::ALL, |e| e as u32, DaemonState::from_u32, &[(DaemonState::Starting, 1), (DaemonState::Idle, 2), (DaemonState::Running, 3)]);
+        pin(ShutdownCode::ALL, |e| e as u32, ShutdownCode::from_u32, &[(ShutdownCode::Signal, 0), (ShutdownCode::StartFailed, 1)]);
     }
 }

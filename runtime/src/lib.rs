@@ -24,6 +24,7 @@ pub mod eval;
 pub mod paragraph;
 pub mod robustness;
 pub mod report;
+pub mod signal;
 pub mod ipc;
 pub mod daemon;
 pub mod sim;

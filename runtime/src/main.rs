@@ -297,6 +297,14 @@ enum Job {
 
 fn main() {
     let cli = Cli::parse();
+    // The daemon takes SIGINT/SIGTERM before anything else (the heap region below takes a while
+    // to touch): a signal at any moment of its start-up ends it cleanly, with exit status 0.
+    if matches!(cli.job, Job::Daemon { .. }) {
+        if let Err(e) = sailnav::signal::install() {
+            eprintln!("error: {e:#}");
+            std::process::exit(1);
+        }
+    }
     let heap = cli.heap.clone();
     let r = sailnav::heap::start(&HEAP, &heap, job_model(&cli.job)).and_then(|_| run(cli));
     if heap.heap_report {
