@@ -10,6 +10,10 @@ names are the Rust `#[type_name(...)]`s, so the services open with identical typ
     seq = robot.publish_frames(frames, heading=90)   # 4 x H x W x 3 uint8 (FRONT, LEFT, BACK, RIGHT)
     action = robot.wait_action(seq)                  # exactly one per valid frame set
 
+A client that starts after the daemon never sees its READY event (the status service keeps no history):
+`robot.state()` asks the daemon (STATE, answered at once, also while it starts) and `wait_for_daemon()` uses it.
+Before READY the daemon refuses START and CANCEL with NOT_READY.
+
 A paragraph is one instruction (up to 1024 bytes, each sentence at most 64 words): the daemon splits it at
 . ! ? (export/paragraphs.py: split_sentences, the same rule), runs the sentences in order, sends a SENTENCE
 event (code = its 1-based index) as each begins, and ends every sentence but the last with a STOP whose
@@ -38,13 +42,22 @@ HEADING_UNKNOWN = 0xFFFFFFFF
 MAX_TEXT = 1024
 MAX_MESSAGE = 256
 ACTIONS = ["MOVE", "LEFT", "RIGHT", "STOP"]
-OP_START, OP_CANCEL = 1, 2
-REJECT = ["NONE", "EMPTY", "TOO_LONG", "NOT_UTF8", "CONTROL_CHARACTER", "BUSY", "BAD_START", "BAD_OP", "NOT_RUNNING", "ERROR"]
+# Wire codes: runtime/src/ipc.rs's wire_enum! lists (export/tests/test_ipc.py checks the two agree).
+OP_START, OP_CANCEL, OP_STATE = 1, 2, 3
+REJECT = ["NONE", "EMPTY", "TOO_LONG", "NOT_UTF8", "CONTROL_CHARACTER", "BUSY", "BAD_START", "BAD_OP", "NOT_RUNNING", "ERROR",
+          "NOT_READY"]
 STATUS = {1: "READY", 2: "ACCEPTED", 3: "FINISHED", 4: "DROPPED", 5: "FRAME_REJECTED", 6: "SHUTDOWN", 7: "INSTRUCTION_REJECTED",
-          8: "SENTENCE"}
+          8: "SENTENCE", 9: "STARTING"}
+# InstructionResponse.state: the daemon's state once it handled the request (0: a daemon older than the field).
+STATE = {1: "STARTING", 2: "IDLE", 3: "RUNNING"}
+MODE = {1: "GREEDY", 2: "RECEDING_HORIZON"}
 # FINISHED codes: STOP; max steps; a sentence before the last reached max steps (the rest not run).
 FINISH = {1: "STOP", 2: "MAX_STEPS", 3: "SENTENCE_MAX_STEPS"}
+DROP = {1: "CAMERA_GONE", 2: "FRAME_TIMEOUT", 3: "CANCELLED", 4: "ERROR"}
 REFUSAL = {1: "SIZE", 2: "LAYOUT", 3: "SEQUENCE", 4: "STALE", 5: "HEADING"}
+# SHUTDOWN codes: a signal (exit status 0); start-up failed (exit status 1).
+SHUTDOWN = {0: "SIGNAL", 1: "START_FAILED"}
+SIM_OP = {1: "WHERE", 2: "TELEPORT"}
 FRAMES_BUFFER, ACTIONS_BUFFER, STATUS_BUFFER = 8, 32, 256
 
 
@@ -110,7 +123,7 @@ class InstructionResponse(ctypes.Structure):
         ("reason", ctypes.c_uint32),
         ("message_len", ctypes.c_uint32),
         ("message", ctypes.c_uint8 * MAX_MESSAGE),
-        ("_reserved", ctypes.c_uint32),
+        ("state", ctypes.c_uint32),
     ]
 
     @staticmethod
@@ -195,7 +208,15 @@ class Robot:
         self.events: list[dict] = []
 
     # -- instructions --------------------------------------------------------------------------
+    def serving(self) -> bool:
+        """True when a daemon serves this robot's instruction service (it may still be starting)."""
+        return self.instruction_service.dynamic_config.number_of_servers > 0
+
     def request(self, req: InstructionRequest, timeout: float = 30.0) -> dict:
+        """Sends one request and returns the response. A request without a server reaches nobody:
+        refused here at once (ConnectionError) when no daemon serves the robot."""
+        if not self.serving():
+            raise ConnectionError(f"no daemon serves {self.robot}/instruction (no server): start one, or wait_for_daemon()")
         pending = self.client.send_copy(req)
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
@@ -203,9 +224,16 @@ class Robot:
             if r is not None:
                 c = r.payload().contents
                 reason = REJECT[c.reason] if c.reason < len(REJECT) else str(c.reason)
-                return {"instruction_id": c.instruction_id, "accepted": bool(c.accepted), "reason": reason, "message": _text(c.message, c.message_len)}
+                return {"instruction_id": c.instruction_id, "accepted": bool(c.accepted), "reason": reason,
+                        "message": _text(c.message, c.message_len), "state": STATE.get(c.state, str(c.state))}
             time.sleep(0.0002)
         raise TimeoutError(f"no response from the daemon of robot {self.robot!r} within {timeout} s")
+
+    def state(self, timeout: float = 30.0) -> dict:
+        """The daemon's state, answered at once: {"state": STARTING | IDLE | RUNNING, "instruction_id": the running one
+        or 0, "message": what it does (starting: what loads; idle: the mode; running: step and sentence)}."""
+        r = self.request(InstructionRequest(op=OP_STATE), timeout)
+        return {"state": r["state"], "instruction_id": r["instruction_id"], "message": r["message"]}
 
     def start(self, text: str | bytes, start: tuple[int, int, int] | None = None, timeout: float = 30.0) -> dict:
         raw = text.encode("utf-8") if isinstance(text, str) else bytes(text)
@@ -219,14 +247,20 @@ class Robot:
         return self.request(InstructionRequest(op=OP_CANCEL), timeout)
 
     def wait_for_daemon(self, timeout: float = 120.0) -> None:
-        """Waits for a READY event (a daemon started after this client subscribed) or an instruction server."""
-        t0 = time.monotonic()
+        """Waits until the daemon is ready: a READY event (a daemon that started after this client subscribed), or a
+        STATE answer other than STARTING (a daemon that was there first). Raises when start-up ends in SHUTDOWN."""
+        t0, seen = time.monotonic(), len(self.events)
         while time.monotonic() - t0 < timeout:
-            self.drain_status()
-            if any(e["kind"] == "READY" for e in self.events):
+            new = self.drain_status()[seen:]
+            if any(e["kind"] == "READY" for e in new):
+                return
+            down = [e for e in new if e["kind"] == "SHUTDOWN"]
+            if down:
+                raise RuntimeError(f"the daemon of robot {self.robot!r} shut down: {down[-1]['message']}")
+            if self.serving() and self.state(timeout=max(0.1, timeout - (time.monotonic() - t0)))["state"] in ("IDLE", "RUNNING"):
                 return
             time.sleep(0.005)
-        raise TimeoutError(f"no daemon on robot {self.robot!r}")
+        raise TimeoutError(f"no ready daemon on robot {self.robot!r} within {timeout} s")
 
     # -- camera --------------------------------------------------------------------------------
     def publish_frames(self, frames: np.ndarray | bytes, heading: int = HEADING_UNKNOWN, sequence: int | None = None,

@@ -111,3 +111,61 @@ def test_python_client_drives_a_paragraph(daemon):
     # A sentence over 64 words is refused, naming it.
     r = client.start("turn left. " + "go " * 70 + ".", start)
     assert r["reason"] == "TOO_LONG" and "sentence 2 of 2" in r["message"], r
+
+
+def test_a_late_python_client_learns_the_state_at_once(daemon):
+    client, frames, proc = daemon
+    # Started after READY was sent: it never sees READY; STATE answers.
+    late = ipc_client.Robot(client.robot, SIZE, SIZE)
+    st = late.state()
+    assert st["state"] == "IDLE" and st["instruction_id"] == 0, st
+    assert st["message"].startswith("idle, ready for an instruction; mode: greedy (width 1) on map grid"), st
+    late.wait_for_daemon(timeout=10)  # a ready daemon: returns at once, without a READY event
+    r = late.start("go forward two segments to the end of the hall and turn left", (3, 5, 180))
+    assert r["accepted"] and r["state"] == "RUNNING", r
+    st = late.state()
+    assert st["state"] == "RUNNING" and st["instruction_id"] == r["instruction_id"], st
+    c = late.cancel()
+    assert c["accepted"] and c["state"] == "IDLE", c
+    assert late.state()["state"] == "IDLE"
+    # No daemon: refused at once, naming the service.
+    with pytest.raises(ConnectionError, match="no daemon serves .*/instruction"):
+        ipc_client.Robot(f"{client.robot}-nobody", SIZE, SIZE).state()
+    assert proc.poll() is None
+
+
+def test_python_client_before_ready_gets_starting_not_ready_and_shutdown(tmp_path):
+    """A daemon held in start-up (its --atlas is a FIFO nobody writes): STATE says STARTING, START is refused with
+    NOT_READY, SIGTERM ends it with a SHUTDOWN event and exit status 0."""
+    exe = data.runtime_bin()
+    if not exe.exists():
+        pytest.skip("no ./target/release/runtime (cargo build --release first)")
+    robot = f"sailnav-pytest-{os.getpid()}-{time.monotonic_ns()}"
+    atlas = tmp_path / "atlas.fifo"
+    os.mkfifo(atlas)
+    client = ipc_client.Robot(robot, 64, 64)
+    log = open(tmp_path / "daemon.log", "w")
+    proc = subprocess.Popen([str(exe), "daemon", "--model", "models/vg-jelly", "--map", "jelly", "--robot", robot, "--atlas", str(atlas)],
+                            cwd=data.ROOT, stdout=subprocess.DEVNULL, stderr=log)
+    try:
+        t0 = time.monotonic()
+        while not any(e["kind"] == "STARTING" for e in client.drain_status()):
+            assert time.monotonic() - t0 < 60 and proc.poll() is None, (tmp_path / "daemon.log").read_text()
+            time.sleep(0.002)
+        st = client.state()
+        assert st["state"] == "STARTING" and st["message"].startswith("starting: "), st
+        r = client.start("go forward to the sofa", (18, 19, 90))
+        assert not r["accepted"] and r["reason"] == "NOT_READY" and r["state"] == "STARTING", r
+        proc.terminate()
+        assert proc.wait(timeout=30) == 0, (tmp_path / "daemon.log").read_text()
+        t0 = time.monotonic()
+        while not any(e["kind"] == "SHUTDOWN" for e in client.drain_status()):
+            assert time.monotonic() - t0 < 5, client.events
+            time.sleep(0.002)
+        down = [e for e in client.events if e["kind"] == "SHUTDOWN"][0]
+        assert ipc_client.SHUTDOWN[down["code"]] == "SIGNAL" and "during start-up" in down["message"], down
+        assert not any(e["kind"] == "READY" for e in client.events)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        log.close()
