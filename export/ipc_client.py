@@ -59,6 +59,8 @@ REFUSAL = {1: "SIZE", 2: "LAYOUT", 3: "SEQUENCE", 4: "STALE", 5: "HEADING"}
 SHUTDOWN = {0: "SIGNAL", 1: "START_FAILED"}
 SIM_OP = {1: "WHERE", 2: "TELEPORT"}
 FRAMES_BUFFER, ACTIONS_BUFFER, STATUS_BUFFER = 8, 32, 256
+# A frame set may be stamped at most this far ahead of the daemon's clock (CLOCK_MONOTONIC, ns); later is STALE.
+FUTURE_TOLERANCE_NS = 1_000_000
 
 
 def now_ns() -> int:

@@ -885,3 +885,27 @@ fn a_late_client_learns_the_daemon_state_at_once() {
     assert!(e.contains("no daemon serves") && e.contains("/instruction"), "{e}");
 }
 
+#[test]
+fn frame_sets_from_the_future_beyond_the_tolerance_are_stale() {
+    let mut rig = Rig::new("future", "models/lo-grid", "grid", &["--quiet", "--beam", "1"]);
+    let camera = rig.camera();
+    let (text, start) = long_grid_episode(4);
+    let id = rig.start(&text, start);
+    let good = frames(100);
+    let mut acts = Vec::new();
+    // 0.5 s and 5 s ahead: stale (the old rule took anything under 1 s).
+    publish_frames_with(&camera, FrameHeader { timestamp_ns: now_ns() + 500_000_000, ..header(1) }, &good).unwrap();
+    let s = wait_rejection(&rig.op, &mut rig.seen, 1, Refusal::Stale);
+    assert!(s.message().contains("in the future") && s.message().contains("tolerance 1 ms"), "{}", s.message());
+    publish_frames_with(&camera, FrameHeader { timestamp_ns: now_ns() + 5_000_000_000, ..header(2) }, &good).unwrap();
+    wait_rejection(&rig.op, &mut rig.seen, 2, Refusal::Stale);
+    // Within the tolerance (half of it ahead when published, less when taken): answered.
+    publish_frames_with(&camera, FrameHeader { timestamp_ns: now_ns() + FUTURE_TOLERANCE_NS / 2, ..header(3) }, &good).unwrap();
+    let a = wait_action(&rig.op, &mut acts, 3);
+    assert_eq!((a.instruction_id, a.step), (id, 1));
+    // A probe (repeated number) carries the counters.
+    publish_frames_with(&camera, header(3), &good).unwrap();
+    let s = wait_rejection(&rig.op, &mut rig.seen, 3, Refusal::Sequence);
+    assert_eq!((s.counters.rejected_stale, s.counters.frames_valid), (2, 1), "{:?}", s.counters);
+}
+

@@ -427,8 +427,9 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
                 c.frames_idle += 1;
                 continue;
             };
-            if h.timestamp_ns > recv_ns + 1_000_000_000 {
-                reject(&mut c, Refusal::Stale, msg!("timestamp {} ns is in the future (now {recv_ns})", h.timestamp_ns));
+            if h.timestamp_ns > recv_ns + FUTURE_TOLERANCE_NS {
+                let ahead = (h.timestamp_ns - recv_ns) as f64 / 1e6;
+                reject(&mut c, Refusal::Stale, msg!("timestamp {} ns is {ahead:.3} ms in the future (now {recv_ns}; CLOCK_MONOTONIC, tolerance {} ms)", h.timestamp_ns, FUTURE_TOLERANCE_NS / 1_000_000));
                 continue;
             }
             let age = recv_ns.saturating_sub(h.timestamp_ns);

@@ -43,6 +43,13 @@ pub const FRAMES_BUFFER: usize = 8;
 pub const ACTIONS_BUFFER: usize = 32;
 pub const STATUS_BUFFER: usize = 256;
 
+/// How far in the future a frame set's capture time may be and still be taken (ns). Capture
+/// times are CLOCK_MONOTONIC, the one clock every process of the machine reads, and a camera
+/// stamps a frame set before it publishes it, so the capture time is never after the daemon takes
+/// the frame set; 1 ms only admits a camera whose clock counts whole milliseconds (rounded up).
+/// Anything later is a clock or header error, rejected as stale.
+pub const FUTURE_TOLERANCE_NS: u64 = 1_000_000;
+
 /// How long the daemon keeps its ports after SHUTDOWN (when the status service has subscribers).
 /// iceoryx2 connects a subscriber to a publisher when the subscriber receives, and the samples of
 /// a publisher that is gone cannot be read: a subscriber that never received from this daemon
@@ -342,7 +349,7 @@ Refusal {
     /// Sequence number not above the last one of this camera (repeated or old).
     Sequence = 3,
     /// Older than the maximum age, captured before the instruction began or before the last
-    /// action was published, or from the future.
+    /// action was published, or from the future (beyond `FUTURE_TOLERANCE_NS`).
     Stale = 4,
     Heading = 5,
 }
