@@ -909,3 +909,50 @@ fn frame_sets_from_the_future_beyond_the_tolerance_are_stale() {
     assert_eq!((s.counters.rejected_stale, s.counters.frames_valid), (2, 1), "{:?}", s.counters);
 }
 
+#[test]
+fn sequence_gaps_count_only_numbers_never_received() {
+    let mut rig = Rig::new("gaps", "models/lo-grid", "grid", &["--quiet", "--beam", "1"]);
+    let camera = rig.camera();
+    let good = frames(100);
+    // The last number again is refused (SEQUENCE) and its event carries the counters.
+    let gaps = |rig: &mut Rig, seq: u64| {
+        publish_frames_with(&camera, header(seq), &good).unwrap();
+        wait_rejection(&rig.op, &mut rig.seen, seq, Refusal::Sequence).counters.sequence_gaps
+    };
+    // Idle; 2, 3 and 4 are refused (layout, heading, size) but were received: no gap.
+    publish_frames_with(&camera, header(1), &good).unwrap();
+    publish_frames_with(&camera, FrameHeader { layout_version: 99, ..header(2) }, &good).unwrap();
+    wait_rejection(&rig.op, &mut rig.seen, 2, Refusal::Layout);
+    publish_frames_with(&camera, FrameHeader { heading: 45, ..header(3) }, &good).unwrap();
+    wait_rejection(&rig.op, &mut rig.seen, 3, Refusal::Heading);
+    publish_frames_with(&camera, header(4), &good[1..]).unwrap();
+    wait_rejection(&rig.op, &mut rig.seen, 4, Refusal::Size);
+    publish_frames_with(&camera, header(5), &good).unwrap();
+    assert_eq!(gaps(&mut rig, 5), 0);
+    // 6 and 7 never come: 2 gaps; 7 arriving late takes one back (refused, but received).
+    publish_frames_with(&camera, header(8), &good).unwrap();
+    assert_eq!(gaps(&mut rig, 8), 2);
+    publish_frames_with(&camera, header(7), &good).unwrap();
+    let s = wait_rejection(&rig.op, &mut rig.seen, 7, Refusal::Sequence);
+    assert_eq!(s.counters.sequence_gaps, 1, "{}", s.message());
+    assert!(s.message().contains("no longer"), "{}", s.message());
+    publish_frames_with(&camera, header(7), &good).unwrap();
+    assert_eq!(wait_rejection(&rig.op, &mut rig.seen, 7, Refusal::Sequence).counters.sequence_gaps, 1);
+    // 9..=99 never come: 91 more.
+    publish_frames_with(&camera, header(100), &good).unwrap();
+    assert_eq!(gaps(&mut rig, 100), 92);
+    // While an instruction runs: a stale frame set's number is received too.
+    let (text, start) = long_grid_episode(4);
+    rig.start(&text, start);
+    publish_frames_with(&camera, FrameHeader { timestamp_ns: now_ns() - 10_000_000_000, ..header(101) }, &good).unwrap();
+    wait_rejection(&rig.op, &mut rig.seen, 101, Refusal::Stale);
+    publish_frames_with(&camera, header(102), &good).unwrap();
+    wait_action(&rig.op, &mut Vec::new(), 102);
+    assert_eq!(gaps(&mut rig, 102), 92);
+    // A new camera (publisher) starts its own count: its first number is no gap.
+    drop(camera);
+    let camera2 = rig.camera();
+    publish_frames_with(&camera2, header(500), &good).unwrap();
+    publish_frames_with(&camera2, header(500), &good).unwrap();
+    assert_eq!(wait_rejection(&rig.op, &mut rig.seen, 500, Refusal::Sequence).counters.sequence_gaps, 92);
+}

@@ -103,11 +103,54 @@ struct Running {
     steps: u32,
 }
 
-/// The camera stream the daemon follows: the publisher and its last sequence number.
+/// The camera stream the daemon follows: the publisher, the highest sequence number received
+/// from it, and which of the 64 numbers below that one were skipped and have not arrived since.
 #[derive(Default)]
 struct Stream {
     origin: Option<iceoryx2::identifiers::UniquePublisherId>,
     last_sequence: Option<u64>,
+    /// Bit i: number `last_sequence - 1 - i` was skipped (counted in `sequence_gaps`).
+    missing: u64,
+}
+
+/// A frame set's number against its stream (every number is received, whatever the verdict on
+/// its frame set).
+#[derive(Debug, PartialEq, Eq)]
+enum Seq {
+    /// Above the last one; `skipped` numbers between them never came (new gaps).
+    New { skipped: u64 },
+    /// The last one again.
+    Repeated { last: u64 },
+    /// Below the last one; `filled` when it was counted as a gap (it is no longer one).
+    Late { last: u64, filled: bool },
+}
+
+impl Stream {
+    fn receive(&mut self, n: u64) -> Seq {
+        let Some(last) = self.last_sequence else {
+            self.last_sequence = Some(n);
+            self.missing = 0;
+            return Seq::New { skipped: 0 };
+        };
+        if n > last {
+            let shift = n - last;
+            let skipped = shift - 1;
+            let new_gaps = if skipped >= 64 { u64::MAX } else { (1u64 << skipped) - 1 };
+            let kept = if shift >= 64 { 0 } else { self.missing << shift };
+            self.missing = kept | new_gaps;
+            self.last_sequence = Some(n);
+            Seq::New { skipped }
+        } else if n == last {
+            Seq::Repeated { last }
+        } else {
+            let i = last - 1 - n;
+            let filled = i < 64 && self.missing & (1u64 << i) != 0;
+            if filled {
+                self.missing &= !(1u64 << i);
+            }
+            Seq::Late { last, filled }
+        }
+    }
 }
 
 /// Where start-up is, for STATE answers; shared with the loader thread.
@@ -387,8 +430,7 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
             let payload: &[u8] = sample.payload();
             let origin = sample.header().publisher_id();
             if stream.origin != Some(origin) {
-                stream.origin = Some(origin);
-                stream.last_sequence = None;
+                stream = Stream { origin: Some(origin), ..Stream::default() };
             }
             let id = running.as_ref().map_or(0, |r| r.id);
             let reject = |c: &mut Counters, why: Refusal, m: ipc::Msg| {
@@ -402,19 +444,30 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
                 log(&msg!("frame set {} rejected ({why:?}): {}; rejected so far {}", h.sequence, m.as_str(), c.rejected()));
                 send_status(StatusMsg::new(StatusKind::FrameRejected, why as u32, id, h.sequence, *c, m.as_str()));
             };
+            // The number is received whatever becomes of the frame set: only numbers that never
+            // came are gaps.
+            let seq = stream.receive(h.sequence);
+            match seq {
+                Seq::New { skipped } => c.sequence_gaps += skipped,
+                Seq::Late { filled: true, .. } => c.sequence_gaps -= 1,
+                _ => {}
+            }
             if h.layout_version != LAYOUT_VERSION {
                 reject(&mut c, Refusal::Layout, msg!("layout version {}, this daemon reads {LAYOUT_VERSION}", h.layout_version));
                 continue;
             }
-            if let Some(last) = stream.last_sequence {
-                if h.sequence <= last {
-                    let what = if h.sequence == last { "repeated" } else { "old" };
-                    reject(&mut c, Refusal::Sequence, msg!("{what} sequence number {} (last was {last})", h.sequence));
+            match seq {
+                Seq::New { .. } => {}
+                Seq::Repeated { last } => {
+                    reject(&mut c, Refusal::Sequence, msg!("repeated sequence number {} (last was {last})", h.sequence));
                     continue;
                 }
-                c.sequence_gaps += h.sequence - last - 1;
+                Seq::Late { last, filled } => {
+                    let gap = if filled { "; it had been counted as a gap and no longer is" } else { "" };
+                    reject(&mut c, Refusal::Sequence, msg!("old sequence number {} (last was {last}){gap}", h.sequence));
+                    continue;
+                }
             }
-            stream.last_sequence = Some(h.sequence);
             if h.width != fw || h.height != fh || payload.len() != frame_bytes {
                 reject(&mut c, Refusal::Size, msg!("{}x{} with {} bytes, the model needs 4 views of {fw}x{fh}x3 = {frame_bytes} bytes", h.width, h.height, payload.len()));
                 continue;
@@ -714,4 +767,28 @@ fn handle_request(
 /// Loads the map named `name` (for `--map`).
 pub fn load_map(sail: &std::path::Path, name: &str) -> Result<Map> {
     crate::sail::load_map(sail, name).with_context(|| format!("map {name}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stream_counts_as_gaps_only_numbers_that_never_came() {
+        let mut s = Stream::default();
+        assert_eq!(s.receive(7), Seq::New { skipped: 0 }, "any first number");
+        assert_eq!(s.receive(8), Seq::New { skipped: 0 });
+        assert_eq!(s.receive(8), Seq::Repeated { last: 8 });
+        assert_eq!(s.receive(11), Seq::New { skipped: 2 });
+        assert_eq!(s.receive(10), Seq::Late { last: 11, filled: true });
+        assert_eq!(s.receive(10), Seq::Late { last: 11, filled: false }, "10 came once already");
+        assert_eq!(s.receive(8), Seq::Late { last: 11, filled: false }, "8 was never a gap");
+        assert_eq!(s.receive(9), Seq::Late { last: 11, filled: true });
+        // A jump past the 64-number window: the skipped numbers count, the window holds the last 64.
+        assert_eq!(s.receive(211), Seq::New { skipped: 199 });
+        assert_eq!(s.receive(147), Seq::Late { last: 211, filled: true });
+        assert_eq!(s.receive(146), Seq::Late { last: 211, filled: false }, "outside the window: not taken back");
+        assert_eq!(s.receive(u64::MAX), Seq::New { skipped: u64::MAX - 212 });
+        assert_eq!(s.receive(0), Seq::Late { last: u64::MAX, filled: false });
+    }
 }
