@@ -58,7 +58,11 @@ REFUSAL = {1: "SIZE", 2: "LAYOUT", 3: "SEQUENCE", 4: "STALE", 5: "HEADING"}
 # SHUTDOWN codes: a signal (exit status 0); start-up failed (exit status 1).
 SHUTDOWN = {0: "SIGNAL", 1: "START_FAILED"}
 SIM_OP = {1: "WHERE", 2: "TELEPORT"}
+# Service limits (ipc.rs declares them; iceoryx2 0.10's defaults), set on every service this client opens.
 FRAMES_BUFFER, ACTIONS_BUFFER, STATUS_BUFFER = 8, 32, 256
+MAX_PUBLISHERS, MAX_SUBSCRIBERS, SUBSCRIBER_MAX_BORROWED, HISTORY, MAX_NODES = 2, 8, 2, 0, 20
+MAX_SERVERS, MAX_CLIENTS, MAX_ACTIVE_REQUESTS, RESPONSE_BUFFER = 2, 8, 4, 2
+MAX_LISTENERS, MAX_NOTIFIERS, EVENT_MAX_NODES, EVENT_ID_MAX = 16, 16, 36, 255
 # A frame set may be stamped at most this far ahead of the daemon's clock (CLOCK_MONOTONIC, ns); later is STALE.
 FUTURE_TOLERANCE_NS = 1_000_000
 
@@ -184,25 +188,28 @@ class Robot:
         def name(what):
             return iox2.ServiceName.new(f"{robot}/{what}")
 
-        frames = (
-            self.node.service_builder(name("frames"))
-            .publish_subscribe(iox2.Slice[ctypes.c_uint8])
-            .user_header(FrameHeader)
-            .subscriber_max_buffer_size(FRAMES_BUFFER)
-            .open_or_create()
-        )
+        def limits(builder, buffer):
+            # The limits ipc.rs sets: whichever process creates a service, it has the same ones.
+            return (builder.subscriber_max_buffer_size(buffer).max_publishers(MAX_PUBLISHERS).max_subscribers(MAX_SUBSCRIBERS)
+                    .subscriber_max_borrowed_samples(SUBSCRIBER_MAX_BORROWED).history_size(HISTORY).max_nodes(MAX_NODES))
+
+        frames = limits(self.node.service_builder(name("frames")).publish_subscribe(iox2.Slice[ctypes.c_uint8]).user_header(FrameHeader),
+                        FRAMES_BUFFER).open_or_create()
         self.frames = frames.publisher_builder().initial_max_slice_len(4 * width * height * 3).create()
         # Wakes the daemon after each frame set (the `frames-ready` event; without it the daemon
         # still finds the frames within its 1 ms fallback).
-        self.ready = self.node.service_builder(name("frames-ready")).event().open_or_create().notifier_builder().create()
-        actions = (
-            self.node.service_builder(name("actions")).publish_subscribe(ActionMsg).subscriber_max_buffer_size(ACTIONS_BUFFER).open_or_create()
+        self.ready = (
+            self.node.service_builder(name("frames-ready")).event().max_listeners(MAX_LISTENERS).max_notifiers(MAX_NOTIFIERS)
+            .max_nodes(EVENT_MAX_NODES).event_id_max_value(EVENT_ID_MAX).open_or_create().notifier_builder().create()
         )
+        actions = limits(self.node.service_builder(name("actions")).publish_subscribe(ActionMsg), ACTIONS_BUFFER).open_or_create()
         self.actions = actions.subscriber_builder().create()
-        status = self.node.service_builder(name("status")).publish_subscribe(StatusMsg).subscriber_max_buffer_size(STATUS_BUFFER).open_or_create()
+        status = limits(self.node.service_builder(name("status")).publish_subscribe(StatusMsg), STATUS_BUFFER).open_or_create()
         self.status = status.subscriber_builder().create()
         self.instruction_service = (
-            self.node.service_builder(name("instruction")).request_response(InstructionRequest, InstructionResponse).open_or_create()
+            self.node.service_builder(name("instruction")).request_response(InstructionRequest, InstructionResponse)
+            .max_servers(MAX_SERVERS).max_clients(MAX_CLIENTS).max_active_requests_per_client(MAX_ACTIVE_REQUESTS)
+            .max_response_buffer_size(RESPONSE_BUFFER).max_nodes(MAX_NODES).open_or_create()
         )
         self.client = self.instruction_service.client_builder().create()
         self.sequence = 0

@@ -2,6 +2,7 @@
 publishes PNG frame sets rendered by `runtime render`, and drives one instruction to its end."""
 
 import os
+import re
 import subprocess
 import time
 
@@ -111,6 +112,28 @@ def test_python_client_drives_a_paragraph(daemon):
     # A sentence over 64 words is refused, naming it.
     r = client.start("turn left. " + "go " * 70 + ".", start)
     assert r["reason"] == "TOO_LONG" and "sentence 2 of 2" in r["message"], r
+
+
+def test_wire_codes_and_limits_mirror_ipc_rs():
+    """Every wire_enum! of runtime/src/ipc.rs, and every service limit it declares, as the client has them."""
+    src = (data.ROOT / "runtime" / "src" / "ipc.rs").read_text()
+    enums = {}
+    for m in re.finditer(r"wire_enum!\(\s*(.*?)\n\s*\);", src, re.S):
+        body = re.sub(r"//[^\n]*", "", m.group(1))
+        name = re.match(r"\s*(\w+)\s*\{", body).group(1)
+        enums[name] = {re.sub(r"(?<!^)(?=[A-Z])", "_", v).upper(): int(n) for v, n in re.findall(r"(\w+)\s*=\s*(\d+)", body)}
+    c = ipc_client
+    assert enums["Op"] == {"START": c.OP_START, "CANCEL": c.OP_CANCEL, "STATE": c.OP_STATE}
+    assert enums["Reject"] == {n: i for i, n in enumerate(c.REJECT)}
+    for rust, py in [("StatusKind", c.STATUS), ("DaemonState", c.STATE), ("Mode", c.MODE), ("Finish", c.FINISH), ("DropReason", c.DROP),
+                     ("Refusal", c.REFUSAL), ("ShutdownCode", c.SHUTDOWN), ("SimOp", c.SIM_OP)]:
+        assert enums.pop(rust) == {n: v for v, n in py.items()}, rust
+    assert set(enums) == {"Op", "Reject"}, f"a wire_enum the client does not mirror: {set(enums) - {'Op', 'Reject'}}"
+    consts = {n: int(v.replace("_", "")) for n, v in re.findall(r"pub const (\w+): (?:usize|u64) = ([\d_]+);", src)}
+    for n in ["FRAMES_BUFFER", "ACTIONS_BUFFER", "STATUS_BUFFER", "MAX_PUBLISHERS", "MAX_SUBSCRIBERS", "SUBSCRIBER_MAX_BORROWED", "HISTORY",
+              "MAX_NODES", "MAX_SERVERS", "MAX_CLIENTS", "MAX_ACTIVE_REQUESTS", "RESPONSE_BUFFER", "MAX_LISTENERS", "MAX_NOTIFIERS",
+              "EVENT_MAX_NODES", "EVENT_ID_MAX", "FUTURE_TOLERANCE_NS", "MAX_TEXT", "MAX_MESSAGE"]:
+        assert consts[n] == getattr(c, n), n
 
 
 def test_a_late_python_client_learns_the_state_at_once(daemon):

@@ -43,6 +43,37 @@ pub const FRAMES_BUFFER: usize = 8;
 pub const ACTIONS_BUFFER: usize = 32;
 pub const STATUS_BUFFER: usize = 256;
 
+// The services' limits, set explicitly on every service this crate opens or creates (and in
+// `export/ipc_client.py`), so that whichever process creates a service first, it has these. They
+// are iceoryx2 0.10's defaults: a process that opens the services without setting them (an
+// older client) is compatible. The README's wire-format section lists them.
+
+/// Publish-subscribe services (`P/frames`, `P/actions`, `P/status`): publishers at most (a
+/// camera and a spare; the daemon and a spare).
+pub const MAX_PUBLISHERS: usize = 2;
+/// Subscribers at most per publish-subscribe service.
+pub const MAX_SUBSCRIBERS: usize = 8;
+/// Samples a subscriber holds at once (read and not yet released).
+pub const SUBSCRIBER_MAX_BORROWED: usize = 2;
+/// Samples a late subscriber gets on connecting: none. A client that starts after the daemon
+/// learns its state with a STATE request, not from old status events.
+pub const HISTORY: usize = 0;
+/// Processes (iceoryx2 nodes) that may have one service open at once.
+pub const MAX_NODES: usize = 20;
+/// Request-response services (`P/instruction`, `P/sim`): servers at most (the daemon and a spare).
+pub const MAX_SERVERS: usize = 2;
+/// Clients at most per request-response service.
+pub const MAX_CLIENTS: usize = 8;
+/// Requests one client may have in flight (sent, response not yet taken).
+pub const MAX_ACTIVE_REQUESTS: usize = 4;
+/// Responses buffered per request.
+pub const RESPONSE_BUFFER: usize = 2;
+/// `P/frames-ready`: listeners and notifiers at most, and the largest event id.
+pub const MAX_LISTENERS: usize = 16;
+pub const MAX_NOTIFIERS: usize = 16;
+pub const EVENT_MAX_NODES: usize = 36;
+pub const EVENT_ID_MAX: usize = 255;
+
 /// How far in the future a frame set's capture time may be and still be taken (ns). Capture
 /// times are CLOCK_MONOTONIC, the one clock every process of the machine reads, and a camera
 /// stamps a frame set before it publishes it, so the capture time is never after the daemon takes
@@ -567,6 +598,11 @@ pub fn frames_service(node: &Node, names: &Names) -> Result<FramesService> {
         .publish_subscribe::<[u8]>()
         .user_header::<FrameHeader>()
         .subscriber_max_buffer_size(FRAMES_BUFFER)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .subscriber_max_borrowed_samples(SUBSCRIBER_MAX_BORROWED)
+        .history_size(HISTORY)
+        .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(err("frames service"))
 }
@@ -575,7 +611,14 @@ pub fn frames_service(node: &Node, names: &Names) -> Result<FramesService> {
 /// sleeps in its listener instead of polling. A camera that does not notify is still served: the
 /// daemon also wakes every `FRAMES_FALLBACK` and drains the frames service.
 pub fn wakeup_service(node: &Node, names: &Names) -> Result<WakeupService> {
-    node.service_builder(&names.service("frames-ready")?).event().open_or_create().map_err(err("frames-ready event service"))
+    node.service_builder(&names.service("frames-ready")?)
+        .event()
+        .max_listeners(MAX_LISTENERS)
+        .max_notifiers(MAX_NOTIFIERS)
+        .max_nodes(EVENT_MAX_NODES)
+        .event_id_max_value(EVENT_ID_MAX)
+        .open_or_create()
+        .map_err(err("frames-ready event service"))
 }
 
 /// How long the daemon sleeps at most while an instruction runs when no camera notifies.
@@ -585,6 +628,11 @@ pub fn actions_service(node: &Node, names: &Names) -> Result<ActionsService> {
     node.service_builder(&names.service("actions")?)
         .publish_subscribe::<ActionMsg>()
         .subscriber_max_buffer_size(ACTIONS_BUFFER)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .subscriber_max_borrowed_samples(SUBSCRIBER_MAX_BORROWED)
+        .history_size(HISTORY)
+        .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(err("actions service"))
 }
@@ -593,6 +641,11 @@ pub fn status_service(node: &Node, names: &Names) -> Result<StatusService> {
     node.service_builder(&names.service("status")?)
         .publish_subscribe::<StatusMsg>()
         .subscriber_max_buffer_size(STATUS_BUFFER)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .subscriber_max_borrowed_samples(SUBSCRIBER_MAX_BORROWED)
+        .history_size(HISTORY)
+        .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(err("status service"))
 }
@@ -600,6 +653,11 @@ pub fn status_service(node: &Node, names: &Names) -> Result<StatusService> {
 pub fn instruction_service(node: &Node, names: &Names) -> Result<InstructionService> {
     node.service_builder(&names.service("instruction")?)
         .request_response::<InstructionRequest, InstructionResponse>()
+        .max_servers(MAX_SERVERS)
+        .max_clients(MAX_CLIENTS)
+        .max_active_requests_per_client(MAX_ACTIVE_REQUESTS)
+        .max_response_buffer_size(RESPONSE_BUFFER)
+        .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(err("instruction service"))
 }
@@ -607,6 +665,11 @@ pub fn instruction_service(node: &Node, names: &Names) -> Result<InstructionServ
 pub fn sim_service(node: &Node, names: &Names) -> Result<SimService> {
     node.service_builder(&names.service("sim")?)
         .request_response::<SimRequest, SimResponse>()
+        .max_servers(MAX_SERVERS)
+        .max_clients(MAX_CLIENTS)
+        .max_active_requests_per_client(MAX_ACTIVE_REQUESTS)
+        .max_response_buffer_size(RESPONSE_BUFFER)
+        .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(err("sim service"))
 }
