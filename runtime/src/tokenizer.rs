@@ -95,3 +95,24 @@ pub fn words(text: &str) -> impl Iterator<Item = &str> {
 pub fn tokenize(text: &str) -> Vec<String> {
     words(text).map(|w| w.to_ascii_lowercase()).collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The README's rule: the control characters are the ASCII ones (0x00-0x1F, 0x7F) except tab,
+    /// line feed, form feed and carriage return; characters beyond ASCII (C1 controls such as
+    /// U+0085) are not checked.
+    #[test]
+    fn control_characters_are_exactly_the_documented_ones() {
+        let v = Vocab { ids: HashMap::new(), pad: 0, unk: 1, words: vec!["<pad>".into(), "<unk>".into()] };
+        let mut out = [0i64; 8];
+        for b in 0u8..=0x7F {
+            let text = format!("go{}forward", b as char);
+            let refused = matches!(v.encode_into(&text, &mut out), Err(TokenError::Control(2)));
+            let documented = (b < 0x20 && ![0x09, 0x0A, 0x0C, 0x0D].contains(&b)) || b == 0x7F;
+            assert_eq!(refused, documented, "byte {b:#04x}");
+        }
+        assert!(v.encode_into("go\u{85}forward", &mut out).is_ok());
+    }
+}
