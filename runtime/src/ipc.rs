@@ -43,6 +43,50 @@ pub const FRAMES_BUFFER: usize = 8;
 pub const ACTIONS_BUFFER: usize = 32;
 pub const STATUS_BUFFER: usize = 256;
 
+// The services' limits, set explicitly on every service this crate opens or creates (and in
+// `export/ipc_client.py`), so that whichever process creates a service first, it has these. They
+// are iceoryx2 0.10's defaults: a process that opens the services without setting them (an
+// older client) is compatible. The README's wire-format section lists them.
+
+/// Publish-subscribe services (`P/frames`, `P/actions`, `P/status`): publishers at most (a
+/// camera and a spare; the daemon and a spare).
+pub const MAX_PUBLISHERS: usize = 2;
+/// Subscribers at most per publish-subscribe service.
+pub const MAX_SUBSCRIBERS: usize = 8;
+/// Samples a subscriber holds at once (read and not yet released).
+pub const SUBSCRIBER_MAX_BORROWED: usize = 2;
+/// Samples a late subscriber gets on connecting: none. A client that starts after the daemon
+/// learns its state with a STATE request, not from old status events.
+pub const HISTORY: usize = 0;
+/// Processes (iceoryx2 nodes) that may have one service open at once.
+pub const MAX_NODES: usize = 20;
+/// Request-response services (`P/instruction`, `P/sim`): servers at most (the daemon and a spare).
+pub const MAX_SERVERS: usize = 2;
+/// Clients at most per request-response service.
+pub const MAX_CLIENTS: usize = 8;
+/// Requests one client may have in flight (sent, response not yet taken).
+pub const MAX_ACTIVE_REQUESTS: usize = 4;
+/// Responses buffered per request.
+pub const RESPONSE_BUFFER: usize = 2;
+/// `P/frames-ready`: listeners and notifiers at most, and the largest event id.
+pub const MAX_LISTENERS: usize = 16;
+pub const MAX_NOTIFIERS: usize = 16;
+pub const EVENT_MAX_NODES: usize = 36;
+pub const EVENT_ID_MAX: usize = 255;
+
+/// How far in the future a frame set's capture time may be and still be taken (ns). Capture
+/// times are CLOCK_MONOTONIC, the one clock every process of the machine reads, and a camera
+/// stamps a frame set before it publishes it, so the capture time is never after the daemon takes
+/// the frame set; 1 ms only admits a camera whose clock counts whole milliseconds (rounded up).
+/// Anything later is a clock or header error, rejected as stale.
+pub const FUTURE_TOLERANCE_NS: u64 = 1_000_000;
+
+/// How long the daemon keeps its ports after SHUTDOWN (when the status service has subscribers).
+/// iceoryx2 connects a subscriber to a publisher when the subscriber receives, and the samples of
+/// a publisher that is gone cannot be read: a subscriber that never received from this daemon
+/// gets SHUTDOWN only if it receives within this time.
+pub const SHUTDOWN_LINGER: Duration = Duration::from_millis(100);
+
 /// A `u32` wire code declared once: the enum, its values, `ALL` and `from_u32`. The values are
 /// the wire format (README, `export/ipc_client.py`): never renumber one.
 macro_rules! wire_enum {
@@ -111,6 +155,9 @@ wire_enum!(
         Start = 1,
         /// Cancels the running instruction; the text is ignored.
         Cancel = 2,
+        /// Answers at once with the daemon's state (`InstructionResponse::state`), also while it
+        /// starts; the text is ignored. A client that starts after the daemon asks this.
+        State = 3,
     }
 );
 
@@ -157,6 +204,10 @@ impl InstructionRequest {
     pub fn cancel() -> Self {
         InstructionRequest { op: Op::Cancel as u32, ..Default::default() }
     }
+
+    pub fn state() -> Self {
+        InstructionRequest { op: Op::State as u32, ..Default::default() }
+    }
 }
 
 wire_enum!(
@@ -175,7 +226,22 @@ Reject {
     /// CANCEL with nothing running.
     NotRunning = 8,
     Error = 9,
+    /// The daemon is still starting (loading the model or the atlas): START and CANCEL are
+    /// refused until READY; ask STATE.
+    NotReady = 10,
 }
+);
+
+wire_enum!(
+    /// `InstructionResponse::state`: the daemon's state once it has handled the request.
+    DaemonState {
+        /// Start-up: the model or the atlas is loading; only STATE is served.
+        Starting = 1,
+        /// Ready, no instruction running.
+        Idle = 2,
+        /// An instruction runs (`instruction_id` names it in a STATE response).
+        Running = 3,
+    }
 );
 
 /// Response of `P/instruction`. 280 bytes.
@@ -191,12 +257,14 @@ pub struct InstructionResponse {
     pub reason: u32,
     pub message_len: u32,
     pub message: [u8; MAX_MESSAGE],
-    pub _reserved: u32,
+    /// `DaemonState` once the request was handled (0 from a daemon older than the field, which
+    /// was reserved).
+    pub state: u32,
 }
 
 impl InstructionResponse {
     pub fn new(instruction_id: u64, accepted: bool, reason: Reject, message: &str) -> Self {
-        let mut r = InstructionResponse { instruction_id, accepted: accepted as u32, reason: reason as u32, message_len: 0, message: [0; MAX_MESSAGE], _reserved: 0 };
+        let mut r = InstructionResponse { instruction_id, accepted: accepted as u32, reason: reason as u32, message_len: 0, message: [0; MAX_MESSAGE], state: 0 };
         r.message_len = copy_text(&mut r.message, message) as u32;
         r
     }
@@ -207,6 +275,10 @@ impl InstructionResponse {
 
     pub fn reject(&self) -> Option<Reject> {
         Reject::from_u32(self.reason)
+    }
+
+    pub fn state(&self) -> Option<DaemonState> {
+        DaemonState::from_u32(self.state)
     }
 }
 
@@ -257,7 +329,8 @@ StatusKind {
     Dropped = 4,
     /// A frame set was refused; `code` = `Refusal`; `frame_sequence` names it.
     FrameRejected = 5,
-    /// The daemon is going down (signal).
+    /// The daemon is going down; `code` = `ShutdownCode`. Also sent when a signal or a failure
+    /// ends start-up (the status service exists from the first moments of start-up).
     Shutdown = 6,
     /// A request was refused (`code` = `Reject`).
     InstructionRejected = 7,
@@ -265,6 +338,9 @@ StatusKind {
     /// says "sentence k of n: text"); `frame_sequence` = the frame set whose action ended the
     /// sentence before (0 for the first).
     Sentence = 8,
+    /// The daemon's first event: start-up began (the message names the pid and the model);
+    /// READY, or SHUTDOWN, follows.
+    Starting = 9,
 }
 );
 
@@ -283,6 +359,15 @@ wire_enum!(
     }
 );
 wire_enum!(
+    /// `StatusMsg::code` of `Shutdown`.
+    ShutdownCode {
+        /// SIGINT or SIGTERM (exit status 0).
+        Signal = 0,
+        /// Start-up failed (the message says why; exit status 1).
+        StartFailed = 1,
+    }
+);
+wire_enum!(
     /// `StatusMsg::code` of `Dropped`.
     DropReason { CameraGone = 1, FrameTimeout = 2, Cancelled = 3, Error = 4 }
 );
@@ -295,7 +380,7 @@ Refusal {
     /// Sequence number not above the last one of this camera (repeated or old).
     Sequence = 3,
     /// Older than the maximum age, captured before the instruction began or before the last
-    /// action was published, or from the future.
+    /// action was published, or from the future (beyond `FUTURE_TOLERANCE_NS`).
     Stale = 4,
     Heading = 5,
 }
@@ -384,7 +469,7 @@ const _: () = assert!(std::mem::size_of::<SimResponse>() == 40);
 const _: () = assert!(std::mem::offset_of!(FrameHeader, width) == 24);
 const _: () = assert!(std::mem::offset_of!(ActionMsg, step) == 32 && std::mem::offset_of!(ActionMsg, last) == 52);
 const _: () = assert!(std::mem::offset_of!(InstructionRequest, text) == 24);
-const _: () = assert!(std::mem::offset_of!(InstructionResponse, message) == 20 && std::mem::offset_of!(InstructionResponse, _reserved) == 276);
+const _: () = assert!(std::mem::offset_of!(InstructionResponse, message) == 20 && std::mem::offset_of!(InstructionResponse, state) == 276);
 const _: () = assert!(std::mem::offset_of!(StatusMsg, counters) == 32 && std::mem::offset_of!(StatusMsg, message_len) == 160 && std::mem::offset_of!(StatusMsg, message) == 168);
 const _: () = assert!(std::mem::offset_of!(SimResponse, frames_published) == 16 && std::mem::offset_of!(SimResponse, blocked_moves) == 32);
 
@@ -463,6 +548,10 @@ pub type StatusService = PubSubFactory<ipc::Service, StatusMsg, ()>;
 pub type InstructionService = ReqResFactory<ipc::Service, InstructionRequest, (), InstructionResponse, ()>;
 pub type WakeupService = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 pub type SimService = ReqResFactory<ipc::Service, SimRequest, (), SimResponse, ()>;
+pub type ActionsPublisher = iceoryx2::port::publisher::Publisher<ipc::Service, ActionMsg, ()>;
+pub type StatusPublisher = iceoryx2::port::publisher::Publisher<ipc::Service, StatusMsg, ()>;
+pub type InstructionServer = iceoryx2::port::server::Server<ipc::Service, InstructionRequest, (), InstructionResponse, ()>;
+pub type WakeupListener = iceoryx2::port::listener::Listener<ipc::Service>;
 
 /// The names of one robot's services.
 #[derive(Clone, Debug)]
@@ -509,6 +598,11 @@ pub fn frames_service(node: &Node, names: &Names) -> Result<FramesService> {
         .publish_subscribe::<[u8]>()
         .user_header::<FrameHeader>()
         .subscriber_max_buffer_size(FRAMES_BUFFER)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .subscriber_max_borrowed_samples(SUBSCRIBER_MAX_BORROWED)
+        .history_size(HISTORY)
+        .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(err("frames service"))
 }
@@ -517,7 +611,14 @@ pub fn frames_service(node: &Node, names: &Names) -> Result<FramesService> {
 /// sleeps in its listener instead of polling. A camera that does not notify is still served: the
 /// daemon also wakes every `FRAMES_FALLBACK` and drains the frames service.
 pub fn wakeup_service(node: &Node, names: &Names) -> Result<WakeupService> {
-    node.service_builder(&names.service("frames-ready")?).event().open_or_create().map_err(err("frames-ready event service"))
+    node.service_builder(&names.service("frames-ready")?)
+        .event()
+        .max_listeners(MAX_LISTENERS)
+        .max_notifiers(MAX_NOTIFIERS)
+        .max_nodes(EVENT_MAX_NODES)
+        .event_id_max_value(EVENT_ID_MAX)
+        .open_or_create()
+        .map_err(err("frames-ready event service"))
 }
 
 /// How long the daemon sleeps at most while an instruction runs when no camera notifies.
@@ -527,6 +628,11 @@ pub fn actions_service(node: &Node, names: &Names) -> Result<ActionsService> {
     node.service_builder(&names.service("actions")?)
         .publish_subscribe::<ActionMsg>()
         .subscriber_max_buffer_size(ACTIONS_BUFFER)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .subscriber_max_borrowed_samples(SUBSCRIBER_MAX_BORROWED)
+        .history_size(HISTORY)
+        .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(err("actions service"))
 }
@@ -535,6 +641,11 @@ pub fn status_service(node: &Node, names: &Names) -> Result<StatusService> {
     node.service_builder(&names.service("status")?)
         .publish_subscribe::<StatusMsg>()
         .subscriber_max_buffer_size(STATUS_BUFFER)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .subscriber_max_borrowed_samples(SUBSCRIBER_MAX_BORROWED)
+        .history_size(HISTORY)
+        .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(err("status service"))
 }
@@ -542,6 +653,11 @@ pub fn status_service(node: &Node, names: &Names) -> Result<StatusService> {
 pub fn instruction_service(node: &Node, names: &Names) -> Result<InstructionService> {
     node.service_builder(&names.service("instruction")?)
         .request_response::<InstructionRequest, InstructionResponse>()
+        .max_servers(MAX_SERVERS)
+        .max_clients(MAX_CLIENTS)
+        .max_active_requests_per_client(MAX_ACTIVE_REQUESTS)
+        .max_response_buffer_size(RESPONSE_BUFFER)
+        .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(err("instruction service"))
 }
@@ -549,6 +665,11 @@ pub fn instruction_service(node: &Node, names: &Names) -> Result<InstructionServ
 pub fn sim_service(node: &Node, names: &Names) -> Result<SimService> {
     node.service_builder(&names.service("sim")?)
         .request_response::<SimRequest, SimResponse>()
+        .max_servers(MAX_SERVERS)
+        .max_clients(MAX_CLIENTS)
+        .max_active_requests_per_client(MAX_ACTIVE_REQUESTS)
+        .max_response_buffer_size(RESPONSE_BUFFER)
+        .max_nodes(MAX_NODES)
         .open_or_create()
         .map_err(err("sim service"))
 }
@@ -640,11 +761,37 @@ impl Operator {
         Ok(Operator { node, names, instruction, client, status, actions, frames })
     }
 
+    /// Waits until the daemon serves and is ready (STATE answers Idle or Running): a server
+    /// exists from the first moments of the daemon's start-up, READY comes once it has loaded.
     pub fn wait_for_daemon(&self, timeout: Duration) -> Result<()> {
-        wait_for_server(&self.node, &self.instruction, timeout, "the daemon")
+        let t0 = Instant::now();
+        wait_for_server(&self.node, &self.instruction, timeout, "the daemon")?;
+        loop {
+            let left = timeout.saturating_sub(t0.elapsed());
+            let r = self.request(InstructionRequest::state(), left.min(Duration::from_secs(5)))?;
+            match r.state() {
+                Some(DaemonState::Starting) => {}
+                Some(_) => return Ok(()),
+                None => bail!("the daemon answered STATE without a state ({}): an older daemon?", r.message()),
+            }
+            if t0.elapsed() > timeout {
+                bail!("the daemon did not become ready within {timeout:?}: {}", r.message());
+            }
+            self.node.wait(Duration::from_millis(5)).map_err(err("interrupted"))?;
+        }
     }
 
+    /// The daemon's state, at once (a STATE request).
+    pub fn state(&self, timeout: Duration) -> Result<InstructionResponse> {
+        self.request(InstructionRequest::state(), timeout)
+    }
+
+    /// Sends one request; refused at once, naming the service, when no daemon serves it (a
+    /// request without a server reaches nobody).
     pub fn request(&self, req: InstructionRequest, timeout: Duration) -> Result<InstructionResponse> {
+        if self.instruction.dynamic_config().number_of_servers() == 0 {
+            bail!("no daemon serves {}/instruction (no server): start one, or wait for it (Operator::wait_for_daemon)", self.names.robot);
+        }
         call(&self.node, &self.client, req, timeout)
     }
 
@@ -720,20 +867,22 @@ mod tests {
     #[test]
     fn wire_codes_are_the_documented_ones() {
         use {DropReason as D, Finish as F, Refusal as R, Reject as J, StatusKind as K};
-        pin(Op::ALL, |e| e as u32, Op::from_u32, &[(Op::Start, 1), (Op::Cancel, 2)]);
+        pin(Op::ALL, |e| e as u32, Op::from_u32, &[(Op::Start, 1), (Op::Cancel, 2), (Op::State, 3)]);
         assert_eq!(Op::from_u32(0), None);
         pin(J::ALL, |e| e as u32, J::from_u32, &[
             (J::None, 0), (J::Empty, 1), (J::TooLong, 2), (J::NotUtf8, 3), (J::ControlCharacter, 4),
-            (J::Busy, 5), (J::BadStart, 6), (J::BadOp, 7), (J::NotRunning, 8), (J::Error, 9),
+            (J::Busy, 5), (J::BadStart, 6), (J::BadOp, 7), (J::NotRunning, 8), (J::Error, 9), (J::NotReady, 10),
         ]);
         pin(K::ALL, |e| e as u32, K::from_u32, &[
             (K::Ready, 1), (K::Accepted, 2), (K::Finished, 3), (K::Dropped, 4),
-            (K::FrameRejected, 5), (K::Shutdown, 6), (K::InstructionRejected, 7), (K::Sentence, 8),
+            (K::FrameRejected, 5), (K::Shutdown, 6), (K::InstructionRejected, 7), (K::Sentence, 8), (K::Starting, 9),
         ]);
         pin(Mode::ALL, |e| e as u32, Mode::from_u32, &[(Mode::Greedy, 1), (Mode::RecedingHorizon, 2)]);
         pin(F::ALL, |e| e as u32, F::from_u32, &[(F::Stop, 1), (F::MaxSteps, 2), (F::SentenceMaxSteps, 3)]);
         pin(D::ALL, |e| e as u32, D::from_u32, &[(D::CameraGone, 1), (D::FrameTimeout, 2), (D::Cancelled, 3), (D::Error, 4)]);
         pin(R::ALL, |e| e as u32, R::from_u32, &[(R::Size, 1), (R::Layout, 2), (R::Sequence, 3), (R::Stale, 4), (R::Heading, 5)]);
         pin(SimOp::ALL, |e| e as u32, SimOp::from_u32, &[(SimOp::Where, 1), (SimOp::Teleport, 2)]);
+        pin(DaemonState::ALL, |e| e as u32, DaemonState::from_u32, &[(DaemonState::Starting, 1), (DaemonState::Idle, 2), (DaemonState::Running, 3)]);
+        pin(ShutdownCode::ALL, |e| e as u32, ShutdownCode::from_u32, &[(ShutdownCode::Signal, 0), (ShutdownCode::StartFailed, 1)]);
     }
 }
