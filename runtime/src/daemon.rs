@@ -220,8 +220,8 @@ impl Ports {
 
 /// After SHUTDOWN: keeps the ports a moment for status subscribers that have not received from
 /// this daemon yet (`SHUTDOWN_LINGER`).
-fn linger(status_svc_subscribers: usize) {
-    if status_svc_subscribers > 0 {
+fn linger(status_svc: &StatusService) {
+    if status_svc.dynamic_config().number_of_subscribers() > 0 {
         std::thread::sleep(SHUTDOWN_LINGER);
     }
 }
@@ -272,7 +272,7 @@ pub fn run_daemon(opts: &DaemonOptions) -> Result<DaemonSummary> {
             let m = msg!("shutting down ({sig}) during start-up, while {}; no instruction ran", startup.describe(opts).as_str());
             log(&m);
             p.send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::Signal as u32, 0, 0, c, m.as_str()));
-            linger(p.status_svc.dynamic_config().number_of_subscribers());
+            linger(&p.status_svc);
             // The loader is not waited for: it may be inside tract or a read that cannot be cut
             // short; the process ends with it.
             return Ok(DaemonSummary { counters: c });
@@ -307,13 +307,13 @@ pub fn run_daemon(opts: &DaemonOptions) -> Result<DaemonSummary> {
         Ok(Ok(l)) => l,
         Ok(Err(e)) => {
             p.send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::StartFailed as u32, 0, 0, c, msg!("start-up failed: {e:#}").as_str()));
-            linger(p.status_svc.dynamic_config().number_of_subscribers());
+            linger(&p.status_svc);
             return Err(e);
         }
         Err(_) => {
             let m = "start-up failed: the loader thread panicked";
             p.send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::StartFailed as u32, 0, 0, c, m));
-            linger(p.status_svc.dynamic_config().number_of_subscribers());
+            linger(&p.status_svc);
             bail!("{m}");
         }
     };
@@ -635,7 +635,7 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
         send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Cancelled as u32, run.id, 0, c, "the daemon is shutting down"));
     }
     send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::Signal as u32, 0, 0, c, m.as_str()));
-    linger(status_svc.dynamic_config().number_of_subscribers());
+    linger(&status_svc);
     Ok(DaemonSummary { counters: c })
 }
 
