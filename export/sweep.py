@@ -45,6 +45,9 @@ CONFIGS = {
     # the same, the backbone's convolutions 2x2 stride 2 (tiles: fast in tract)
     "px-patch-swap-md-nohead": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED, "--swap", "1",
                                 "--modality-dropout", "0.3", "--no-heading"],
+    # the shipped recipe, selecting and keeping a moving average of the weights (less selection noise)
+    "px-patch-swap-md-nohead-ema": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
+                                    "--swap", "1", "--modality-dropout", "0.3", "--no-heading", "--ema", "0.995"],
     # the paper's recipe done honestly: frozen ImageNet EfficientNet-Lite0 features (no named columns: no swap)
     "lite0-md-nohead": ["--kind", "vg", "--features", "lite0", *SHIPPED, "--feat-dropout", "0.3",
                         "--modality-dropout", "0.3", "--no-heading"],

@@ -6,6 +6,7 @@ Adam (default parameters), gradient-norm clip 5, up to 100 epochs, best epoch by
 early stop after `--patience` epochs without dev improvement. CPU, seeded, deterministic, fixed threads.
 """
 import argparse
+import copy
 import json
 import math
 import subprocess
@@ -256,7 +257,11 @@ class EntitySwap:
 
 def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=0.0, word_dropout=0.0,
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
-              features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0):
+              features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0,
+              ema=0.0):
+    """ema > 0: dev selection, best.pt and the exported model use an exponential moving average of the weights
+    (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
+    that best-of-epochs selection on a small dev half otherwise picks up."""
     set_seed(seed)
     name = name or f"{kind}-{heldout}"
     out = Path(out_dir) / name
@@ -279,12 +284,15 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
                       late=late)
     opt = torch.optim.Adam(model.parameters())
     rng = np.random.default_rng(seed)
-    state = {"epoch": 0, "best_dev": -1.0, "best_epoch": 0, "history": [], "wall": 0.0}
+    state = {"epoch": 0, "best_dev": -1.0, "best_epoch": 0, "history": [], "wall": 0.0, "updates": 0}
+    shadow = copy.deepcopy(model) if ema > 0 else model  # the weights that are evaluated and kept
     last = out / "last.pt"
     if last.exists():
         ck = torch.load(last, weights_only=False)
         model.load_state_dict(ck["model"]); opt.load_state_dict(ck["opt"])
         state = ck["state"]; rng.bit_generator.state = ck["rng"]; torch.set_rng_state(ck["torch_rng"])
+        if ema > 0:
+            shadow.load_state_dict(ck["ema"])
     def say(msg):
         with open(log, "a") as f:
             f.write(msg + "\n")
@@ -295,6 +303,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     if kind == "vg":
         cfg.update(features=features, swap=swap, modality_dropout=modality_dropout, heading=heading, late=late,
                    templates=templates)
+    if ema > 0:
+        cfg.update(ema=ema)
         if features == "perception":
             cfg.update(cnn=cnn)
     if state["epoch"] == 0:
@@ -311,8 +321,15 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
             opt.step()
+            if ema > 0:
+                n = state.setdefault("updates", 0)
+                d = min(ema, (1 + n) / (10 + n))
+                with torch.no_grad():
+                    for a, b in zip(shadow.parameters(), model.parameters()):
+                        a.lerp_(b, 1 - d)
+                state["updates"] = n + 1
             tot += loss.item(); nb += 1
-        dev_ok, dev_pos = batched_greedy(model, vocab, worlds, feats, dev)
+        dev_ok, dev_pos = batched_greedy(shadow, vocab, worlds, feats, dev)
         state["epoch"] += 1
         state["wall"] += time.time() - t0
         state["history"].append({"epoch": state["epoch"], "loss": tot / nb, "dev_success": dev_ok,
@@ -320,12 +337,13 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         improved = dev_ok > state["best_dev"]
         if improved:
             state["best_dev"], state["best_epoch"] = dev_ok, state["epoch"]
-            torch.save({"model": model.state_dict(), "epoch": state["epoch"]}, out / "best.pt")
+            torch.save({"model": shadow.state_dict(), "epoch": state["epoch"]}, out / "best.pt")
         torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "state": state,
-                    "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()}, last)
+                    "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                    **({"ema": shadow.state_dict()} if ema > 0 else {})}, last)
         say(f"epoch {state['epoch']:3d} loss {tot / nb:.4f} dev {dev_ok:.4f} pos {dev_pos:.4f}"
             f"{' *' if improved else ''} ({time.time() - t0:.1f}s)")
-    return model, vocab, worlds, feats, (train, dev, test), state, cfg, out
+    return shadow, vocab, worlds, feats, (train, dev, test), state, cfg, out
 
 
 def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, backbone_rec=None, quick=False):
@@ -590,6 +608,7 @@ def main():
     ap.add_argument("--late", action="store_true", help="the decoder input also scores the actions (bilinear with ĥ)")
     ap.add_argument("--templates", type=int, default=0,
                     help="templated episodes on the training maps added to the training half (export/templates.py)")
+    ap.add_argument("--ema", type=float, default=0.0, help="select and keep a moving average of the weights (decay per batch)")
     ap.add_argument("--name")
     ap.add_argument("--out-dir", type=Path, default=TRAIN_DIR)
     ap.add_argument("--threads", type=int, default=1)
@@ -609,7 +628,7 @@ def main():
     r = train_nav(a.kind, a.heldout, a.epochs, a.patience, a.batch, a.seed, a.dropout, a.word_dropout, a.name,
                   out_dir=a.out_dir, feat_dropout=a.feat_dropout, features=a.features, swap=a.swap,
                   modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn,
-                  templates=a.templates)
+                  templates=a.templates, ema=a.ema)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 
