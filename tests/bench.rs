@@ -114,7 +114,7 @@ fn ipc_bench_reports_sane_latencies_through_separate_processes() {
     // --steps 30 runs about 7 test episodes through `sim` and `daemon`.
     let v = bench(&["--latency", "--ipc"]);
     assert_eq!(v["schema"], "sailnav-bench-ipc/1");
-    assert!(num(&v, "episodes") >= 1.0 && num(&v, "steps") >= num(&v, "episodes"));
+    assert!(num(&v, "episodes_run") >= 1.0 && num(&v, "steps") >= num(&v, "episodes_run"));
     for (p50, p99) in [("step_p50_ms", "step_p99_ms"), ("handoff_p50_us", "handoff_p99_us")] {
         let (a, b) = (num(&v, p50), num(&v, p99));
         assert!(a > 0.0 && a <= b, "{p50} {a} vs {p99} {b}");

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use sailnav::atlas::Atlas;
 use sailnav::beam::World;
-use sailnav::eval::Blind;
+use sailnav::observe::Blind;
 use sailnav::model::{Kind, Model};
 use sailnav::navigator::Navigator;
 use sailnav::observe::{read_png, Observer};

@@ -98,7 +98,7 @@ fn long_grid_episode(min: usize) -> (String, Pose) {
     let mut nav = sailnav::navigator::Navigator::new(model).unwrap();
     let map = sail.map("grid").unwrap();
     for ep in &sailnav::dataset::gold(&sail).episodes[0] {
-        let d = nav.decode(&ep.text, ep.start, World::Known(map), &mut sailnav::eval::Blind).unwrap();
+        let d = nav.decode(&ep.text, ep.start, World::Known(map), &mut sailnav::observe::Blind).unwrap();
         if d.actions.len() >= min {
             return (ep.text.clone(), ep.start);
         }

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use sailnav::eval::{eval_model, EvalOptions};
 use sailnav::sail::{sail_dir, Sail};
-use sailnav::world::{position_success, success, Split};
+use sailnav::world::{replay, Split};
 
 fn model(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../models").join(name)
@@ -15,15 +15,20 @@ fn model(name: &str) -> PathBuf {
 fn eval_reproduces_the_success_export_recorded() {
     let sail = Sail::load(&sail_dir(None)).unwrap();
     for (name, beam) in [("lo-l", 10), ("vg-l", 1)] {
-        let opts = EvalOptions { model: model(name), split: Split::Test, beam, heldout: None, limit: None, draw: None, progress: false, frames: None, perturb: None };
+        let opts = EvalOptions { model: model(name), split: Split::Test, beam, heldout: None, limit: None, attention: false, progress: false, frames: None, perturb: None };
         let r = eval_model(&sail, &opts).unwrap();
         assert_eq!(r.episodes_run, 535, "{name}: the test half of l has 535 episodes");
         let recorded = r.reference_success.expect("training.json records test success for K = 1 and 10");
         // At most 0.5 % of episodes may differ from floating-point near-ties.
         assert!((r.success - recorded).abs() <= 0.5, "{name} K={beam}: {:.2} % here, {recorded:.2} % in export/", r.success);
         for e in &r.episodes {
-            assert_eq!(e.success, success(e.final_pose, e.goal));
-            assert_eq!(e.position_success, position_success(e.final_pose, e.goal));
+            // The final pose is where the answer's actions lead on the map, and success is
+            // the paper's: that pose is the goal's position and heading.
+            let route = replay(sail.map(&e.map).unwrap(), e.start, &e.actions).unwrap();
+            assert_eq!(*route.last().unwrap(), e.final_pose, "{name} {}", e.id);
+            let (f, g) = (e.final_pose, e.goal);
+            assert_eq!(e.success, (f.x, f.y, f.heading) == (g.x, g.y, g.heading), "{name} {}", e.id);
+            assert_eq!(e.position_success, (f.x, f.y) == (g.x, g.y), "{name} {}", e.id);
             assert!(e.actions.len() <= 30 && !e.actions.is_empty());
             assert_eq!(e.finished, e.actions.last() == Some(&sailnav::world::Action::Stop));
         }
@@ -35,8 +40,9 @@ fn draw_writes_a_picture_and_an_attention_page_per_episode() {
     let sail = Sail::load(&sail_dir(None)).unwrap();
     let dir = std::env::temp_dir().join(format!("sailnav-draw-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let opts = EvalOptions { model: model("vg-jelly"), split: Split::Dev, beam: 10, heldout: None, limit: Some(2), draw: Some(dir.clone()), progress: false, frames: None, perturb: None };
+    let opts = EvalOptions { model: model("vg-jelly"), split: Split::Dev, beam: 10, heldout: None, limit: Some(2), attention: true, progress: false, frames: None, perturb: None };
     let r = eval_model(&sail, &opts).unwrap();
+    sailnav::report::draw_episodes(&sail, &dir, &r).unwrap();
     for e in &r.episodes {
         let png = image::open(dir.join(format!("{}-{}.png", e.map, e.id))).unwrap();
         assert!(png.width() > 100 && png.height() > 100);

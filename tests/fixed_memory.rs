@@ -158,6 +158,6 @@ fn steady_state_loop_has_a_fixed_footprint() {
     let lo = first_model(Kind::Lo).expect("models/ holds no language-only model");
     let mut nav = Navigator::new(Model::load(&lo, 10).unwrap()).unwrap();
     let l = "lo beam 10";
-    check(l, &run(l, &mut nav, World::Known(map), &mut sailnav::eval::Blind, start));
+    check(l, &run(l, &mut nav, World::Known(map), &mut sailnav::observe::Blind, start));
     eprintln!("{}", heap::report());
 }

@@ -106,7 +106,7 @@ fn a_paragraph_runs_its_sentences_one_after_the_other() {
                 nav.begin(first, p.start).unwrap();
                 let mut alone = Vec::new();
                 while !nav.stopped() {
-                    alone.push(nav.step(World::Known(map), &mut sailnav::eval::Blind).unwrap());
+                    alone.push(nav.step(World::Known(map), &mut sailnav::observe::Blind).unwrap());
                 }
                 assert_eq!(alone, p.actions[0], "{} sentence 1", p.id);
             }

@@ -18,11 +18,13 @@ use serde::Serialize;
 
 use crate::atlas::{Atlas, LiveWithAtlas};
 use crate::beam::World;
-use crate::eval::split_episodes;
+use crate::dataset::split_episodes;
+use crate::drive::DriveReport;
 use crate::model::{Kind, Model};
 use crate::navigator::Navigator;
 use crate::observe::view_directions;
-use crate::sail::{check_map_name, Sail};
+use crate::probe::percentile;
+use crate::sail::Sail;
 use crate::world::{Pose, Split, HEADINGS};
 
 pub const SCHEMA: &str = "sailnav-bench/1";
@@ -89,10 +91,11 @@ pub struct Stage {
 
 impl Stage {
     pub fn of(samples: &[Duration]) -> Stage {
-        let mut ms: Vec<f64> = samples.iter().map(|d| d.as_secs_f64() * 1e3).collect();
-        ms.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        let q = |q: f64| if ms.is_empty() { 0.0 } else { ms[((ms.len() - 1) as f64 * q).round() as usize] };
-        Stage { p50_ms: q(0.5), p90_ms: q(0.9), p99_ms: q(0.99), max_ms: q(1.0), mean_ms: ms.iter().sum::<f64>() / ms.len().max(1) as f64 }
+        let mut sorted = samples.to_vec();
+        sorted.sort_unstable();
+        let q = |q: f64| percentile(&sorted, q).as_secs_f64() * 1e3;
+        let mean_ms = samples.iter().map(|d| d.as_secs_f64() * 1e3).sum::<f64>() / samples.len().max(1) as f64;
+        Stage { p50_ms: q(0.5), p90_ms: q(0.9), p99_ms: q(0.99), max_ms: q(1.0), mean_ms }
     }
 }
 
@@ -245,11 +248,9 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     if manifest.kind != Kind::Vg {
         bail!("{}: a language-only model has no frames to bench (use a vg-* model)", dir.display());
     }
-    let beam = opts.beam.unwrap_or(manifest.beam_width);
-    let heldout = match (&opts.heldout, &manifest.heldout) {
-        (Some(h), _) | (None, Some(h)) => check_map_name(h)?.to_string(),
-        (None, None) => "jelly".to_string(),
-    };
+    let beam = manifest.beam(opts.beam, true);
+    // A bench model exported with random weights holds out no map: any test half will do.
+    let heldout = if manifest.heldout.is_none() && opts.heldout.is_none() { "jelly" } else { manifest.fold(opts.heldout.as_deref())? };
     let map = sail.map(&heldout)?;
     let mut nav = Navigator::new(Model::load(&dir, beam)?)?;
     nav.model.set_view_reuse(opts.view_reuse && !opts.backbone_only);
@@ -364,7 +365,7 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
             "live frames (greedy)".to_string()
         },
         beam,
-        heldout,
+        heldout: heldout.to_string(),
         split: "test".to_string(),
         episodes: actions.len(),
         warmup_steps: opts.warmup,
@@ -384,44 +385,37 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     })
 }
 
-/// The human-readable table of a report.
-pub fn format_report(r: &BenchReport) -> String {
-    let mut s = format!(
-        "bench {} ({} backbone{}, {}x{}), {} on {} {} ({} episodes), {} steps after {} warm-up, {} thread(s), {}\n",
-        r.model,
-        r.backbone,
-        if r.backbone_weights.starts_with("random") { ", random weights" } else { "" },
-        r.image[0],
-        r.image[1],
-        r.observation,
-        r.heldout,
-        r.split,
-        r.episodes,
-        r.steps,
-        r.warmup_steps,
-        r.threads,
-        r.engine
-    );
-    s.push_str(&format!("{:<14} {:>9} {:>9} {:>9} {:>9} {:>9}\n", "stage (ms)", "p50", "p90", "p99", "max", "mean"));
-    let st = &r.stages;
-    for (name, x) in STAGES.iter().zip([&st.frame_receive, &st.preprocess, &st.backbone, &st.head, &st.decoder, &st.decoder_beam, &st.total]) {
-        s.push_str(&format!("{name:<14} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3}\n", x.p50_ms, x.p90_ms, x.p99_ms, x.max_ms, x.mean_ms));
+impl std::fmt::Display for BenchReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let r = self;
+        let random = if r.backbone_weights.starts_with("random") { ", random weights" } else { "" };
+        writeln!(
+            f,
+            "bench {} ({} backbone{random}, {}x{}), {} on {} {} ({} episodes), {} steps after {} warm-up, {} thread(s), {}",
+            r.model, r.backbone, r.image[0], r.image[1], r.observation, r.heldout, r.split, r.episodes, r.steps, r.warmup_steps, r.threads, r.engine
+        )?;
+        writeln!(f, "{:<14} {:>9} {:>9} {:>9} {:>9} {:>9}", "stage (ms)", "p50", "p90", "p99", "max", "mean")?;
+        let st = &r.stages;
+        for (name, x) in STAGES.iter().zip([&st.frame_receive, &st.preprocess, &st.backbone, &st.head, &st.decoder, &st.decoder_beam, &st.total]) {
+            writeln!(f, "{name:<14} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3}", x.p50_ms, x.p90_ms, x.p99_ms, x.max_ms, x.mean_ms)?;
+        }
+        writeln!(
+            f,
+            "{:.1} steps/s; {:.2} beam rounds, {:.2} backbone runs, {:.2} reused frame sets, {:.1} head rows, {:.1} decoder rows per step",
+            r.steps_per_s, r.rounds_per_step, r.backbone_runs_per_step, r.backbone_reused_per_step, r.head_rows_per_step, r.decoder_rows_per_step
+        )?;
+        let a = &r.allocations;
+        if a.counted {
+            writeln!(
+                f,
+                "heap allocations per step: mean {:.1} (min {}, max {}), {:.0} bytes; inside tract {:.1}; the runtime's own code at most {}",
+                a.per_step_mean, a.per_step_min, a.per_step_max, a.bytes_per_step_mean, a.tract_per_step_mean, a.own_per_step_max
+            )?;
+        } else {
+            writeln!(f, "heap allocations: not counted (no counting allocator installed)")?;
+        }
+        writeln!(f, "peak RSS {:.1} MiB; {} ({} cores)", r.peak_rss_mib, r.machine.cpu, r.machine.cores)
     }
-    s.push_str(&format!(
-        "{:.1} steps/s; {:.2} beam rounds, {:.2} backbone runs, {:.2} reused frame sets, {:.1} head rows, {:.1} decoder rows per step\n",
-        r.steps_per_s, r.rounds_per_step, r.backbone_runs_per_step, r.backbone_reused_per_step, r.head_rows_per_step, r.decoder_rows_per_step
-    ));
-    let a = &r.allocations;
-    if a.counted {
-        s.push_str(&format!(
-            "heap allocations per step: mean {:.1} (min {}, max {}), {:.0} bytes; inside tract {:.1}; the runtime's own code at most {}\n",
-            a.per_step_mean, a.per_step_min, a.per_step_max, a.bytes_per_step_mean, a.tract_per_step_mean, a.own_per_step_max
-        ));
-    } else {
-        s.push_str("heap allocations: not counted (no counting allocator installed)\n");
-    }
-    s.push_str(&format!("peak RSS {:.1} MiB; {} ({} cores)\n", r.peak_rss_mib, r.machine.cpu, r.machine.cores));
-    s
 }
 
 /// `bench --latency --ipc`: the robot's loop across processes, as `runtime drive` runs it: `sim`
@@ -431,17 +425,10 @@ pub fn format_report(r: &BenchReport) -> String {
 #[derive(Clone, Debug, Serialize)]
 pub struct IpcBenchReport {
     pub schema: &'static str,
-    pub model: String,
-    pub beam: usize,
-    pub heldout: String,
-    pub episodes: usize,
+    /// Actions the daemon emitted over all episodes.
     pub steps: usize,
-    pub step_p50_ms: f64,
-    pub step_p99_ms: f64,
-    pub handoff_p50_us: f64,
-    pub handoff_p99_us: f64,
-    pub success: f64,
-    pub wall_s: f64,
+    #[serde(flatten)]
+    pub drive: DriveReport,
 }
 
 pub fn bench_ipc(sail_dir: &Path, opts: &BenchOptions) -> Result<IpcBenchReport> {
@@ -449,39 +436,126 @@ pub fn bench_ipc(sail_dir: &Path, opts: &BenchOptions) -> Result<IpcBenchReport>
         Some(m) => m.clone(),
         None => default_model(&opts.models_dir)?,
     };
-    let manifest = crate::model::Manifest::load(&dir)?;
-    let heldout = match (&opts.heldout, &manifest.heldout) {
-        (Some(h), _) | (None, Some(h)) => check_map_name(h)?.to_string(),
-        (None, None) => bail!("{} names no held-out map; pass --heldout MAP", dir.display()),
-    };
+    let heldout = crate::model::Manifest::load(&dir)?.fold(opts.heldout.as_deref())?;
     // Test-half episodes average about four actions: --steps N runs about N / 4 of them.
     let d = crate::drive::DriveOptions {
         sail: sail_dir.to_path_buf(),
         model: dir,
-        map: heldout.clone(),
+        map: heldout.to_string(),
         split: Split::Test,
         beam: opts.beam,
         atlas: None,
-        heldout: Some(heldout.clone()),
+        heldout: Some(heldout.to_string()),
         limit: Some((opts.steps / 4).max(1)),
         robot: None,
         logs: PathBuf::from("build/bench-ipc"),
         progress: true,
         paragraphs: false,
     };
-    let r = crate::drive::drive(&d)?;
-    Ok(IpcBenchReport {
-        schema: "sailnav-bench-ipc/1",
-        model: r.model,
-        beam: r.beam,
-        heldout,
-        episodes: r.episodes_run,
-        steps: r.episodes.iter().map(|e| e.actions.len()).sum(),
-        step_p50_ms: r.step_p50_ms,
-        step_p99_ms: r.step_p99_ms,
-        handoff_p50_us: r.handoff_p50_us,
-        handoff_p99_us: r.handoff_p99_us,
-        success: r.success,
-        wall_s: r.wall_s,
-    })
+    let drive = crate::drive::drive(&d)?;
+    let steps = drive.episodes.iter().map(|e| e.actions.len()).sum();
+    Ok(IpcBenchReport { schema: "sailnav-bench-ipc/1", steps, drive })
+}
+
+impl std::fmt::Display for IpcBenchReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let r = &self.drive;
+        writeln!(
+            f,
+            "{} through sim + daemon (beam {}, {} episodes, {} steps): step p50 {:.2} ms, p99 {:.2} ms; handoff p50 {:.1} us, p99 {:.1} us",
+            r.model, r.beam, r.episodes_run, self.steps, r.step_p50_ms, r.step_p99_ms, r.handoff_p50_us, r.handoff_p99_us
+        )
+    }
+}
+
+/// `runtime bench-ipc`: the frame handoff alone (published → the receiver has it), with a
+/// receiver process that waits like the daemon while an instruction runs: asleep in the
+/// frames-ready listener, woken by the publisher's notification.
+#[derive(Clone, Debug, Serialize)]
+pub struct HandoffReport {
+    pub frames: usize,
+    pub size: u32,
+    pub bytes: usize,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub max_us: f64,
+}
+
+/// The receiver side: takes frame sets like the daemon (same services, same wait) and answers
+/// each with an `ActionMsg` whose `handoff_ns` is capture → received.
+pub fn handoff_sink(robot: &str) -> Result<()> {
+    use crate::ipc::*;
+    let names = Names::new(robot)?;
+    let node = node(&format!("sailnav-bench-sink-{}", std::process::id()))?;
+    let frames = ctx(frames_service(&node, &names)?.subscriber_builder().create(), "frames subscriber")?;
+    let ready = ctx(wakeup_service(&node, &names)?.listener_builder().create(), "frames-ready listener")?;
+    let actions = ctx(actions_service(&node, &names)?.publisher_builder().create(), "actions publisher")?;
+    loop {
+        let _ = ready.timed_wait(|_| {}, FRAMES_FALLBACK);
+        if node.wait(Duration::ZERO).is_err() {
+            return Ok(());
+        }
+        while let Some(s) = ctx(frames.receive(), "frames receive")? {
+            let recv = now_ns();
+            let h = *s.user_header();
+            let a = ActionMsg { frame_sequence: h.sequence, handoff_ns: recv.saturating_sub(h.timestamp_ns), ..Default::default() };
+            let _ = actions.send_copy(a);
+        }
+    }
+}
+
+pub fn bench_handoff(n: usize, size: u32) -> Result<HandoffReport> {
+    use crate::ipc::*;
+    use iceoryx2::service::port_factory::PortFactory as _;
+    let robot = format!("sailnav-bench-{}", std::process::id());
+    let op = Operator::new(&robot, &format!("sailnav-bench-{}", std::process::id()))?;
+    let publisher = frames_publisher(&op.frames, size, size)?;
+    let ready = ctx(wakeup_service(&op.node, &op.names)?.notifier_builder().create(), "frames-ready notifier")?;
+    let mut sink = crate::drive::Proc::spawn("bench sink", &["bench-ipc".into(), "--sink".into(), "--robot".into(), robot.clone()], None)?;
+    let t0 = Instant::now();
+    while op.frames.dynamic_config().number_of_subscribers() == 0 {
+        if t0.elapsed() > Duration::from_secs(60) || !sink.alive() {
+            bail!("the bench sink did not subscribe");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let bytes = 4 * size as usize * size as usize * 3;
+    let frames: Vec<u8> = (0..bytes).map(|i| (i % 251) as u8).collect();
+    let mut lat = Vec::with_capacity(n);
+    let mut acts = Vec::new();
+    for seq in 1..=(n as u64 + 20) {
+        publish_frames(&publisher, seq, 0, size, size, &frames)?;
+        let _ = ready.notify();
+        let t = Instant::now();
+        loop {
+            acts.clear();
+            op.drain_actions(&mut acts)?;
+            if let Some(a) = acts.iter().find(|a| a.frame_sequence == seq) {
+                if seq > 20 {
+                    lat.push(a.handoff_ns);
+                }
+                break;
+            }
+            if t.elapsed() > Duration::from_secs(10) {
+                bail!("no answer for frame set {seq}");
+            }
+            std::hint::spin_loop();
+        }
+        // Spread the frames out like a camera would (and let the sink go back to sleep).
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let _ = sink.terminate(Duration::from_secs(5));
+    lat.sort_unstable();
+    let us = |q: f64| percentile(&lat, q) as f64 / 1e3;
+    Ok(HandoffReport { frames: lat.len(), size, bytes, p50_us: us(0.5), p99_us: us(0.99), max_us: us(1.0) })
+}
+
+impl std::fmt::Display for HandoffReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "bench-ipc: {} frame sets of 4 x {}x{}x3 = {} bytes, publish + notify -> the receiver, asleep in its listener like the running daemon, has it: p50 {:.1} us, p99 {:.1} us, max {:.1} us",
+            self.frames, self.size, self.size, self.bytes, self.p50_us, self.p99_us, self.max_us
+        )
+    }
 }

@@ -36,12 +36,11 @@ use anyhow::{bail, Context, Result};
 
 use crate::atlas::{Atlas, LiveWithAtlas};
 use crate::beam::World;
-use crate::eval::Blind;
 use crate::ipc::{self, *};
 use crate::model::{Kind, Manifest, Model};
 use crate::navigator::Navigator;
 use crate::paragraph::sentences;
-use crate::observe::Observer;
+use crate::observe::{Blind, Observer};
 use crate::sail::Map;
 use crate::tokenizer::TokenError;
 use crate::world::{Action, Pose, HEADINGS};
@@ -325,7 +324,7 @@ pub fn run_daemon(opts: &DaemonOptions) -> Result<DaemonSummary> {
 fn load(opts: &DaemonOptions, startup: &Startup) -> Result<Loaded> {
     let manifest = Manifest::load(&opts.model)?;
     let vg = manifest.kind == Kind::Vg;
-    let width = opts.beam.unwrap_or(if opts.map.is_some() { manifest.beam_width } else { 1 });
+    let width = manifest.beam(opts.beam, opts.map.is_some());
     if width > 1 && opts.map.is_none() && vg {
         bail!("--beam {width} plans over imagined poses: it needs --map (and its atlas); without a map the daemon is greedy");
     }

@@ -3,11 +3,11 @@
 
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::sail::{Map, Sail, MAP_NAMES};
-use crate::world::{replay, Episode, GoldError};
+use crate::world::{replay, split_of, Episode, GoldError, Split};
 
 /// A map as `<map>.world.json` holds it (and `runtime worlds`' worlds.json, per world): nodes
 /// with x, y, item; edges with a, b (indices into nodes), wall, floor.
@@ -22,6 +22,25 @@ pub(crate) struct WorldFile<'a> {
 pub struct Gold {
     pub episodes: Vec<Vec<Episode>>,
     pub failures: Vec<GoldError>,
+}
+
+impl Gold {
+    /// `runtime check`'s report: per map its size and how many gold sequences replay.
+    pub fn summary(&self, sail: &Sail) -> String {
+        let mut s = String::new();
+        let mut total = 0;
+        for (m, map) in sail.maps.iter().enumerate() {
+            let n = sail.instructions[m].len();
+            total += n;
+            s += &format!("{:>5}: {} nodes, {} edges, {} instructions, {} replay\n", map.name, map.nodes.len(), map.edges.len(), n, self.episodes[m].len());
+        }
+        let ok: usize = self.episodes.iter().map(Vec::len).sum();
+        s += &format!("replay: {ok} of {total} gold action sequences reproduce their path\n");
+        for f in &self.failures {
+            s += &format!("  does not replay: {f}\n");
+        }
+        s
+    }
 }
 
 /// Derives every gold action sequence and checks that replaying it reproduces the path.
@@ -85,4 +104,22 @@ pub fn write_dataset(sail: &Sail, out: &Path) -> Result<Gold> {
         std::fs::write(&p, serde_json::to_vec(&rows)?).with_context(|| format!("cannot write {}", p.display()))?;
     }
     Ok(gold)
+}
+
+/// Episodes of one split of the fold that holds out `heldout`, in file order.
+pub fn split_episodes(sail: &Sail, heldout: &str, split: Split) -> Result<Vec<Episode>> {
+    let g = gold(sail);
+    if let Some(f) = g.failures.first() {
+        bail!("a gold path does not replay: {f}");
+    }
+    let mut out = Vec::new();
+    for (m, name) in MAP_NAMES.iter().enumerate() {
+        let n = sail.instructions[m].len();
+        for (i, ep) in g.episodes[m].iter().enumerate() {
+            if split_of(heldout, name, i, n) == split {
+                out.push(ep.clone());
+            }
+        }
+    }
+    Ok(out)
 }

@@ -1,6 +1,6 @@
 //! `runtime drive`: runs a split through `runtime sim` and `runtime daemon`, each its own process
 //! (the current executable with those subcommands), over iceoryx2, and scores the simulated
-//! robot's final poses like `runtime eval`. `bench-ipc` measures the frame handoff latency.
+//! robot's final poses like `runtime eval`.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -9,11 +9,11 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use crate::eval::split_episodes;
-use iceoryx2::service::port_factory::PortFactory as _;
+use crate::dataset::split_episodes;
 use crate::ipc::{self, *};
 use crate::model::Manifest;
-use crate::sail::{check_map_name, Sail};
+use crate::probe::percentile;
+use crate::sail::Sail;
 use crate::world::{position_success, success, Action, Pose, Split};
 
 /// A child process that is sent SIGTERM (then killed) when dropped.
@@ -127,22 +127,12 @@ pub struct DriveReport {
     pub episodes: Vec<DriveEpisode>,
 }
 
-pub fn percentile_ns(sorted: &[u64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize] as f64
-}
-
 pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
     let t_start = Instant::now();
     let sail = Sail::load(&opts.sail)?;
     let map = sail.map(&opts.map)?.clone();
     let manifest = Manifest::load(&opts.model)?;
-    let heldout = match (&opts.heldout, &manifest.heldout) {
-        (Some(h), _) | (None, Some(h)) => check_map_name(h)?,
-        (None, None) => bail!("{} names no held-out map; pass --heldout MAP", opts.model.display()),
-    };
+    let heldout = manifest.fold(opts.heldout.as_deref())?;
     // (id, text, start, goal) of each instruction sent.
     let mut episodes: Vec<(String, String, Pose, Pose)> = if opts.paragraphs {
         if map.name != heldout {
@@ -158,7 +148,7 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
     if episodes.is_empty() {
         bail!("the {:?} split of fold {heldout} has no episode on map {}", opts.split, map.name);
     }
-    let beam = opts.beam.unwrap_or(manifest.beam_width);
+    let beam = manifest.beam(opts.beam, true);
     let size = manifest.image.as_ref().map_or(64, |i| i.height as u32);
     let robot = opts.robot.clone().unwrap_or_else(|| format!("sailnav-drive-{}", std::process::id()));
     std::fs::create_dir_all(&opts.logs).with_context(|| format!("cannot create {}", opts.logs.display()))?;
@@ -280,23 +270,90 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
         episodes_run: results.len(),
         success: 100.0 * results.iter().filter(|r| r.success).count() as f64 / n,
         position_success: 100.0 * results.iter().filter(|r| r.position_success).count() as f64 / n,
-        step_p50_ms: percentile_ns(&steps_ns, 0.5) / 1e6,
-        step_p99_ms: percentile_ns(&steps_ns, 0.99) / 1e6,
-        handoff_p50_us: percentile_ns(&handoff_ns, 0.5) / 1e3,
-        handoff_p99_us: percentile_ns(&handoff_ns, 0.99) / 1e3,
+        step_p50_ms: percentile(&steps_ns, 0.5) as f64 / 1e6,
+        step_p99_ms: percentile(&steps_ns, 0.99) as f64 / 1e6,
+        handoff_p50_us: percentile(&handoff_ns, 0.5) as f64 / 1e3,
+        handoff_p99_us: percentile(&handoff_ns, 0.99) as f64 / 1e3,
         wall_s: t_start.elapsed().as_secs_f64(),
         counters,
         episodes: results,
     })
 }
 
-/// Which episodes drive and the offline eval answer differently (ids), given both reports.
-pub fn differences(drive: &DriveReport, eval: &crate::eval::EvalReport) -> Vec<(String, Vec<Action>, Vec<Action>, bool, bool)> {
+impl std::fmt::Display for DriveReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let r = self;
+        writeln!(
+            f,
+            "drive {} on {} {:?} ({} episodes, beam {}, sim + daemon over iceoryx2): success {:.2} %, position only {:.2} %; step p50 {:.2} ms, p99 {:.2} ms; handoff p50 {:.1} us, p99 {:.1} us; {} frame sets rejected; {:.1} s",
+            r.model, r.map, r.split, r.episodes_run, r.beam, r.success, r.position_success, r.step_p50_ms, r.step_p99_ms, r.handoff_p50_us, r.handoff_p99_us, r.counters.rejected(), r.wall_s
+        )
+    }
+}
+
+/// An episode (or paragraph) that drive and the offline run answered differently.
+#[derive(Clone, Debug)]
+pub struct Difference {
+    pub id: String,
+    pub eval: Vec<Action>,
+    pub drive: Vec<Action>,
+    pub eval_success: bool,
+    pub drive_success: bool,
+}
+
+/// `drive --compare`: the offline run of the same split and beam width (`eval`, or `eval
+/// --paragraphs` with the splitter segmentation), and the episodes that differ.
+pub struct Comparison {
+    /// The offline run's summary line.
+    pub offline: String,
+    pub paragraphs: bool,
+    pub compared: usize,
+    pub differences: Vec<Difference>,
+}
+
+pub fn compare(opts: &DriveOptions, drive: &DriveReport) -> Result<Comparison> {
+    let sail = Sail::load(&opts.sail)?;
+    let (model, split, heldout, limit) = (opts.model.clone(), opts.split, opts.heldout.clone(), opts.limit);
+    let (offline, differences) = if opts.paragraphs {
+        let o = crate::paragraph::ParagraphOptions { model, split, beam: drive.beam, heldout, limit };
+        let reports = crate::paragraph::eval_paragraphs(&sail, &o)?;
+        let e = reports.iter().find(|x| x.segmentation == crate::paragraph::Segmentation::Split).context("eval --paragraphs gave no splitter report")?;
+        let line = format!("eval --paragraphs (splitter) {} on {} {:?} ({} paragraphs, beam {}): success {:.2} %, position only {:.2} %", e.model, e.heldout, e.split, e.paragraphs_run, e.beam, e.success, e.position_success);
+        (line, paragraph_differences(drive, e))
+    } else {
+        let o = crate::eval::EvalOptions { model, split, beam: drive.beam, heldout, limit, attention: false, progress: opts.progress, frames: None, perturb: None };
+        let e = crate::eval::eval_model(&sail, &o)?;
+        let line = format!("eval (offline beam) {} on {} {:?} ({} episodes, beam {}): success {:.2} %, position only {:.2} %", e.model, e.heldout, e.split, e.episodes_run, e.beam, e.success, e.position_success);
+        (line, differences(drive, &e))
+    };
+    Ok(Comparison { offline, paragraphs: opts.paragraphs, compared: drive.episodes_run, differences })
+}
+
+impl std::fmt::Display for Comparison {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let flips = self.differences.iter().filter(|d| d.eval_success != d.drive_success).count();
+        let (things, what) = if self.paragraphs { ("paragraphs", "action sequences or final poses") } else { ("episodes", "action sequences") };
+        writeln!(f, "{}", self.offline)?;
+        writeln!(f, "{} of {} {things} have different {what} ({flips} change success)", self.differences.len(), self.compared)?;
+        let names = |v: &[Action]| v.iter().map(|a| a.name()).collect::<Vec<_>>().join(" ");
+        let verdict = |ok: bool| if ok { "success" } else { "fail" };
+        for d in self.differences.iter().take(20) {
+            match self.paragraphs {
+                true => writeln!(f, "  {}: eval [{}], drive [{}]", d.id, names(&d.eval), names(&d.drive))?,
+                false => writeln!(f, "  {}: eval [{}] ({}), drive [{}] ({})", d.id, names(&d.eval), verdict(d.eval_success), names(&d.drive), verdict(d.drive_success))?,
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Which episodes drive and the offline eval answer differently.
+pub fn differences(drive: &DriveReport, eval: &crate::eval::EvalReport) -> Vec<Difference> {
     let mut out = Vec::new();
     for d in &drive.episodes {
         if let Some(e) = eval.episodes.iter().find(|e| e.id == d.id) {
             if e.actions != d.actions {
-                out.push((d.id.clone(), e.actions.clone(), d.actions.clone(), e.success, d.success));
+                out.push(Difference { id: d.id.clone(), eval: e.actions.clone(), drive: d.actions.clone(), eval_success: e.success, drive_success: d.success });
             }
         }
     }
@@ -304,98 +361,17 @@ pub fn differences(drive: &DriveReport, eval: &crate::eval::EvalReport) -> Vec<(
 }
 
 /// Which paragraphs drive and `eval --paragraphs` (the splitter segmentation) answer
-/// differently: (id, eval's actions, drive's actions, eval's success, drive's success). eval's
-/// actions are its sentences' actions one after the other, as the daemon emits them.
-pub fn paragraph_differences(drive: &DriveReport, eval: &crate::paragraph::ParagraphReport) -> Vec<(String, Vec<Action>, Vec<Action>, bool, bool)> {
+/// differently. eval's actions are its sentences' actions one after the other, as the daemon
+/// emits them.
+pub fn paragraph_differences(drive: &DriveReport, eval: &crate::paragraph::ParagraphReport) -> Vec<Difference> {
     let mut out = Vec::new();
     for d in &drive.episodes {
-        match eval.paragraphs.iter().find(|e| e.id == d.id) {
-            Some(e) => {
-                let flat: Vec<Action> = e.actions.iter().flatten().copied().collect();
-                if flat != d.actions || e.final_pose != d.final_pose {
-                    out.push((d.id.clone(), flat, d.actions.clone(), e.success, d.success));
-                }
-            }
-            None => out.push((d.id.clone(), Vec::new(), d.actions.clone(), false, d.success)),
-        }
+        let (flat, ok) = match eval.paragraphs.iter().find(|e| e.id == d.id) {
+            Some(e) if e.final_pose == d.final_pose && e.actions.iter().flatten().eq(d.actions.iter()) => continue,
+            Some(e) => (e.actions.iter().flatten().copied().collect(), e.success),
+            None => (Vec::new(), false),
+        };
+        out.push(Difference { id: d.id.clone(), eval: flat, drive: d.actions.clone(), eval_success: ok, drive_success: d.success });
     }
     out
-}
-
-/// `runtime bench-ipc`: frame handoff latency (published → the receiver has it), with a
-/// receiver process that polls like the daemon does while an instruction runs.
-#[derive(Clone, Debug, Serialize)]
-pub struct BenchIpcReport {
-    pub frames: usize,
-    pub size: u32,
-    pub bytes: usize,
-    pub p50_us: f64,
-    pub p99_us: f64,
-    pub max_us: f64,
-}
-
-/// The receiver side: takes frame sets like the daemon (same service, same polling) and answers
-/// each with an `ActionMsg` whose `handoff_ns` is capture → received.
-pub fn bench_sink(robot: &str) -> Result<()> {
-    let names = Names::new(robot)?;
-    let node = ipc::node(&format!("sailnav-bench-sink-{}", std::process::id()))?;
-    let frames = ctx(frames_service(&node, &names)?.subscriber_builder().create(), "frames subscriber")?;
-    let actions = ctx(actions_service(&node, &names)?.publisher_builder().create(), "actions publisher")?;
-    while node.wait(Duration::from_micros(50)).is_ok() {
-        while let Some(s) = ctx(frames.receive(), "frames receive")? {
-            let recv = now_ns();
-            let h = *s.user_header();
-            let a = ActionMsg { frame_sequence: h.sequence, handoff_ns: recv.saturating_sub(h.timestamp_ns), ..Default::default() };
-            let _ = actions.send_copy(a);
-        }
-    }
-    Ok(())
-}
-
-pub fn bench_ipc(n: usize, size: u32) -> Result<BenchIpcReport> {
-    let robot = format!("sailnav-bench-{}", std::process::id());
-    let op = Operator::new(&robot, &format!("sailnav-bench-{}", std::process::id()))?;
-    let publisher = frames_publisher(&op.frames, size, size)?;
-    let mut sink = Proc::spawn("bench sink", &["bench-ipc".into(), "--sink".into(), "--robot".into(), robot.clone()], None)?;
-    let t0 = Instant::now();
-    while op.frames.dynamic_config().number_of_subscribers() == 0 {
-        if t0.elapsed() > Duration::from_secs(60) || !sink.alive() {
-            bail!("the bench sink did not subscribe");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    let bytes = 4 * size as usize * size as usize * 3;
-    let frames: Vec<u8> = (0..bytes).map(|i| (i % 251) as u8).collect();
-    let mut lat = Vec::with_capacity(n);
-    let mut acts = Vec::new();
-    for seq in 1..=(n as u64 + 20) {
-        publish_frames(&publisher, seq, 0, size, size, &frames)?;
-        let t = Instant::now();
-        loop {
-            acts.clear();
-            op.drain_actions(&mut acts)?;
-            if let Some(a) = acts.iter().find(|a| a.frame_sequence == seq) {
-                if seq > 20 {
-                    lat.push(a.handoff_ns);
-                }
-                break;
-            }
-            if t.elapsed() > Duration::from_secs(10) {
-                bail!("no answer for frame set {seq}");
-            }
-            std::hint::spin_loop();
-        }
-        // Spread the frames out like a camera would (and let the sink go back to sleep).
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    let _ = sink.terminate(Duration::from_secs(5));
-    lat.sort_unstable();
-    Ok(BenchIpcReport {
-        frames: lat.len(),
-        size,
-        bytes,
-        p50_us: percentile_ns(&lat, 0.5) / 1e3,
-        p99_us: percentile_ns(&lat, 0.99) / 1e3,
-        max_us: *lat.last().unwrap_or(&0) as f64 / 1e3,
-    })
 }

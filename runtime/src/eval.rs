@@ -9,34 +9,26 @@
 //! clean and under each named change.
 
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, ensure, Context, Result};
 use serde::Serialize;
 
 use crate::atlas::{Atlas, LiveWithAtlas};
 use crate::beam::World;
-use crate::dataset::gold;
+use crate::dataset::split_episodes;
 use crate::model::Kind;
 use crate::navigator::Navigator;
-use crate::observe::{FrameSource, MapFrameSet, MapFrames, Observation, Observer};
+use crate::observe::{Blind, FrameSource, MapFrameSet, MapFrames, Observer};
 use crate::perturb::Perturb;
+use crate::probe::percentile;
 use crate::run::Run;
 use crate::sail::{Sail, MAP_NAMES};
-use crate::world::{position_success, split_of, success, Action, Episode, Pose, Split};
+use crate::world::{position_success, success, Action, Pose, Split};
 
 /// The paper's Table 1 (success, position and heading, averaged over the three folds).
 pub const PAPER_LANGUAGE_ONLY: f64 = 60.50;
 pub const PAPER_VISUALLY_GROUNDED: f64 = 65.45;
-
-/// Observer for language-only models, which never look.
-pub struct Blind;
-
-impl Observer for Blind {
-    fn observe(&mut self, pose: Pose) -> Result<Observation<'_>> {
-        bail!("a language-only model asked for an observation at {pose}")
-    }
-}
 
 #[derive(Clone, Debug)]
 pub struct EvalOptions {
@@ -47,7 +39,9 @@ pub struct EvalOptions {
     pub heldout: Option<String>,
     /// Evaluate only the first N episodes of the split.
     pub limit: Option<usize>,
-    pub draw: Option<PathBuf>,
+    /// Keep the attention of every answer's steps (`EpisodeResult::attention`, for
+    /// `report::draw_episodes`).
+    pub attention: bool,
     pub progress: bool,
     /// Read frames from this folder instead of the renderer: `render`'s layout for the one map
     /// the split touches, or one subfolder per map (`DIR/grid`, `DIR/jelly`, `DIR/l`; used
@@ -62,7 +56,7 @@ pub struct EvalOptions {
 impl EvalOptions {
     /// Test half, beam 10, renderer frames, no progress bar.
     pub fn new(model: PathBuf) -> EvalOptions {
-        EvalOptions { model, split: Split::Test, beam: 10, heldout: None, limit: None, draw: None, progress: false, frames: None, perturb: None }
+        EvalOptions { model, split: Split::Test, beam: 10, heldout: None, limit: None, attention: false, progress: false, frames: None, perturb: None }
     }
 }
 
@@ -80,6 +74,10 @@ pub struct EpisodeResult {
     pub finished: bool,
     pub success: bool,
     pub position_success: bool,
+    /// With `EvalOptions::attention`: per action of the answer, the attention over the
+    /// instruction's words.
+    #[serde(skip)]
+    pub attention: Option<Vec<Vec<f32>>>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -123,32 +121,6 @@ fn reference_success(dir: &Path, split: Split, beam: usize) -> Option<f64> {
         _ => return None,
     };
     t["results"][format!("{split}_{decoding}")]["success"].as_f64().map(|v| 100.0 * v)
-}
-
-/// Episodes of one split of the fold that holds out `heldout`, in file order.
-pub fn split_episodes(sail: &Sail, heldout: &str, split: Split) -> Result<Vec<Episode>> {
-    let g = gold(sail);
-    if let Some(f) = g.failures.first() {
-        bail!("a gold path does not replay: {f}");
-    }
-    let mut out = Vec::new();
-    for (m, name) in MAP_NAMES.iter().enumerate() {
-        let n = sail.instructions[m].len();
-        for (i, ep) in g.episodes[m].iter().enumerate() {
-            if split_of(heldout, name, i, n) == split {
-                out.push(ep.clone());
-            }
-        }
-    }
-    Ok(out)
-}
-
-fn percentile(sorted: &[Duration], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
-    sorted[i].as_secs_f64() * 1e3
 }
 
 /// The frames folder of `map`: `root/<map>` when that folder exists, else `root` itself when
@@ -221,9 +193,6 @@ pub fn eval_model_with(sail: &Sail, opts: &EvalOptions, bar: &indicatif::Progres
         (_, false) => folders.join(", "),
     };
     let perturb = if kind == Kind::Vg { opts.perturb.map(|p| p.label()) } else { None };
-    if let Some(dir) = &opts.draw {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
     if own_bar {
         bar.set_length(episodes.len() as u64);
         bar.set_message(format!("eval {name} {:?} beam {}", opts.split, opts.beam));
@@ -253,6 +222,11 @@ pub fn eval_model_with(sail: &Sail, opts: &EvalOptions, bar: &indicatif::Progres
         }
         rounds.push(nav.stats().total);
         let best = nav.beam.answer().clone();
+        // The attention of the answer's own steps, recomputed along its actions.
+        let attention = match opts.attention {
+            true => Some(nav.force(&ep.text, ep.start, &best.actions, World::Known(map), observer)?.attention),
+            false => None,
+        };
         let r = EpisodeResult {
             id: ep.id.clone(),
             map: ep.map.to_string(),
@@ -266,10 +240,8 @@ pub fn eval_model_with(sail: &Sail, opts: &EvalOptions, bar: &indicatif::Progres
             finished: best.finished,
             success: success(best.pose, ep.goal),
             position_success: position_success(best.pose, ep.goal),
+            attention,
         };
-        if let Some(dir) = &opts.draw {
-            crate::report::draw_episode(dir, &mut nav, map, observer, &r)?;
-        }
         results.push(r);
         bar.inc(1);
     }
@@ -288,8 +260,8 @@ pub fn eval_model_with(sail: &Sail, opts: &EvalOptions, bar: &indicatif::Progres
         success: 100.0 * results.iter().filter(|r| r.success).count() as f64 / n,
         position_success: 100.0 * results.iter().filter(|r| r.position_success).count() as f64 / n,
         rounds: rounds.len(),
-        round_p50_ms: percentile(&rounds, 0.5),
-        round_p99_ms: percentile(&rounds, 0.99),
+        round_p50_ms: percentile(&rounds, 0.5).as_secs_f64() * 1e3,
+        round_p99_ms: percentile(&rounds, 0.99).as_secs_f64() * 1e3,
         wall_s: t_start.elapsed().as_secs_f64(),
         // export/ evaluated on the renderer's clean frames only.
         reference_success: if opts.limit.is_none() && (clean || kind == Kind::Lo) { reference_success(&opts.model, opts.split, opts.beam) } else { None },
@@ -316,7 +288,7 @@ pub fn eval_all(sail: &Sail, models: &Path, beam: usize, progress: bool, frames:
                 bail!("{} is missing: --all needs the six fold models (train them with export/)", dir.display());
             }
             let frames = frames.filter(|_| kind == "vg").map(|root| root.join(map));
-            let opts = EvalOptions { model: dir, split: Split::Test, beam, heldout: None, limit: None, draw: None, progress, frames, perturb };
+            let opts = EvalOptions { model: dir, split: Split::Test, beam, heldout: None, limit: None, attention: false, progress, frames, perturb };
             out.push(eval_model(sail, &opts)?);
         }
     }
@@ -353,5 +325,25 @@ pub fn table(reports: &[EvalReport]) -> String {
         .map(|(r, x)| format!("{} {}", r.model, ((r.success - x).abs() * r.episodes_run as f64 / 100.0).round()))
         .collect();
     s.push_str(&format!("episodes whose success differs from export/ (net, per model): {}\n", differ.join(", ")));
+    if reports.iter().any(|r| r.perturb.is_some() || (r.kind == "vg" && r.observations != "renderer")) {
+        s.push_str("language-only models ignore --frames and --perturb; export/ reported clean renderer frames only\n");
+    }
     s
+}
+
+impl std::fmt::Display for EvalReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let r = self;
+        let perturbed = r.perturb.as_ref().map_or(String::new(), |p| format!(", perturbed: {p}"));
+        writeln!(f, "observations: {}{perturbed}", r.observations)?;
+        writeln!(
+            f,
+            "{} on {} {:?} ({} episodes, beam {}): success {:.2} %, position only {:.2} %; round p50 {:.2} ms, p99 {:.2} ms; {:.1} s",
+            r.model, r.heldout, r.split, r.episodes_run, r.beam, r.success, r.position_success, r.round_p50_ms, r.round_p99_ms, r.wall_s
+        )?;
+        if let Some(x) = r.reference_success {
+            writeln!(f, "export/ reported {x:.2} % for the same split and beam width")?;
+        }
+        Ok(())
+    }
 }

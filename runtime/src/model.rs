@@ -107,6 +107,20 @@ fn bad(file: &Path, field: &str, what: impl std::fmt::Display) -> anyhow::Error 
 }
 
 impl Manifest {
+    /// The fold a run works on: `over` (a `--heldout` flag), else the manifest's held-out map.
+    pub fn fold(&self, over: Option<&str>) -> Result<&'static str> {
+        match (over, self.heldout.as_deref()) {
+            (Some(h), _) | (None, Some(h)) => Ok(crate::sail::check_map_name(h)?),
+            (None, None) => bail!("model {} names no held-out map; pass --heldout MAP", self.name),
+        }
+    }
+
+    /// The beam width of a run: `over` (a `--beam` flag), else the manifest's when the map is
+    /// known, else 1 (without a map no imagined pose can be observed).
+    pub fn beam(&self, over: Option<usize>, map_known: bool) -> usize {
+        over.unwrap_or(if map_known { self.beam_width } else { 1 })
+    }
+
     pub fn load(dir: &Path) -> Result<Manifest> {
         let path = dir.join("manifest.json");
         let text = std::fs::read_to_string(&path)

@@ -20,6 +20,15 @@ pub trait Observer {
     fn observe(&mut self, pose: Pose) -> Result<Observation<'_>>;
 }
 
+/// Observer for language-only models, which never look.
+pub struct Blind;
+
+impl Observer for Blind {
+    fn observe(&mut self, pose: Pose) -> Result<Observation<'_>> {
+        bail!("a language-only model asked for an observation at {pose}")
+    }
+}
+
 /// The absolute directions of the four views of a pose: heading, heading − 90, + 180, + 90.
 pub fn view_directions(heading: u16) -> [u16; 4] {
     [heading % 360, (heading + 270) % 360, (heading + 180) % 360, (heading + 90) % 360]

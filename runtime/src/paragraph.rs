@@ -33,10 +33,9 @@ use serde::Serialize;
 
 use crate::atlas::{Atlas, LiveWithAtlas};
 use crate::beam::World;
-use crate::eval::Blind;
 use crate::model::Kind;
 use crate::navigator::Navigator;
-use crate::observe::{FrameSource, MapFrameSet, MapFrames, Observer};
+use crate::observe::{Blind, FrameSource, MapFrameSet, MapFrames, Observer};
 use crate::run::Run;
 use crate::sail::{load_paragraphs, Instruction, Sail, MAP_NAMES};
 use crate::tokenizer::words;
@@ -176,6 +175,19 @@ pub struct SplitterReport {
     pub paragraphs: usize,
     pub with_gaps: usize,
     pub share: f64,
+}
+
+impl std::fmt::Display for SplitterReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for (m, e, c) in &self.per_map {
+            writeln!(f, "{m}: {e} of {c} paragraphs split exactly as SAIL did")?;
+        }
+        writeln!(
+            f,
+            "all: {} of {} ({:.2} %); {} of {} paragraphs have gaps in their P-k sentences and are not compared",
+            self.exact, self.complete, self.share, self.with_gaps, self.paragraphs
+        )
+    }
 }
 
 pub fn splitter_report(all: &[Vec<Paragraph>]) -> SplitterReport {

@@ -1,4 +1,4 @@
-//! Allocation accounting. `Counting` is the system allocator with counters; a binary or test
+//! Measurement: percentiles, and allocation accounting. `Counting` is the system allocator with counters; a binary or test
 //! that wants figures declares it as its `#[global_allocator]` and calls `install()`, and the
 //! navigator then reports how much of a step's allocation happens inside tract and how much
 //! outside. The library never installs it itself.
@@ -63,4 +63,13 @@ pub fn counted() -> (u64, u64) {
 /// Bytes allocated through `Counting` and not yet freed.
 pub fn live_bytes() -> i64 {
     BYTES.load(Relaxed) as i64 - FREED.load(Relaxed) as i64
+}
+
+/// The `q` quantile (0 ..= 1) of ascending `sorted` samples, nearest rank; the default (zero)
+/// when there are none.
+pub fn percentile<T: Copy + Default>(sorted: &[T], q: f64) -> T {
+    match sorted.len() {
+        0 => T::default(),
+        n => sorted[((n - 1) as f64 * q).round() as usize],
+    }
 }

@@ -6,22 +6,27 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use crate::beam::World;
-use crate::eval::EpisodeResult;
-use crate::navigator::Navigator;
-use crate::observe::Observer;
-use crate::sail::Map;
+use crate::eval::{EpisodeResult, EvalReport};
+use crate::sail::{Map, Sail};
 use crate::tokenizer::tokenize;
 use crate::world::replay;
 
-pub fn draw_episode(dir: &Path, nav: &mut Navigator, map: &Map, observer: &mut dyn Observer, r: &EpisodeResult) -> Result<()> {
+/// Every episode of an eval report that kept its attention (`EvalOptions::attention`), into `dir`.
+pub fn draw_episodes(sail: &Sail, dir: &Path, report: &EvalReport) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    for r in &report.episodes {
+        draw_episode(dir, sail.map(&r.map)?, r)?;
+    }
+    Ok(())
+}
+
+pub fn draw_episode(dir: &Path, map: &Map, r: &EpisodeResult) -> Result<()> {
     let stem = format!("{}-{}", r.map, r.id);
     let gold = replay(map, r.start, &r.gold)?;
     let predicted = replay(map, r.start, &r.actions)?;
     let png = dir.join(format!("{stem}.png"));
     crate::draw::draw_map(map, Some(&gold), Some(&predicted), 40).save(&png).with_context(|| format!("cannot write {}", png.display()))?;
-    // The attention of the answer's own steps, recomputed along its actions.
-    let forced = nav.force(&r.text, r.start, &r.actions, World::Known(map), observer)?;
+    let attention = r.attention.as_ref().with_context(|| format!("episode {} was evaluated without its attention (EvalOptions::attention)", r.id))?;
     let words = tokenize(&r.text);
     let mut html = String::new();
     let verdict = if r.success { "success" } else if r.position_success { "right place, wrong heading" } else { "failure" };
@@ -34,7 +39,7 @@ pub fn draw_episode(dir: &Path, nav: &mut Navigator, map: &Map, observer: &mut d
         write!(html, "<th style=\"padding:2px 4px\">{}</th>", escape(w))?;
     }
     writeln!(html, "</tr>")?;
-    for (s, (a, att)) in r.actions.iter().zip(&forced.attention).enumerate() {
+    for (s, (a, att)) in r.actions.iter().zip(attention).enumerate() {
         write!(html, "<tr><td>{} {a}</td>", s + 1)?;
         for w in att {
             let shade = 255 - (w.clamp(0.0, 1.0) * 255.0) as u8;

@@ -8,7 +8,8 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use crate::eval::{eval_model_with, split_episodes, EvalOptions, EvalReport};
+use crate::dataset::split_episodes;
+use crate::eval::{eval_model_with, EvalOptions, EvalReport};
 use crate::model::{Kind, Manifest};
 use crate::perturb::{Perturb, Perturbation};
 use crate::sail::{check_map_name, Sail};
@@ -74,6 +75,8 @@ pub struct RobustnessReport {
     pub models: Vec<ModelRobustness>,
     /// `vg-*` folders without a manifest.json, not run.
     pub skipped: Vec<String>,
+    /// Only the first N test episodes per model (a quick look).
+    pub limit: Option<usize>,
     pub wall_s: f64,
 }
 
@@ -178,6 +181,7 @@ pub fn robustness(sail: &Sail, o: &RobustnessOptions) -> Result<RobustnessReport
         observations: o.frames.as_ref().map_or("renderer".to_string(), |f| f.display().to_string()),
         models,
         skipped: skipped.iter().map(|d| d.display().to_string()).collect(),
+        limit: o.limit,
         wall_s: t0.elapsed().as_secs_f64(),
     })
 }
@@ -218,4 +222,14 @@ pub fn table(r: &RobustnessReport) -> String {
         s.push_str(&format!("skipped {d}: no manifest.json\n"));
     }
     s
+}
+
+impl std::fmt::Display for RobustnessReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&table(self))?;
+        if let Some(n) = self.limit {
+            writeln!(f, "(--limit {n}: first episodes only)")?;
+        }
+        writeln!(f, "{:.1} s", self.wall_s)
+    }
 }

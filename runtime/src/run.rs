@@ -3,10 +3,9 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 
 use crate::model::Model;
-use crate::sail::check_map_name;
 use crate::world::Split;
 
 pub struct Run<E> {
@@ -30,10 +29,7 @@ impl<E> Run<E> {
         episodes: impl FnOnce(&'static str, Split) -> Result<Vec<E>>,
     ) -> Result<Run<E>> {
         let model = Model::load(dir, beam)?;
-        let heldout = match (heldout, model.manifest.heldout.as_deref()) {
-            (Some(h), _) | (None, Some(h)) => check_map_name(h)?,
-            (None, None) => bail!("{} names no held-out map; pass --heldout MAP", dir.display()),
-        };
+        let heldout = model.manifest.fold(heldout)?;
         let mut episodes = episodes(heldout, split)?;
         if let Some(n) = limit {
             episodes.truncate(n);

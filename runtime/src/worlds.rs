@@ -260,6 +260,8 @@ pub struct WorldsOptions {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct WorldsReport {
+    pub out: std::path::PathBuf,
+    pub size: u32,
     pub worlds: usize,
     pub frames: usize,
     pub nodes: usize,
@@ -338,10 +340,23 @@ fn write_worlds(o: &WorldsOptions, out: &Path) -> Result<WorldsReport> {
     let p = out.join("labels.json");
     std::fs::write(&p, serde_json::to_vec_pretty(&labels)?).with_context(|| format!("cannot write {}", p.display()))?;
     Ok(WorldsReport {
+        out: o.out.clone(),
+        size: o.size,
         worlds: maps.len(),
         frames,
         nodes: maps.iter().map(|m| m.nodes.len()).sum(),
         edges: maps.iter().map(|m| m.edges.len()).sum(),
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+impl std::fmt::Display for WorldsReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let r = self;
+        writeln!(
+            f,
+            "wrote {} frames of {} generated worlds ({} nodes, {} edges) at {s}x{s}, labels.json and worlds.json to {} in {:.1} s ({:.1} frames/s)",
+            r.frames, r.worlds, r.nodes, r.edges, r.out.display(), r.seconds, r.frames as f64 / r.seconds, s = r.size
+        )
+    }
 }

@@ -309,6 +309,17 @@ pub struct BenchReport {
     pub median_frame_ms: f64,
 }
 
+impl std::fmt::Display for BenchReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let r = self;
+        writeln!(
+            f,
+            "bench-render: {} frames at {}x{} on {} threads in {:.3} s: {:.1} frames/s, median {:.2} ms per frame (one thread)",
+            r.frames, r.size, r.size, r.threads, r.seconds, r.frames_per_second, r.median_frame_ms
+        )
+    }
+}
+
 /// Renders every node × 4 directions of the given maps, multithreaded, and times it (no files).
 pub fn bench_render(maps: &[Map], size: u32) -> BenchReport {
     let scenes: Vec<Scene> = maps.iter().map(Scene::new).collect();
