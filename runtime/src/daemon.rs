@@ -37,6 +37,7 @@ use anyhow::{bail, Context, Result};
 use crate::atlas::{Atlas, LiveWithAtlas};
 use crate::beam::World;
 use crate::eval::Blind;
+use crate::gate::{Accepted, FrameGate, Refused, Window};
 use crate::ipc::{self, *};
 use crate::model::{Kind, Manifest, Model};
 use crate::navigator::Navigator;
@@ -103,53 +104,10 @@ struct Running {
     steps: u32,
 }
 
-/// The camera stream the daemon follows: the publisher, the highest sequence number received
-/// from it, and which of the 64 numbers below that one were skipped and have not arrived since.
-#[derive(Default)]
-struct Stream {
-    origin: Option<iceoryx2::identifiers::UniquePublisherId>,
-    last_sequence: Option<u64>,
-    /// Bit i: number `last_sequence - 1 - i` was skipped (counted in `sequence_gaps`).
-    missing: u64,
-}
-
-/// A frame set's number against its stream (every number is received, whatever the verdict on
-/// its frame set).
-#[derive(Debug, PartialEq, Eq)]
-enum Seq {
-    /// Above the last one; `skipped` numbers between them never came (new gaps).
-    New { skipped: u64 },
-    /// The last one again.
-    Repeated { last: u64 },
-    /// Below the last one; `filled` when it was counted as a gap (it is no longer one).
-    Late { last: u64, filled: bool },
-}
-
-impl Stream {
-    fn receive(&mut self, n: u64) -> Seq {
-        let Some(last) = self.last_sequence else {
-            self.last_sequence = Some(n);
-            self.missing = 0;
-            return Seq::New { skipped: 0 };
-        };
-        if n > last {
-            let shift = n - last;
-            let skipped = shift - 1;
-            let new_gaps = if skipped >= 64 { u64::MAX } else { (1u64 << skipped) - 1 };
-            let kept = if shift >= 64 { 0 } else { self.missing << shift };
-            self.missing = kept | new_gaps;
-            self.last_sequence = Some(n);
-            Seq::New { skipped }
-        } else if n == last {
-            Seq::Repeated { last }
-        } else {
-            let i = last - 1 - n;
-            let filled = i < 64 && self.missing & (1u64 << i) != 0;
-            if filled {
-                self.missing &= !(1u64 << i);
-            }
-            Seq::Late { last, filled }
-        }
+impl Running {
+    /// What the frame gate needs of it, the navigator facing `heading`.
+    fn window(&self, heading: u16) -> Window {
+        Window { not_before_ns: self.not_before_ns, steps: self.steps, heading }
     }
 }
 
@@ -357,7 +315,6 @@ fn load(opts: &DaemonOptions, startup: &Startup) -> Result<Loaded> {
 
 fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Result<DaemonSummary> {
     let Loaded { model, mut atlas, width, fw, fh } = loaded;
-    let frame_bytes = 4 * fw as usize * fh as usize * 3;
     let vg = model.kind() == Kind::Vg;
     let name = model.manifest.name.clone();
     let mut nav = Navigator::new(model)?;
@@ -375,15 +332,15 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
         (_, Some(m), _) => msg!("greedy (width 1) on map {}", m.name),
         _ => msg!("greedy (width 1) without a map: live frames only, dead-reckoned pose"),
     };
+    let mut gate: FrameGate = FrameGate::new(fw, fh, opts.max_frame_age);
     let send_status = |s: StatusMsg| {
         let _ = status.send_copy(s);
     };
-    log(&msg!("model {name}, robot {:?}, frames {fw}x{fh} ({frame_bytes} bytes); mode: {}", opts.robot, mode_text.as_str()));
+    log(&msg!("model {name}, robot {:?}, frames {fw}x{fh} ({} bytes); mode: {}", opts.robot, gate.frame_bytes(), mode_text.as_str()));
     send_status(StatusMsg::new(StatusKind::Ready, mode as u32, 0, 0, c, mode_text.as_str()));
 
     let mut running: Option<Running> = None;
     let mut next_id = 1u64;
-    let mut stream = Stream::default();
     let mut housekeeping = Instant::now();
     let mut blind = Blind;
     // Token scratch for checking every sentence of a paragraph before accepting it.
@@ -429,73 +386,24 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
             let h = *sample.user_header();
             let payload: &[u8] = sample.payload();
             let origin = sample.header().publisher_id();
-            if stream.origin != Some(origin) {
-                stream = Stream { origin: Some(origin), ..Stream::default() };
-            }
             let id = running.as_ref().map_or(0, |r| r.id);
-            let reject = |c: &mut Counters, why: Refusal, m: ipc::Msg| {
-                match why {
-                    Refusal::Size => c.rejected_size += 1,
-                    Refusal::Layout => c.rejected_layout += 1,
-                    Refusal::Sequence => c.rejected_sequence += 1,
-                    Refusal::Stale => c.rejected_stale += 1,
-                    Refusal::Heading => c.rejected_heading += 1,
-                }
-                log(&msg!("frame set {} rejected ({why:?}): {}; rejected so far {}", h.sequence, m.as_str(), c.rejected()));
-                send_status(StatusMsg::new(StatusKind::FrameRejected, why as u32, id, h.sequence, *c, m.as_str()));
-            };
-            // The number is received whatever becomes of the frame set: only numbers that never
-            // came are gaps.
-            let seq = stream.receive(h.sequence);
-            match seq {
-                Seq::New { skipped } => c.sequence_gaps += skipped,
-                Seq::Late { filled: true, .. } => c.sequence_gaps -= 1,
-                _ => {}
-            }
-            if h.layout_version != LAYOUT_VERSION {
-                reject(&mut c, Refusal::Layout, msg!("layout version {}, this daemon reads {LAYOUT_VERSION}", h.layout_version));
-                continue;
-            }
-            match seq {
-                Seq::New { .. } => {}
-                Seq::Repeated { last } => {
-                    reject(&mut c, Refusal::Sequence, msg!("repeated sequence number {} (last was {last})", h.sequence));
+            let window = running.as_ref().map(|r| r.window(nav.pose().heading));
+            let heading_mismatch = match gate.check(&h, origin, payload.len(), recv_ns, window, &mut c.sequence_gaps) {
+                Ok(Accepted::Valid { heading_mismatch }) => heading_mismatch,
+                Ok(Accepted::Idle) => {
+                    c.frames_idle += 1;
                     continue;
                 }
-                Seq::Late { last, filled } => {
-                    let gap = if filled { "; it had been counted as a gap and no longer is" } else { "" };
-                    reject(&mut c, Refusal::Sequence, msg!("old sequence number {} (last was {last}){gap}", h.sequence));
+                Err(Refused { why, message: m }) => {
+                    c.count_refusal(why);
+                    log(&msg!("frame set {} rejected ({why:?}): {}; rejected so far {}", h.sequence, m.as_str(), c.rejected()));
+                    send_status(StatusMsg::new(StatusKind::FrameRejected, why as u32, id, h.sequence, c, m.as_str()));
                     continue;
                 }
-            }
-            if h.width != fw || h.height != fh || payload.len() != frame_bytes {
-                reject(&mut c, Refusal::Size, msg!("{}x{} with {} bytes, the model needs 4 views of {fw}x{fh}x3 = {frame_bytes} bytes", h.width, h.height, payload.len()));
-                continue;
-            }
-            if h.heading != HEADING_UNKNOWN && !HEADINGS.contains(&(h.heading as u16)) {
-                reject(&mut c, Refusal::Heading, msg!("heading {} is not 0, 90, 180, 270 or unknown", h.heading));
-                continue;
-            }
-            let Some(run) = running.as_mut() else {
-                c.frames_idle += 1;
-                continue;
             };
-            if h.timestamp_ns > recv_ns + FUTURE_TOLERANCE_NS {
-                let ahead = (h.timestamp_ns - recv_ns) as f64 / 1e6;
-                reject(&mut c, Refusal::Stale, msg!("timestamp {} ns is {ahead:.3} ms in the future (now {recv_ns}; CLOCK_MONOTONIC, tolerance {} ms)", h.timestamp_ns, FUTURE_TOLERANCE_NS / 1_000_000));
-                continue;
-            }
-            let age = recv_ns.saturating_sub(h.timestamp_ns);
-            if age > opts.max_frame_age.as_nanos() as u64 {
-                reject(&mut c, Refusal::Stale, msg!("captured {:.1} ms ago (max {} ms)", age as f64 / 1e6, opts.max_frame_age.as_millis()));
-                continue;
-            }
-            if h.timestamp_ns < run.not_before_ns {
-                let what = if run.steps == 0 { "the instruction was accepted" } else { "the last action was published" };
-                reject(&mut c, Refusal::Stale, msg!("captured {:.3} ms before {what}", (run.not_before_ns - h.timestamp_ns) as f64 / 1e6));
-                continue;
-            }
-            if h.heading != HEADING_UNKNOWN && h.heading as u16 != nav.pose().heading {
+            // The gate answers Valid only while an instruction runs.
+            let Some(run) = running.as_mut() else { continue };
+            if heading_mismatch {
                 c.heading_mismatches += 1;
             }
             // A valid frame set: exactly one action.
@@ -618,7 +526,7 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
                     c.instructions_dropped += 1;
                     send_status(StatusMsg::new(StatusKind::Dropped, code as u32, run.id, 0, c, m.as_str()));
                     running = None;
-                    stream = Stream::default();
+                    gate.reset();
                 }
             }
         }
@@ -767,28 +675,4 @@ fn handle_request(
 /// Loads the map named `name` (for `--map`).
 pub fn load_map(sail: &std::path::Path, name: &str) -> Result<Map> {
     crate::sail::load_map(sail, name).with_context(|| format!("map {name}"))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_stream_counts_as_gaps_only_numbers_that_never_came() {
-        let mut s = Stream::default();
-        assert_eq!(s.receive(7), Seq::New { skipped: 0 }, "any first number");
-        assert_eq!(s.receive(8), Seq::New { skipped: 0 });
-        assert_eq!(s.receive(8), Seq::Repeated { last: 8 });
-        assert_eq!(s.receive(11), Seq::New { skipped: 2 });
-        assert_eq!(s.receive(10), Seq::Late { last: 11, filled: true });
-        assert_eq!(s.receive(10), Seq::Late { last: 11, filled: false }, "10 came once already");
-        assert_eq!(s.receive(8), Seq::Late { last: 11, filled: false }, "8 was never a gap");
-        assert_eq!(s.receive(9), Seq::Late { last: 11, filled: true });
-        // A jump past the 64-number window: the skipped numbers count, the window holds the last 64.
-        assert_eq!(s.receive(211), Seq::New { skipped: 199 });
-        assert_eq!(s.receive(147), Seq::Late { last: 211, filled: true });
-        assert_eq!(s.receive(146), Seq::Late { last: 211, filled: false }, "outside the window: not taken back");
-        assert_eq!(s.receive(u64::MAX), Seq::New { skipped: u64::MAX - 212 });
-        assert_eq!(s.receive(0), Seq::Late { last: u64::MAX, filled: false });
-    }
 }

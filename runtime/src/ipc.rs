@@ -313,6 +313,17 @@ impl Counters {
     pub fn rejected(&self) -> u64 {
         self.rejected_size + self.rejected_layout + self.rejected_sequence + self.rejected_stale + self.rejected_heading
     }
+
+    /// Counts a refused frame set under its reason.
+    pub fn count_refusal(&mut self, why: Refusal) {
+        match why {
+            Refusal::Size => self.rejected_size += 1,
+            Refusal::Layout => self.rejected_layout += 1,
+            Refusal::Sequence => self.rejected_sequence += 1,
+            Refusal::Stale => self.rejected_stale += 1,
+            Refusal::Heading => self.rejected_heading += 1,
+        }
+    }
 }
 
 wire_enum!(

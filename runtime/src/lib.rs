@@ -26,6 +26,7 @@ pub mod robustness;
 pub mod report;
 pub mod signal;
 pub mod ipc;
+pub mod gate;
 pub mod daemon;
 pub mod sim;
 pub mod drive;
