@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::service::port_factory::PortFactory as _;
 use sailnav::drive::Proc;
 use sailnav::ipc::*;
-use sailnav::sail::{load_map, sail_dir};
+use sailnav::sail::sail_dir;
 use sailnav::world::Pose;
 
 static COUNTER: AtomicUsize = AtomicUsize::new(0);
@@ -50,13 +50,18 @@ struct Daemon {
     log: PathBuf,
 }
 
-fn daemon(robot: &str, model: &str, map: &str, extra: &[&str]) -> Daemon {
+/// The daemon's command line for `model` on `map` under `robot`.
+fn daemon_args(robot: &str, model: &str, map: &str, extra: &[&str]) -> Vec<String> {
     let model = root().join(model).display().to_string();
     let mut args: Vec<String> = vec!["--sail".into(), sail(), "daemon".into(), "--model".into(), model, "--map".into(), map.into(), "--robot".into(), robot.into(), "--size".into(), SIZE.to_string()];
     args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
+
+fn daemon(robot: &str, model: &str, map: &str, extra: &[&str]) -> Daemon {
     let n = COUNTER.fetch_add(1, Ordering::SeqCst);
     let log = log_path(robot, &format!("daemon{n}"));
-    Daemon { proc: Proc::spawn_exe(&exe(), "daemon", &args, Some(&log)).unwrap(), log }
+    Daemon { proc: Proc::spawn_exe(&exe(), "daemon", &daemon_args(robot, model, map, extra), Some(&log)).unwrap(), log }
 }
 
 fn sim(robot: &str, map: &str, extra: &[&str]) -> Proc {
@@ -145,29 +150,117 @@ fn assert_one_action_per_valid_frame(acts: &[ActionMsg], id: u64, valid: &[u64])
     assert_eq!(seqs, v, "actions do not answer exactly the valid frame sets");
 }
 
+/// A daemon under a fresh robot prefix and the operator that watched it come up: the set-up the
+/// tests share.
+struct Rig {
+    // Dropped first: the daemon gets SIGTERM while the operator still exists, as with locals.
+    d: Daemon,
+    op: Operator,
+    seen: Vec<StatusMsg>,
+    robot: String,
+}
+
+impl Rig {
+    /// The daemon just started (not waited for: start-up tests).
+    fn spawn(test: &str, model: &str, map: &str, extra: &[&str]) -> Rig {
+        let robot = robot(test);
+        let op = operator(&robot);
+        let d = daemon(&robot, model, map, extra);
+        Rig { d, op, seen: Vec::new(), robot }
+    }
+
+    /// A ready daemon.
+    fn new(test: &str, model: &str, map: &str, extra: &[&str]) -> Rig {
+        let t0 = now_ns();
+        let mut rig = Rig::spawn(test, model, map, extra);
+        wait_ready(&rig.op, &mut rig.d, &mut rig.seen, t0);
+        rig
+    }
+
+    /// `runtime sim` on `map` at `start` (and `extra` arguments), once it serves.
+    fn sim(&self, map: &str, start: Pose, extra: &[&str]) -> Proc {
+        let pose = format!("{},{},{}", start.x, start.y, start.heading);
+        let mut args = vec!["--start", &pose];
+        args.extend_from_slice(extra);
+        let s = sim(&self.robot, map, &args);
+        wait_for_server(&self.op.node, &sim_service(&self.op.node, &self.op.names).unwrap(), T, "sim").unwrap();
+        s
+    }
+
+    /// A camera the test controls (see `lock_step`).
+    fn camera(&self) -> FramesPublisher {
+        frames_publisher(&self.op.frames, SIZE, SIZE).unwrap()
+    }
+
+    /// Starts `text` at `start`, which must be accepted; its instruction id.
+    fn start(&self, text: &str, start: Pose) -> u64 {
+        let resp = self.op.start(text, Some(start), T).unwrap();
+        assert_eq!(resp.accepted, 1, "{}", resp.message());
+        resp.instruction_id
+    }
+
+    /// Waits for instruction `id` to end, which must be FINISHED (not DROPPED).
+    fn finished(&mut self, id: u64, timeout: Duration) -> StatusMsg {
+        let end = self.op.wait_status(&mut self.seen, timeout, |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
+        assert_eq!(end.kind(), Some(StatusKind::Finished), "{}", end.message());
+        end
+    }
+
+    /// The SENTENCE events of instruction `id` seen so far.
+    fn sentences(&self, id: u64) -> Vec<&StatusMsg> {
+        self.seen.iter().filter(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence)).collect()
+    }
+
+    /// Asks STATE until `pred` holds for the answer (once the server exists), reading status
+    /// events into `seen` meanwhile, as a client that listens does.
+    fn state_until(&mut self, pred: impl Fn(&InstructionResponse) -> bool) -> InstructionResponse {
+        let t0 = Instant::now();
+        loop {
+            self.op.drain_status(&mut self.seen).unwrap();
+            if self.op.instruction.dynamic_config().number_of_servers() > 0 {
+                let r = self.op.state(T).unwrap();
+                assert_eq!(r.accepted, 1, "STATE is always answered: {}", r.message());
+                if pred(&r) {
+                    return r;
+                }
+            }
+            assert!(t0.elapsed() < Duration::from_secs(180) && self.d.proc.alive(), "no such STATE answer; log:\n{}", std::fs::read_to_string(&self.d.log).unwrap_or_default());
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+}
+
+/// Publishes lock-step frame sets (a camera the test controls) until `until` says stop, given
+/// each action; returns the actions.
+fn lock_step(op: &Operator, camera: &FramesPublisher, seq: &mut u64, acts: &mut Vec<ActionMsg>, mut until: impl FnMut(&ActionMsg) -> bool) -> Vec<ActionMsg> {
+    let good = frames(100);
+    let mut mine = Vec::new();
+    loop {
+        *seq += 1;
+        publish_frames_with(camera, header(*seq), &good).unwrap();
+        let a = wait_action(op, acts, *seq);
+        mine.push(a);
+        if until(&a) {
+            return mine;
+        }
+        assert!(mine.len() < 200, "no end after 200 actions");
+    }
+}
+
 #[test]
 fn sim_and_daemon_run_an_instruction_to_the_end() {
-    let r = robot("e2e");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let t0 = now_ns();
-    let mut d = daemon(&r, "models/lo-grid", "grid", &[]);
-    wait_ready(&op, &mut d, &mut seen, t0);
-    let ready = seen.iter().find(|s| s.kind() == Some(StatusKind::Ready)).unwrap();
+    let mut rig = Rig::new("e2e", "models/lo-grid", "grid", &[]);
+    let ready = rig.seen.iter().find(|s| s.kind() == Some(StatusKind::Ready)).unwrap();
     assert_eq!(Mode::from_u32(ready.code), Some(Mode::RecedingHorizon), "{}", ready.message());
     let (text, start) = grid_episode();
-    let s = sim(&r, "grid", &["--start", &format!("{},{},{}", start.x, start.y, start.heading)]);
-    let simc = ctx(sim_service(&op.node, &op.names).unwrap().client_builder().create(), "sim client").unwrap();
-    wait_for_server(&op.node, &sim_service(&op.node, &op.names).unwrap(), T, "sim").unwrap();
-    let resp = op.start(&text, Some(start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
-    let id = resp.instruction_id;
-    let end = op.wait_status(&mut seen, Duration::from_secs(120), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
-    assert_eq!(end.kind(), Some(StatusKind::Finished), "{}", end.message());
+    let s = rig.sim("grid", start, &[]);
+    let simc = ctx(sim_service(&rig.op.node, &rig.op.names).unwrap().client_builder().create(), "sim client").unwrap();
+    let id = rig.start(&text, start);
+    let end = rig.finished(id, Duration::from_secs(120));
     let mut acts = Vec::new();
     let t = Instant::now();
     loop {
-        op.drain_actions(&mut acts).unwrap();
+        rig.op.drain_actions(&mut acts).unwrap();
         if acts.iter().any(|a| a.last == 1) || t.elapsed() > T {
             break;
         }
@@ -183,7 +276,7 @@ fn sim_and_daemon_run_an_instruction_to_the_end() {
     let last = mine.last().unwrap();
     let t = Instant::now();
     loop {
-        let w = call(&op.node, &simc, SimRequest { op: SimOp::Where as u32, ..Default::default() }, T).unwrap();
+        let w = call(&rig.op.node, &simc, SimRequest { op: SimOp::Where as u32, ..Default::default() }, T).unwrap();
         if w.actions_applied >= mine.len() as u64 {
             assert_eq!((w.x, w.y, w.heading), (last.x, last.y, last.heading));
             break;
@@ -192,56 +285,44 @@ fn sim_and_daemon_run_an_instruction_to_the_end() {
         std::thread::sleep(Duration::from_millis(5));
     }
     drop(s);
-    assert!(d.proc.terminate(Duration::from_secs(20)).is_some_and(|s| s.success()), "daemon did not exit cleanly on SIGTERM");
-    let sd = op.wait_status(&mut seen, T, |s| s.kind() == Some(StatusKind::Shutdown)).unwrap();
+    assert!(rig.d.proc.terminate(Duration::from_secs(20)).is_some_and(|s| s.success()), "daemon did not exit cleanly on SIGTERM");
+    let sd = rig.op.wait_status(&mut rig.seen, T, |s| s.kind() == Some(StatusKind::Shutdown)).unwrap();
     assert_eq!(sd.counters.instructions_finished, 1);
 }
 
 #[test]
 fn camera_death_mid_instruction_drops_it_and_the_daemon_keeps_serving() {
-    let r = robot("camdeath");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let t0 = now_ns();
     // A long frame timeout: the drop must come from noticing the dead camera process.
-    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--beam", "1", "--frame-timeout-ms", "600000"]);
-    wait_ready(&op, &mut d, &mut seen, t0);
+    let mut rig = Rig::new("camdeath", "models/lo-grid", "grid", &["--quiet", "--beam", "1", "--frame-timeout-ms", "600000"]);
     let (text, start) = long_grid_episode(4);
-    let pose = format!("{},{},{}", start.x, start.y, start.heading);
     // A camera that hangs after 2 frame sets (idle frames count too: period 0 = none).
-    let mut cam = sim(&r, "grid", &["--start", &pose, "--period-ms", "0", "--max-frames", "2"]);
-    wait_for_server(&op.node, &sim_service(&op.node, &op.names).unwrap(), T, "sim").unwrap();
+    let mut cam = rig.sim("grid", start, &["--period-ms", "0", "--max-frames", "2"]);
     // The sim publishes its first frame set at start, before the instruction: stale or idle.
-    let resp = op.start(&text, Some(start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
-    let id = resp.instruction_id;
+    let id = rig.start(&text, start);
     let mut acts = Vec::new();
     let t = Instant::now();
     while !acts.iter().any(|a: &ActionMsg| a.instruction_id == id) {
-        op.drain_actions(&mut acts).unwrap();
+        rig.op.drain_actions(&mut acts).unwrap();
         assert!(t.elapsed() < T, "no action before the camera hung");
         std::thread::sleep(Duration::from_millis(1));
     }
     assert!(acts.iter().all(|a| a.last == 0), "the instruction ended before the camera hung");
     cam.signal(libc::SIGKILL);
     let _ = cam.child.wait();
-    let end = op.wait_status(&mut seen, Duration::from_secs(60), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
+    let end = rig.op.wait_status(&mut rig.seen, Duration::from_secs(60), |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
     assert_eq!(end.kind(), Some(StatusKind::Dropped), "{}", end.message());
     assert_eq!(DropReason::from_u32(end.code), Some(DropReason::CameraGone), "{}", end.message());
     // Still serving: a new camera, a new instruction, to the end.
-    let _cam2 = sim(&r, "grid", &["--start", &pose]);
+    let _cam2 = sim(&rig.robot, "grid", &["--start", &format!("{},{},{}", start.x, start.y, start.heading)]);
     let t = Instant::now();
-    while op.frames.dynamic_config().number_of_publishers() == 0 {
+    while rig.op.frames.dynamic_config().number_of_publishers() == 0 {
         assert!(t.elapsed() < T);
         std::thread::sleep(Duration::from_millis(5));
     }
-    let resp = op.start(&text, Some(start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
-    let id2 = resp.instruction_id;
+    let id2 = rig.start(&text, start);
     assert!(id2 > id);
-    let end = op.wait_status(&mut seen, Duration::from_secs(120), |s| s.instruction_id == id2 && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
-    assert_eq!(end.kind(), Some(StatusKind::Finished), "{}", end.message());
-    assert!(d.proc.alive());
+    rig.finished(id2, Duration::from_secs(120));
+    assert!(rig.d.proc.alive());
 }
 
 #[test]
@@ -292,13 +373,8 @@ fn daemon_restarts_while_the_camera_keeps_publishing() {
 
 #[test]
 fn bad_frame_sets_are_rejected_with_a_reason_and_counted() {
-    let r = robot("badframes");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let t0 = now_ns();
-    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet", "--beam", "1", "--max-frame-age-ms", "2000"]);
-    wait_ready(&op, &mut d, &mut seen, t0);
-    let camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
+    let mut rig = Rig::new("badframes", "models/lo-grid", "grid", &["--quiet", "--beam", "1", "--max-frame-age-ms", "2000"]);
+    let camera = rig.camera();
     let (text, start) = long_grid_episode(4);
     let good = frames(100);
     let mut acts = Vec::new();
@@ -308,58 +384,56 @@ fn bad_frame_sets_are_rejected_with_a_reason_and_counted() {
     // daemon sees it only after the instruction request, stale).
     publish_frames_with(&camera, header(1), &good).unwrap();
     let before_accept = header(0).timestamp_ns;
-    let resp = op.start(&text, Some(start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
-    let id = resp.instruction_id;
+    let id = rig.start(&text, start);
 
     // Captured before the instruction was accepted.
     publish_frames_with(&camera, FrameHeader { timestamp_ns: before_accept, ..header(2) }, &good).unwrap();
-    wait_rejection(&op, &mut seen, 2, Refusal::Stale);
+    wait_rejection(&rig.op, &mut rig.seen, 2, Refusal::Stale);
     // Wrong size: header says 8x8, and a payload of the wrong length.
     publish_frames_with(&camera, FrameHeader { width: 8, height: 8, ..header(3) }, &vec![0; 4 * 8 * 8 * 3]).unwrap();
-    wait_rejection(&op, &mut seen, 3, Refusal::Size);
+    wait_rejection(&rig.op, &mut rig.seen, 3, Refusal::Size);
     publish_frames_with(&camera, header(4), &good[..good.len() - 1]).unwrap();
-    wait_rejection(&op, &mut seen, 4, Refusal::Size);
+    wait_rejection(&rig.op, &mut rig.seen, 4, Refusal::Size);
     // Valid.
     let ts5 = now_ns();
     publish_frames_with(&camera, FrameHeader { timestamp_ns: ts5, ..header(5) }, &good).unwrap();
     valid.push(5);
-    let a = wait_action(&op, &mut acts, 5);
+    let a = wait_action(&rig.op, &mut acts, 5);
     assert_eq!((a.instruction_id, a.step, a.last), (id, 1, 0));
     // Repeated and old sequence numbers (fresh timestamps).
     publish_frames_with(&camera, header(5), &good).unwrap();
-    wait_rejection(&op, &mut seen, 5, Refusal::Sequence);
+    wait_rejection(&rig.op, &mut rig.seen, 5, Refusal::Sequence);
     publish_frames_with(&camera, header(2), &good).unwrap();
-    wait_rejection(&op, &mut seen, 2, Refusal::Sequence);
+    wait_rejection(&rig.op, &mut rig.seen, 2, Refusal::Sequence);
     // Stale: captured before the last action was published, and too old.
     publish_frames_with(&camera, FrameHeader { timestamp_ns: ts5, ..header(6) }, &good).unwrap();
-    wait_rejection(&op, &mut seen, 6, Refusal::Stale);
+    wait_rejection(&rig.op, &mut rig.seen, 6, Refusal::Stale);
     publish_frames_with(&camera, FrameHeader { timestamp_ns: now_ns() - 10_000_000_000, ..header(7) }, &good).unwrap();
-    wait_rejection(&op, &mut seen, 7, Refusal::Stale);
+    wait_rejection(&rig.op, &mut rig.seen, 7, Refusal::Stale);
     // Other layout version, impossible heading.
     publish_frames_with(&camera, FrameHeader { layout_version: 99, ..header(8) }, &good).unwrap();
-    wait_rejection(&op, &mut seen, 8, Refusal::Layout);
+    wait_rejection(&rig.op, &mut rig.seen, 8, Refusal::Layout);
     publish_frames_with(&camera, FrameHeader { heading: 45, ..header(9) }, &good).unwrap();
-    wait_rejection(&op, &mut seen, 9, Refusal::Heading);
+    wait_rejection(&rig.op, &mut rig.seen, 9, Refusal::Heading);
     // Then lock-step to the end, a duplicate after every valid frame set: each valid one gets
     // exactly one action, the duplicates none.
     let mut seq = 10;
     loop {
         publish_frames_with(&camera, header(seq), &good).unwrap();
         valid.push(seq);
-        let a = wait_action(&op, &mut acts, seq);
+        let a = wait_action(&rig.op, &mut acts, seq);
         publish_frames_with(&camera, header(seq), &good).unwrap();
-        wait_rejection(&op, &mut seen, seq, Refusal::Sequence);
+        wait_rejection(&rig.op, &mut rig.seen, seq, Refusal::Sequence);
         seq += 1;
         if a.last == 1 {
             break;
         }
     }
-    let end = op.wait_status(&mut seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Finished)).unwrap();
+    let end = rig.finished(id, T);
     // After the end: a valid frame set is idle again.
     publish_frames_with(&camera, header(seq), &good).unwrap();
     std::thread::sleep(Duration::from_millis(300));
-    op.drain_actions(&mut acts).unwrap();
+    rig.op.drain_actions(&mut acts).unwrap();
     assert_one_action_per_valid_frame(&acts, id, &valid);
     assert!(acts.iter().all(|a| a.instruction_id == id));
     let c = end.counters;
@@ -378,12 +452,8 @@ fn bad_frame_sets_are_rejected_with_a_reason_and_counted() {
 
 #[test]
 fn bad_instructions_are_rejected_in_the_response() {
-    let r = robot("badtext");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let t0 = now_ns();
-    let mut d = daemon(&r, "models/lo-grid", "grid", &["--quiet"]);
-    wait_ready(&op, &mut d, &mut seen, t0);
+    let mut rig = Rig::new("badtext", "models/lo-grid", "grid", &["--quiet"]);
+    let op = &rig.op;
     let (text, start) = grid_episode();
     let expect = |req: InstructionRequest, why: Reject| {
         let resp = op.request(req, T).unwrap();
@@ -406,17 +476,15 @@ fn bad_instructions_are_rejected_in_the_response() {
     // A camera that is there but sends nothing: the first instruction stays running (with no
     // frames publisher at all the daemon would drop it as "camera gone" within 100 ms, and the
     // next request could race that); a second one is rejected, not queued.
-    let _silent_camera = frames_publisher(&op.frames, SIZE, SIZE).unwrap();
-    let resp = op.start(&text, Some(start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
+    let _silent_camera = rig.camera();
+    let id = rig.start(&text, start);
     expect(InstructionRequest::start(text.as_bytes(), Some(start)), Reject::Busy);
     let c = op.request(InstructionRequest::cancel(), T).unwrap();
-    assert_eq!((c.accepted, c.instruction_id), (1, resp.instruction_id));
-    let dropped = op.wait_status(&mut seen, T, |s| s.instruction_id == resp.instruction_id && s.kind() == Some(StatusKind::Dropped)).unwrap();
+    assert_eq!((c.accepted, c.instruction_id), (1, id));
+    let dropped = op.wait_status(&mut rig.seen, T, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Dropped)).unwrap();
     assert_eq!(DropReason::from_u32(dropped.code), Some(DropReason::Cancelled));
     // Serving again.
-    let again = op.start(&text, Some(start), T).unwrap();
-    assert_eq!(again.accepted, 1, "{}", again.message());
+    rig.start(&text, start);
     assert_eq!(dropped.counters.instructions_rejected, 12, "{:?}", dropped.counters);
 }
 
@@ -427,93 +495,14 @@ fn vg_daemon_with_atlas_drives_the_sim() {
     let (model, map) = ("models/vg-jelly".to_string(), "jelly".to_string());
     assert!(root().join(&model).join("manifest.json").exists(), "{model} is missing");
     let size = sailnav::model::Manifest::load(&root().join(&model)).unwrap().image.unwrap().height.to_string();
-    let r = robot("vg");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let t0 = now_ns();
-    let mut d = daemon(&r, &model, &map, &["--quiet", "--beam", "3"]);
-    wait_ready(&op, &mut d, &mut seen, t0);
+    let mut rig = Rig::new("vg", &model, &map, &["--quiet", "--beam", "3"]);
     let sail = sailnav::sail::Sail::load(&sail_dir(None)).unwrap();
     let m = sailnav::sail::MAP_NAMES.iter().position(|n| *n == map).unwrap();
     let ep = sailnav::dataset::gold(&sail).episodes[m][0].clone();
-    let _cam = sim(&r, &map, &["--start", &format!("{},{},{}", ep.start.x, ep.start.y, ep.start.heading), "--size", &size]);
-    wait_for_server(&op.node, &sim_service(&op.node, &op.names).unwrap(), T, "sim").unwrap();
-    let resp = op.start(&ep.text, Some(ep.start), T).unwrap();
-    assert_eq!(resp.accepted, 1, "{}", resp.message());
-    let end = op.wait_status(&mut seen, Duration::from_secs(300), |s| s.instruction_id == resp.instruction_id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
-    assert_eq!(end.kind(), Some(StatusKind::Finished), "{}", end.message());
+    let _cam = rig.sim(&map, ep.start, &["--size", &size]);
+    let id = rig.start(&ep.text, ep.start);
+    let end = rig.finished(id, Duration::from_secs(300));
     assert_eq!(end.counters.frames_valid, end.counters.actions);
-    let _ = load_map;
-}
-
-/// A ready daemon under a fresh robot prefix and the operator that watched it come up: the
-/// set-up the paragraph tests share.
-struct Rig {
-    // Dropped first: the daemon gets SIGTERM while the operator still exists, as with locals.
-    d: Daemon,
-    op: Operator,
-    seen: Vec<StatusMsg>,
-    robot: String,
-}
-
-impl Rig {
-    fn new(test: &str, model: &str, map: &str, extra: &[&str]) -> Rig {
-        let robot = robot(test);
-        let op = operator(&robot);
-        let mut seen = Vec::new();
-        let t0 = now_ns();
-        let mut d = daemon(&robot, model, map, extra);
-        wait_ready(&op, &mut d, &mut seen, t0);
-        Rig { d, op, seen, robot }
-    }
-
-    /// `runtime sim` on `map` at `start`, once it serves.
-    fn sim(&self, map: &str, start: Pose) -> Proc {
-        let s = sim(&self.robot, map, &["--start", &format!("{},{},{}", start.x, start.y, start.heading)]);
-        wait_for_server(&self.op.node, &sim_service(&self.op.node, &self.op.names).unwrap(), T, "sim").unwrap();
-        s
-    }
-
-    /// A camera the test controls (see `lock_step`).
-    fn camera(&self) -> FramesPublisher {
-        frames_publisher(&self.op.frames, SIZE, SIZE).unwrap()
-    }
-
-    /// Starts `text` at `start`, which must be accepted; its instruction id.
-    fn start(&self, text: &str, start: Pose) -> u64 {
-        let resp = self.op.start(text, Some(start), T).unwrap();
-        assert_eq!(resp.accepted, 1, "{}", resp.message());
-        resp.instruction_id
-    }
-
-    /// Waits for instruction `id` to end, which must be FINISHED (not DROPPED).
-    fn finished(&mut self, id: u64, timeout: Duration) -> StatusMsg {
-        let end = self.op.wait_status(&mut self.seen, timeout, |s| s.instruction_id == id && matches!(s.kind(), Some(StatusKind::Finished | StatusKind::Dropped))).unwrap();
-        assert_eq!(end.kind(), Some(StatusKind::Finished), "{}", end.message());
-        end
-    }
-
-    /// The SENTENCE events of instruction `id` seen so far.
-    fn sentences(&self, id: u64) -> Vec<&StatusMsg> {
-        self.seen.iter().filter(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Sentence)).collect()
-    }
-}
-
-/// Publishes lock-step frame sets (a camera the test controls) until `until` says stop, given
-/// each action; returns the actions.
-fn lock_step(op: &Operator, camera: &FramesPublisher, seq: &mut u64, acts: &mut Vec<ActionMsg>, mut until: impl FnMut(&ActionMsg) -> bool) -> Vec<ActionMsg> {
-    let good = frames(100);
-    let mut mine = Vec::new();
-    loop {
-        *seq += 1;
-        publish_frames_with(camera, header(*seq), &good).unwrap();
-        let a = wait_action(op, acts, *seq);
-        mine.push(a);
-        if until(&a) {
-            return mine;
-        }
-        assert!(mine.len() < 200, "no end after 200 actions");
-    }
 }
 
 #[test]
@@ -531,7 +520,7 @@ fn a_paragraph_runs_sentence_by_sentence_through_the_sim_as_eval_does() {
     let want_flat: Vec<u32> = want.iter().flatten().map(|a| a.index() as u32).collect();
 
     let mut rig = Rig::new("paragraph", "models/lo-grid", "grid", &["--quiet"]);
-    let _s = rig.sim("grid", p.start);
+    let _s = rig.sim("grid", p.start, &[]);
     let id = rig.start(&p.text, p.start);
     let end = rig.finished(id, Duration::from_secs(120));
     // One SENTENCE event per sentence run, in order, each naming its sentence.
@@ -667,14 +656,6 @@ fn a_sentence_that_hits_max_steps_ends_the_paragraph_with_its_own_code() {
 // ---------------------------------------------------------------------------------------------
 // Start-up, state and the protocol's edges (issue 10 item 7).
 
-/// The daemon's command line for `model` on `map` under `robot`.
-fn daemon_args(robot: &str, model: &str, map: &str, extra: &[&str]) -> Vec<String> {
-    let model = root().join(model).display().to_string();
-    let mut args: Vec<String> = vec!["--sail".into(), sail(), "daemon".into(), "--model".into(), model, "--map".into(), map.into(), "--robot".into(), robot.into(), "--size".into(), SIZE.to_string()];
-    args.extend(extra.iter().map(|s| s.to_string()));
-    args
-}
-
 /// Waits for a child to exit (SIGKILL after `timeout`, which fails the test).
 fn exit_status(p: &mut Proc, timeout: Duration, log: &Path) -> std::process::ExitStatus {
     let t0 = Instant::now();
@@ -690,24 +671,6 @@ fn exit_status(p: &mut Proc, timeout: Duration, log: &Path) -> std::process::Exi
     }
 }
 
-/// Asks STATE until `pred` holds for the answer (once the server exists), reading status events
-/// into `seen` meanwhile, as a client that listens does.
-fn state_until(op: &Operator, d: &mut Daemon, seen: &mut Vec<StatusMsg>, pred: impl Fn(&InstructionResponse) -> bool) -> InstructionResponse {
-    let t0 = Instant::now();
-    loop {
-        op.drain_status(seen).unwrap();
-        if op.instruction.dynamic_config().number_of_servers() > 0 {
-            let r = op.state(T).unwrap();
-            assert_eq!(r.accepted, 1, "STATE is always answered: {}", r.message());
-            if pred(&r) {
-                return r;
-            }
-        }
-        assert!(t0.elapsed() < Duration::from_secs(180) && d.proc.alive(), "no such STATE answer; log:\n{}", std::fs::read_to_string(&d.log).unwrap_or_default());
-        std::thread::sleep(Duration::from_millis(2));
-    }
-}
-
 /// A FIFO for `--atlas`: the daemon's start-up blocks reading it until the test writes, so the
 /// test holds the daemon in start-up for as long as it needs.
 fn fifo(name: &str) -> PathBuf {
@@ -717,6 +680,35 @@ fn fifo(name: &str) -> PathBuf {
     // SAFETY: mkfifo(3) on a NUL-terminated path.
     assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0, "mkfifo {}", p.display());
     p
+}
+
+/// vg-jelly on jelly, just started (its model takes seconds to load), with `--atlas atlas`
+/// when given (else start-up builds the atlas).
+fn vg_starting(test: &str, atlas: Option<&Path>) -> Rig {
+    let mut extra = vec!["--quiet"];
+    if let Some(a) = atlas {
+        extra.extend(["--atlas", a.to_str().unwrap()]);
+    }
+    Rig::spawn(test, "models/vg-jelly", "jelly", &extra)
+}
+
+/// Sends `sig` to a daemon in start-up, which must answer SHUTDOWN (code SIGNAL, no READY
+/// before it) with a message that begins `shutting down (SIG...) during start-up, while {stage}`,
+/// and exit with status 0; the SHUTDOWN event.
+fn signal_during_start_up(rig: &mut Rig, sig: i32, stage: &str) -> StatusMsg {
+    let name = match sig {
+        libc::SIGINT => "SIGINT",
+        libc::SIGTERM => "SIGTERM",
+        _ => panic!("signal {sig}"),
+    };
+    rig.d.proc.signal(sig);
+    let sd = rig.op.wait_status(&mut rig.seen, T, |s| matches!(s.kind(), Some(StatusKind::Shutdown | StatusKind::Ready))).unwrap();
+    assert_eq!(sd.kind(), Some(StatusKind::Shutdown), "start-up finished before the signal was handled: {}", sd.message());
+    assert_eq!(ShutdownCode::from_u32(sd.code), Some(ShutdownCode::Signal), "{}", sd.message());
+    assert!(sd.message().starts_with(&format!("shutting down ({name}) during start-up, while {stage}")), "{}", sd.message());
+    let code = exit_status(&mut rig.d.proc, T, &rig.d.log).code();
+    assert_eq!(code, Some(0), "log:\n{}", std::fs::read_to_string(&rig.d.log).unwrap_or_default());
+    sd
 }
 
 #[test]
@@ -755,19 +747,17 @@ fn start_up_answers_state_refuses_start_and_a_signal_while_the_model_loads_sends
     // vg-jelly's model takes seconds to load, and the atlas is a FIFO nobody writes: the daemon
     // stays in start-up until the signal.
     let atlas = fifo("atlas");
-    let r = robot("loading");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let mut d = daemon(&r, "models/vg-jelly", "jelly", &["--quiet", "--atlas", atlas.to_str().unwrap()]);
-    let st = state_until(&op, &mut d, &mut seen, |_| true);
+    let mut rig = vg_starting("loading", Some(&atlas));
+    let st = rig.state_until(|_| true);
     assert_eq!(st.state(), Some(DaemonState::Starting), "{}", st.message());
     assert!(st.message().starts_with("starting: "), "{}", st.message());
     // The first status event says start-up began.
-    let first = op.wait_status(&mut seen, T, |_| true).unwrap();
+    let first = rig.op.wait_status(&mut rig.seen, T, |_| true).unwrap();
     assert_eq!(first.kind(), Some(StatusKind::Starting), "{}", first.message());
-    assert!(first.message().contains(&format!("pid {}", d.proc.child.id())), "{}", first.message());
+    assert!(first.message().contains(&format!("pid {}", rig.d.proc.child.id())), "{}", first.message());
     // START and CANCEL before READY: refused at once, naming the state; unknown ops: BAD_OP.
     let (text, start) = grid_episode();
+    let op = &rig.op;
     let resp = op.start(&text, Some(start), T).unwrap();
     assert_eq!((resp.accepted, resp.reject(), resp.state()), (0, Some(Reject::NotReady), Some(DaemonState::Starting)), "{}", resp.message());
     assert!(resp.message().contains("starting") && resp.message().contains("READY"), "{}", resp.message());
@@ -775,21 +765,16 @@ fn start_up_answers_state_refuses_start_and_a_signal_while_the_model_loads_sends
     assert_eq!(resp.reject(), Some(Reject::NotReady), "{}", resp.message());
     let resp = op.request(InstructionRequest { op: 77, ..InstructionRequest::state() }, T).unwrap();
     assert_eq!(resp.reject(), Some(Reject::BadOp), "{}", resp.message());
-    let rejected = op.wait_status(&mut seen, T, |s| s.kind() == Some(StatusKind::InstructionRejected) && Reject::from_u32(s.code) == Some(Reject::NotReady)).unwrap();
+    let rejected = op.wait_status(&mut rig.seen, T, |s| s.kind() == Some(StatusKind::InstructionRejected) && Reject::from_u32(s.code) == Some(Reject::NotReady)).unwrap();
     assert!(rejected.message().contains("starting"), "{}", rejected.message());
     // SIGTERM while STATE says the model loads (or, if it finished loading meanwhile, while the
     // daemon waits for the atlas): SHUTDOWN, exit 0, never READY.
-    let st = state_until(&op, &mut d, &mut seen, |_| true);
+    let st = rig.state_until(|_| true);
     assert!(st.message().contains("loading the model") || st.message().contains("reading the atlas"), "{}", st.message());
-    d.proc.signal(libc::SIGTERM);
-    let sd = op.wait_status(&mut seen, T, |s| s.kind() == Some(StatusKind::Shutdown)).unwrap();
-    assert_eq!(ShutdownCode::from_u32(sd.code), Some(ShutdownCode::Signal), "{}", sd.message());
-    assert!(sd.message().starts_with("shutting down (SIGTERM) during start-up, while "), "{}", sd.message());
+    let sd = signal_during_start_up(&mut rig, libc::SIGTERM, "");
     assert_eq!(sd.counters.instructions_rejected, 3, "{:?}", sd.counters);
-    let code = exit_status(&mut d.proc, T, &d.log).code();
-    assert_eq!(code, Some(0), "log:\n{}", std::fs::read_to_string(&d.log).unwrap_or_default());
-    op.drain_status(&mut seen).unwrap();
-    assert!(!seen.iter().any(|s| s.kind() == Some(StatusKind::Ready)), "READY during start-up");
+    rig.op.drain_status(&mut rig.seen).unwrap();
+    assert!(!rig.seen.iter().any(|s| s.kind() == Some(StatusKind::Ready)), "READY during start-up");
     let _ = std::fs::remove_file(&atlas);
 }
 
@@ -797,39 +782,23 @@ fn start_up_answers_state_refuses_start_and_a_signal_while_the_model_loads_sends
 fn a_signal_while_the_atlas_is_read_or_built_sends_shutdown_and_exit_0() {
     // Reading: the daemon blocks on the FIFO once the model has loaded.
     let atlas = fifo("atlas-read");
-    let r = robot("atlasread");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let mut d = daemon(&r, "models/vg-jelly", "jelly", &["--quiet", "--atlas", atlas.to_str().unwrap()]);
-    state_until(&op, &mut d, &mut seen, |s| s.message().contains("reading the atlas"));
-    d.proc.signal(libc::SIGINT);
-    let sd = op.wait_status(&mut seen, T, |s| s.kind() == Some(StatusKind::Shutdown)).unwrap();
-    assert!(sd.message().starts_with("shutting down (SIGINT) during start-up, while reading the atlas"), "{}", sd.message());
-    assert_eq!(exit_status(&mut d.proc, T, &d.log).code(), Some(0));
+    let mut rig = vg_starting("atlasread", Some(&atlas));
+    rig.state_until(|s| s.message().contains("reading the atlas"));
+    signal_during_start_up(&mut rig, libc::SIGINT, "reading the atlas");
     let _ = std::fs::remove_file(&atlas);
 
     // Building (no --atlas): the build stops between two nodes; no READY.
-    let r = robot("atlasbuild");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let mut d = daemon(&r, "models/vg-jelly", "jelly", &["--quiet"]);
-    state_until(&op, &mut d, &mut seen, |s| s.message().contains("building the atlas"));
-    d.proc.signal(libc::SIGTERM);
-    let sd = op.wait_status(&mut seen, T, |s| matches!(s.kind(), Some(StatusKind::Shutdown | StatusKind::Ready))).unwrap();
-    assert_eq!(sd.kind(), Some(StatusKind::Shutdown), "the atlas build finished before the signal was handled: {}", sd.message());
-    assert!(sd.message().starts_with("shutting down (SIGTERM) during start-up, while building the atlas of map jelly"), "{}", sd.message());
-    assert_eq!(exit_status(&mut d.proc, T, &d.log).code(), Some(0));
+    let mut rig = vg_starting("atlasbuild", None);
+    rig.state_until(|s| s.message().contains("building the atlas"));
+    signal_during_start_up(&mut rig, libc::SIGTERM, "building the atlas of map jelly");
 }
 
 #[test]
 fn a_start_up_that_fails_says_so_on_status_and_exits_1() {
     // An atlas that is not one: SHUTDOWN with START_FAILED naming the file, exit status 1.
     let atlas = fifo("atlas-bad");
-    let r = robot("badatlas");
-    let op = operator(&r);
-    let mut seen = Vec::new();
-    let mut d = daemon(&r, "models/vg-jelly", "jelly", &["--quiet", "--atlas", atlas.to_str().unwrap()]);
-    state_until(&op, &mut d, &mut seen, |s| s.message().contains("reading the atlas"));
+    let mut rig = vg_starting("badatlas", Some(&atlas));
+    rig.state_until(|s| s.message().contains("reading the atlas"));
     // The daemon has the FIFO open for reading (or is about to): a non-blocking open for writing
     // succeeds once it has.
     let c = std::ffi::CString::new(atlas.to_str().unwrap()).unwrap();
@@ -848,10 +817,10 @@ fn a_start_up_that_fails_says_so_on_status_and_exits_1() {
         libc::write(fd, b"garbage\n".as_ptr().cast(), 8);
         libc::close(fd);
     }
-    let sd = op.wait_status(&mut seen, T, |s| s.kind() == Some(StatusKind::Shutdown)).unwrap();
+    let sd = rig.op.wait_status(&mut rig.seen, T, |s| s.kind() == Some(StatusKind::Shutdown)).unwrap();
     assert_eq!(ShutdownCode::from_u32(sd.code), Some(ShutdownCode::StartFailed), "{}", sd.message());
     assert!(sd.message().contains("not a sailnav atlas") && sd.message().contains(atlas.file_name().unwrap().to_str().unwrap()), "{}", sd.message());
-    assert_eq!(exit_status(&mut d.proc, T, &d.log).code(), Some(1));
+    assert_eq!(exit_status(&mut rig.d.proc, T, &rig.d.log).code(), Some(1));
     let _ = std::fs::remove_file(&atlas);
 }
 
