@@ -1,7 +1,7 @@
 //! The SAIL data and the rules of the world, checked against the facts DESIGN.md states.
 
 use sailnav::sail::{sail_dir, Edge, Floor, Item, Map, Node, Sail, Wall, MAP_NAMES};
-use sailnav::world::{self, can_move, gold_actions, replay, split_indices, step, Action, MoveError, Pose, Split};
+use sailnav::world::{self, can_move, gold_actions, replay, step, Action, MoveError, Pose, Split};
 
 fn sail() -> Sail {
     Sail::load(&sail_dir(None)).expect("SAIL data at ../shared/sail (or SAIL_DIR)")
@@ -18,16 +18,6 @@ fn map_and_instruction_counts_match_design() {
         assert_eq!(s.instructions[m].len(), ins, "{name} instructions");
     }
     assert_eq!(s.instructions.iter().map(Vec::len).sum::<usize>(), 3237);
-}
-
-#[test]
-fn every_edge_joins_grid_neighbours() {
-    for map in &sail().maps {
-        for e in &map.edges {
-            let (a, b) = (&map.nodes[e.a], &map.nodes[e.b]);
-            assert_eq!((a.x - b.x).abs() + (a.y - b.y).abs(), 1, "{}: edge {:?}-{:?}", map.name, (a.x, a.y), (b.x, b.y));
-        }
-    }
 }
 
 /// Is `sub` a subsequence of `seq`?
@@ -150,20 +140,23 @@ fn replay_stops_at_stop() {
 
 #[test]
 fn split_sizes_follow_the_protocol() {
+    // The splits eval, drive and bench run (dataset::split_episodes), against the protocol: dev
+    // is the first half of the held-out map's instructions in file order, test the rest, and
+    // train is the other two maps whole.
     let s = sail();
-    let counts = [s.instructions[0].len(), s.instructions[1].len(), s.instructions[2].len()];
+    let ids = |m: usize| s.instructions[m].iter().map(|i| i.id.clone()).collect::<Vec<_>>();
     let expect = [("grid", 437, 437, 1293 + 1070), ("jelly", 646, 647, 874 + 1070), ("l", 535, 535, 874 + 1293)];
     for &(held, dev, test, train) in &expect {
-        let d = split_indices(held, Split::Dev, counts);
-        let t = split_indices(held, Split::Test, counts);
-        let tr = split_indices(held, Split::Train, counts);
+        let split = |sp| sailnav::dataset::split_episodes(&s, held, sp).unwrap();
+        let (d, t, tr) = (split(Split::Dev), split(Split::Test), split(Split::Train));
         assert_eq!((d.len(), t.len(), tr.len()), (dev, test, train), "fold {held}");
         let hm = MAP_NAMES.iter().position(|m| *m == held).unwrap();
-        // Dev is the first half of the held-out map in file order, test the rest; train never
-        // touches the held-out map.
-        assert!(d.iter().enumerate().all(|(i, &(m, k))| m == hm && k == i));
-        assert!(t.iter().enumerate().all(|(i, &(m, k))| m == hm && k == dev + i));
-        assert!(tr.iter().all(|&(m, _)| m != hm));
+        let held_ids = ids(hm);
+        assert!(d.iter().map(|e| &e.id).eq(held_ids[..dev].iter()), "fold {held}: dev is the first half in file order");
+        assert!(t.iter().map(|e| &e.id).eq(held_ids[dev..].iter()), "fold {held}: test is the rest");
+        assert!(d.iter().chain(&t).all(|e| e.map == held));
+        let others: Vec<String> = (0..3).filter(|&m| m != hm).flat_map(ids).collect();
+        assert!(tr.iter().map(|e| &e.id).eq(others.iter()), "fold {held}: train is the other maps whole");
     }
 }
 

@@ -83,12 +83,6 @@ impl DaemonOptions {
     }
 }
 
-/// What a daemon did, when it shut down.
-#[derive(Clone, Copy, Debug)]
-pub struct DaemonSummary {
-    pub counters: Counters,
-}
-
 struct Running {
     id: u64,
     /// The instruction's text (a paragraph: its sentences are `paragraph::sentences` of it).
@@ -199,11 +193,11 @@ fn log(m: &ipc::Msg) {
     eprintln!("daemon: {}", m.as_str());
 }
 
-pub fn run_daemon(opts: &DaemonOptions) -> Result<DaemonSummary> {
+pub fn run_daemon(opts: &DaemonOptions) -> Result<()> {
     let mut c = Counters::default();
     if let Some(sig) = signal::requested() {
         eprintln!("daemon: shutting down ({}) during start-up, before the status service existed: no SHUTDOWN event; exit status 0", signal::name(sig));
-        return Ok(DaemonSummary { counters: c });
+        return Ok(());
     }
     let names = Names::new(&opts.robot)?;
     let p = Ports::new(&names)?;
@@ -232,7 +226,7 @@ pub fn run_daemon(opts: &DaemonOptions) -> Result<DaemonSummary> {
             linger(&p.status_svc);
             // The loader is not waited for: it may be inside tract or a read that cannot be cut
             // short; the process ends with it.
-            return Ok(DaemonSummary { counters: c });
+            return Ok(());
         }
         while let Some(req) = ctx(p.server.receive(), "instruction receive")? {
             let r = *req.payload();
@@ -312,7 +306,7 @@ fn load(opts: &DaemonOptions, startup: &Startup) -> Result<Loaded> {
     Ok(Loaded { model, atlas, width, fw, fh })
 }
 
-fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Result<DaemonSummary> {
+fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Result<()> {
     let Loaded { model, mut atlas, width, fw, fh } = loaded;
     let vg = model.kind() == Kind::Vg;
     let name = model.manifest.name.clone();
@@ -543,7 +537,7 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
     }
     send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::Signal as u32, 0, 0, c, m.as_str()));
     linger(&status_svc);
-    Ok(DaemonSummary { counters: c })
+    Ok(())
 }
 
 /// Sentence `k` (0-based) of the running instruction.

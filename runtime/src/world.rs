@@ -5,7 +5,7 @@ use std::fmt;
 
 use serde::{Deserialize, Serialize};
 
-use crate::sail::{Instruction, Map, MAP_NAMES};
+use crate::sail::{Instruction, Map};
 
 /// Headings in the order of the model's one-hot input.
 pub const HEADINGS: [u16; 4] = [0, 90, 180, 270];
@@ -223,19 +223,6 @@ pub fn split_of(heldout: &str, map: &str, index: usize, n_in_map: usize) -> Spli
     } else {
         Split::Test
     }
-}
-
-/// Indices (map index in `MAP_NAMES`, instance index) of one split of one fold.
-pub fn split_indices(heldout: &str, split: Split, counts: [usize; 3]) -> Vec<(usize, usize)> {
-    let mut out = Vec::new();
-    for (m, name) in MAP_NAMES.iter().enumerate() {
-        for i in 0..counts[m] {
-            if split_of(heldout, name, i, counts[m]) == split {
-                out.push((m, i));
-            }
-        }
-    }
-    out
 }
 
 /// The paper's success test: final position and heading equal the gold final pose.
