@@ -48,7 +48,7 @@ fn a_small_hand_written_map_loads() {
     write(&d, "maps/grid.xml", GOOD_MAP);
     let m = load_map(&d, "grid").unwrap();
     assert_eq!((m.nodes.len(), m.edges.len()), (2, 1));
-    assert!(m.edge_ahead(1, 1, 90).is_some());
+    assert!(m.edge_ahead(1, 1, sailnav::pose::Heading::East).is_some());
 }
 
 #[test]

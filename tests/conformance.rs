@@ -11,7 +11,8 @@ use sailnav::model::{Kind, Model};
 use sailnav::navigator::Navigator;
 use sailnav::observe::{read_png, Observer};
 use sailnav::sail::{sail_dir, Sail, MAP_NAMES};
-use sailnav::world::{Action, Pose};
+use sailnav::pose::Pose;
+use sailnav::world::Action;
 use serde::Deserialize;
 
 const TOL: f32 = 1e-4;

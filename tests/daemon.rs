@@ -16,7 +16,7 @@ use iceoryx2::service::port_factory::PortFactory as _;
 use sailnav::drive::Proc;
 use sailnav::ipc::*;
 use sailnav::sail::{load_map, sail_dir};
-use sailnav::world::Pose;
+use sailnav::pose::{Heading, Pose};
 
 static COUNTER: AtomicUsize = AtomicUsize::new(0);
 const T: Duration = Duration::from_secs(60);
@@ -257,7 +257,7 @@ fn daemon_restarts_while_the_camera_keeps_publishing() {
     wait_for_server(&op.node, &simsvc, T, "sim").unwrap();
     let published = || call(&op.node, &simc, SimRequest { op: SimOp::Where as u32, ..Default::default() }, T).unwrap().frames_published;
     let teleport = || {
-        let r = call(&op.node, &simc, SimRequest { op: SimOp::Teleport as u32, x: start.x, y: start.y, heading: start.heading as u32 }, T).unwrap();
+        let r = call(&op.node, &simc, SimRequest { op: SimOp::Teleport as u32, x: start.x, y: start.y, heading: start.heading.degrees().into() }, T).unwrap();
         assert_eq!(r.ok, 1);
     };
     for round in 0..3 {
@@ -399,8 +399,8 @@ fn bad_instructions_are_rejected_in_the_response() {
     expect(InstructionRequest::start(b"go to the \xff\xfe sofa", Some(start)), Reject::NotUtf8);
     expect(InstructionRequest::start(b"go\x07 forward", Some(start)), Reject::ControlCharacter);
     expect(InstructionRequest::start(text.as_bytes(), None), Reject::BadStart);
-    expect(InstructionRequest::start(text.as_bytes(), Some(Pose::new(-5, -5, 0))), Reject::BadStart);
-    expect(InstructionRequest::start(text.as_bytes(), Some(Pose::new(start.x, start.y, 45))), Reject::BadStart);
+    expect(InstructionRequest::start(text.as_bytes(), Some(Pose::new(-5, -5, Heading::North))), Reject::BadStart);
+    expect(InstructionRequest { start_heading: 45, ..InstructionRequest::start(text.as_bytes(), Some(start)) }, Reject::BadStart);
     expect(InstructionRequest { op: 77, ..InstructionRequest::start(text.as_bytes(), Some(start)) }, Reject::BadOp);
     expect(InstructionRequest::cancel(), Reject::NotRunning);
     // A camera that is there but sends nothing: the first instruction stays running (with no
@@ -554,7 +554,7 @@ fn a_paragraph_runs_sentence_by_sentence_through_the_sim_as_eval_does() {
     // Only the paragraph's last action has last = 1; the STOPs before it end sentences.
     assert!(mine[..mine.len() - 1].iter().all(|a| a.last == 0));
     let last = mine.last().unwrap();
-    assert_eq!((last.x, last.y, last.heading as u16), (want_pose.x, want_pose.y, want_pose.heading));
+    assert_eq!((last.x, last.y, last.heading as u16), (want_pose.x, want_pose.y, want_pose.heading.degrees()));
     assert_eq!(end.counters.frames_valid, end.counters.actions);
 }
 
@@ -649,7 +649,7 @@ fn a_sentence_that_hits_max_steps_ends_the_paragraph_with_its_own_code() {
     std::fs::write(dir.join("manifest.json"), serde_json::to_vec_pretty(&m).unwrap()).unwrap();
     let mut rig = Rig::new("maxsteps", dir.to_str().unwrap(), "grid", &["--quiet", "--beam", "1"]);
     let camera = rig.camera();
-    let start = Pose::new(3, 5, 180);
+    let start = Pose::new(3, 5, Heading::South);
     let id = rig.start("go forward two segments to the end of the hall and turn left. turn right.", start);
     let (mut seq, mut acts) = (0, Vec::new());
     let mine = lock_step(&rig.op, &camera, &mut seq, &mut acts, |a| a.last == 1);

@@ -62,8 +62,8 @@ fn the_three_frame_observers_agree() {
     let mut atlas = sailnav::atlas::Atlas::build(&mut model, map).unwrap();
     let f4 = 4 * model.feature_width();
     for n in map.nodes.iter().step_by(7) {
-        for h in [0, 90, 180, 270] {
-            let pose = sailnav::world::Pose::new(n.x, n.y, h);
+        for h in sailnav::pose::Heading::ALL {
+            let pose = sailnav::pose::Pose::new(n.x, n.y, h);
             let (Observation::Frames(a), Observation::Frames(b)) = (png.observe(pose).unwrap(), rendered.observe(pose).unwrap()) else { panic!("frames expected") };
             assert!(a == b, "PNG files and the renderer disagree at {pose}");
             let mut feats = vec![0.0; f4];
@@ -73,7 +73,7 @@ fn the_three_frame_observers_agree() {
         }
     }
     // A pose off the map is an error naming it, not a panic.
-    let off = sailnav::world::Pose::new(-3, -3, 0);
+    let off = sailnav::pose::Pose::new(-3, -3, sailnav::pose::Heading::North);
     assert!(format!("{:#}", png.observe(off).err().unwrap()).contains("-3_-3_0.png"));
     assert!(format!("{:#}", atlas.observe(off).err().unwrap()).contains("(-3, -3, 0)"));
     let _ = std::fs::remove_dir_all(&dir);

@@ -23,7 +23,7 @@ use sailnav::model::{Kind, Model};
 use sailnav::navigator::Navigator;
 use sailnav::observe::{Live, Observer};
 use sailnav::sail::{sail_dir, Sail};
-use sailnav::world::Pose;
+use sailnav::pose::{Heading, Pose};
 
 #[global_allocator]
 static HEAP: FixedHeap = FixedHeap::new();
@@ -130,7 +130,7 @@ fn steady_state_loop_has_a_fixed_footprint() {
     sailnav::probe::install_counter(heap::counted);
     let sail = Sail::load(&sail_dir(None)).unwrap();
     let map = sail.map("jelly").unwrap();
-    let start = Pose::new(18, 19, 90);
+    let start = Pose::new(18, 19, Heading::East);
 
     let vg = first_model(Kind::Vg).expect("models/ holds no visually grounded model");
     // Greedy on live frames: the robot's loop (backbone every step).

@@ -7,7 +7,7 @@ use sailnav::model::{Kind, Model};
 use sailnav::navigator::Navigator;
 use sailnav::observe::read_png;
 use sailnav::tokenizer::TokenError;
-use sailnav::world::Pose;
+use sailnav::pose::{Heading, Pose};
 
 fn models() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../models")
@@ -122,7 +122,7 @@ fn wrong_image_size_is_refused() {
 #[test]
 fn empty_oversized_and_unknown_instructions() {
     let mut nav = Navigator::new(Model::load(&model_of("lo-"), 1).unwrap()).unwrap();
-    let start = Pose::new(18, 19, 90);
+    let start = Pose::new(18, 19, Heading::East);
     let err = |nav: &mut Navigator, text: &str| nav.begin(text, start).unwrap_err().downcast::<TokenError>().unwrap();
     assert_eq!(err(&mut nav, ""), TokenError::Empty);
     assert_eq!(err(&mut nav, "  ,;  -- !"), TokenError::Empty);

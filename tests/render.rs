@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use sailnav::render::{render_map_job, render_node_direction, render_pose, render_view, scene_label, SceneLabel};
 use sailnav::sail::{load_map, sail_dir, Edge, Floor, Item, Map, Node, Wall, MAP_NAMES};
-use sailnav::world::Pose;
+use sailnav::pose::{Heading, Pose};
 use sha2::{Digest, Sha256};
 
 fn jelly() -> Map {
@@ -78,7 +78,7 @@ fn resolution_is_a_parameter() {
 #[test]
 fn pose_views_are_front_left_back_right() {
     let map = jelly();
-    let v = render_pose(&map, Pose::new(18, 19, 90), 32);
+    let v = render_pose(&map, Pose::new(18, 19, Heading::East), 32);
     let d = |dir| render_node_direction(&map, 18, 19, dir, 32);
     assert!(v[0] == d(90) && v[1] == d(0) && v[2] == d(270) && v[3] == d(180));
 }
@@ -160,9 +160,9 @@ fn floor_ahead_can_be_told_from_the_frame_on_every_map() {
     for name in MAP_NAMES {
         let map = load_map(&dir, name).unwrap();
         for n in &map.nodes {
-            for h in [0u16, 90, 180, 270] {
+            for h in Heading::ALL {
                 if let Some((e, _)) = map.edge_ahead(n.x, n.y, h) {
-                    let f = render_node_direction(&map, n.x, n.y, h, 64);
+                    let f = render_node_direction(&map, n.x, n.y, h.degrees(), 64);
                     samples.push((e.floor, patch_mean(&f, 64, 0.4, 0.6, 0.62, 0.8)));
                 }
             }
@@ -215,8 +215,8 @@ fn item_here_is_visible_in_some_view_and_painting_ahead_shows() {
     let at = base.node_at(17, 17).unwrap(); // barstool
     let mut empty = base.clone();
     empty.nodes[at].item = Item::Empty;
-    let with = render_pose(&base, Pose::new(17, 17, 0), 64);
-    let without = render_pose(&empty, Pose::new(17, 17, 0), 64);
+    let with = render_pose(&base, Pose::new(17, 17, Heading::North), 64);
+    let without = render_pose(&empty, Pose::new(17, 17, Heading::North), 64);
     let most = (0..4).map(|k| changed_pixels(&with[k], &without[k])).max().unwrap();
     assert!(most > 64 * 64 / 10, "the item at the robot's own node hardly shows: {most} pixels");
 

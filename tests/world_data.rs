@@ -1,7 +1,13 @@
 //! The SAIL data and the rules of the world, checked against the facts DESIGN.md states.
 
 use sailnav::sail::{sail_dir, Edge, Floor, Item, Map, Node, Sail, Wall, MAP_NAMES};
-use sailnav::world::{self, can_move, gold_actions, replay, split_indices, step, Action, MoveError, Pose, Split};
+use sailnav::pose::{Heading, Pose};
+use sailnav::world::{self, can_move, gold_actions, replay, split_indices, step, Action, MoveError, Split};
+
+/// A pose with its heading in degrees, as the SAIL files write it.
+fn pose(x: i32, y: i32, degrees: u16) -> Pose {
+    Pose::new(x, y, Heading::from_degrees(degrees).unwrap())
+}
 
 fn sail() -> Sail {
     Sail::load(&sail_dir(None)).expect("SAIL data at ../shared/sail (or SAIL_DIR)")
@@ -81,35 +87,35 @@ fn tiny() -> Map {
 fn turns_add_and_subtract_90_degrees() {
     let m = tiny();
     for h in [0u16, 90, 180, 270] {
-        let p = Pose::new(0, 0, h);
-        assert_eq!(step(&m, p, Action::Right).unwrap(), Pose::new(0, 0, (h + 90) % 360));
-        assert_eq!(step(&m, p, Action::Left).unwrap(), Pose::new(0, 0, (h + 270) % 360));
+        let p = pose(0, 0, h);
+        assert_eq!(step(&m, p, Action::Right).unwrap(), pose(0, 0, (h + 90) % 360));
+        assert_eq!(step(&m, p, Action::Left).unwrap(), pose(0, 0, (h + 270) % 360));
         assert_eq!(step(&m, p, Action::Stop).unwrap(), p);
     }
     // Four RIGHTs (or LEFTs) come back to the start.
-    let mut p = Pose::new(0, 0, 90);
+    let mut p = pose(0, 0, 90);
     for _ in 0..4 {
         p = step(&m, p, Action::Left).unwrap();
     }
-    assert_eq!(p, Pose::new(0, 0, 90));
+    assert_eq!(p, pose(0, 0, 90));
 }
 
 #[test]
 fn move_follows_edges_in_the_heading_convention() {
     let m = tiny();
     // 90 faces +x, 180 faces +y (down), 0 faces -y, 270 faces -x.
-    assert_eq!(step(&m, Pose::new(0, 0, 90), Action::Move).unwrap(), Pose::new(1, 0, 90));
-    assert_eq!(step(&m, Pose::new(0, 0, 180), Action::Move).unwrap(), Pose::new(0, 1, 180));
-    assert_eq!(step(&m, Pose::new(1, 0, 270), Action::Move).unwrap(), Pose::new(0, 0, 270));
-    assert_eq!(step(&m, Pose::new(0, 1, 0), Action::Move).unwrap(), Pose::new(0, 0, 0));
-    assert!(can_move(&m, Pose::new(0, 0, 90)));
+    assert_eq!(step(&m, pose(0, 0, 90), Action::Move).unwrap(), pose(1, 0, 90));
+    assert_eq!(step(&m, pose(0, 0, 180), Action::Move).unwrap(), pose(0, 1, 180));
+    assert_eq!(step(&m, pose(1, 0, 270), Action::Move).unwrap(), pose(0, 0, 270));
+    assert_eq!(step(&m, pose(0, 1, 0), Action::Move).unwrap(), pose(0, 0, 0));
+    assert!(can_move(&m, pose(0, 0, 90)));
     // No edge: (0,0) facing -y or -x, (1,0) facing +y (no node (1,1)), and (1,0)-(0,1) is diagonal.
-    for p in [Pose::new(0, 0, 0), Pose::new(0, 0, 270), Pose::new(1, 0, 180), Pose::new(1, 0, 90), Pose::new(0, 1, 90)] {
+    for p in [pose(0, 0, 0), pose(0, 0, 270), pose(1, 0, 180), pose(1, 0, 90), pose(0, 1, 90)] {
         assert!(!can_move(&m, p), "{p}");
         assert_eq!(step(&m, p, Action::Move), Err(MoveError::NoEdgeAhead(p)));
     }
     // Off the map.
-    let off = Pose::new(5, 5, 0);
+    let off = pose(5, 5, 0);
     assert_eq!(step(&m, off, Action::Left), Err(MoveError::OffMap(off)));
 }
 
@@ -117,7 +123,7 @@ fn move_follows_edges_in_the_heading_convention() {
 fn move_is_legal_exactly_where_an_edge_leaves_on_the_real_maps() {
     for map in &sail().maps {
         for n in &map.nodes {
-            for h in world::HEADINGS {
+            for h in [0u16, 90, 180, 270] {
                 let (dx, dy) = match h {
                     0 => (0, -1),
                     90 => (1, 0),
@@ -128,10 +134,10 @@ fn move_is_legal_exactly_where_an_edge_leaves_on_the_real_maps() {
                     let (a, b) = (&map.nodes[e.a], &map.nodes[e.b]);
                     ((a.x, a.y) == (n.x, n.y) && (b.x, b.y) == (n.x + dx, n.y + dy)) || ((b.x, b.y) == (n.x, n.y) && (a.x, a.y) == (n.x + dx, n.y + dy))
                 });
-                let p = Pose::new(n.x, n.y, h);
+                let p = pose(n.x, n.y, h);
                 assert_eq!(can_move(map, p), expect, "{} {p}", map.name);
                 match step(map, p, Action::Move) {
-                    Ok(q) => assert!(expect && q == Pose::new(n.x + dx, n.y + dy, h)),
+                    Ok(q) => assert!(expect && q == pose(n.x + dx, n.y + dy, h)),
                     Err(e) => assert!(!expect && e == MoveError::NoEdgeAhead(p)),
                 }
             }
@@ -142,10 +148,10 @@ fn move_is_legal_exactly_where_an_edge_leaves_on_the_real_maps() {
 #[test]
 fn replay_stops_at_stop() {
     let m = tiny();
-    let start = Pose::new(0, 0, 90);
+    let start = pose(0, 0, 90);
     let poses = replay(&m, start, &[Action::Move, Action::Stop, Action::Move]).unwrap();
-    assert_eq!(poses, vec![start, Pose::new(1, 0, 90)]);
-    assert_eq!(replay(&m, start, &[Action::Move, Action::Move]), Err(MoveError::NoEdgeAhead(Pose::new(1, 0, 90))));
+    assert_eq!(poses, vec![start, pose(1, 0, 90)]);
+    assert_eq!(replay(&m, start, &[Action::Move, Action::Move]), Err(MoveError::NoEdgeAhead(pose(1, 0, 90))));
 }
 
 #[test]
@@ -169,9 +175,9 @@ fn split_sizes_follow_the_protocol() {
 
 #[test]
 fn success_needs_position_and_heading() {
-    let goal = Pose::new(3, 4, 90);
-    assert!(world::success(Pose::new(3, 4, 90), goal));
-    assert!(!world::success(Pose::new(3, 4, 180), goal));
-    assert!(world::position_success(Pose::new(3, 4, 180), goal));
-    assert!(!world::position_success(Pose::new(3, 5, 90), goal));
+    let goal = pose(3, 4, 90);
+    assert!(world::success(pose(3, 4, 90), goal));
+    assert!(!world::success(pose(3, 4, 180), goal));
+    assert!(world::position_success(pose(3, 4, 180), goal));
+    assert!(!world::position_success(pose(3, 5, 90), goal));
 }

@@ -5,9 +5,9 @@
 use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::path::{Path, PathBuf};
 
+use sailnav::pose::Heading;
 use sailnav::render::{render_map_job, scene_label, supersampling, view_label, Scene, ITEM_VISIBLE_MIN};
 use sailnav::sail::{Edge, Floor, Item, Map, Node, Wall};
-use sailnav::world::{heading_delta, HEADINGS};
 use sailnav::worlds::{self, generate, render_generated, view_poses, views_seed, world_seed, worlds_job, WorldsOptions};
 
 fn tmp(name: &str) -> PathBuf {
@@ -55,9 +55,9 @@ fn runs(m: &Map) -> (Vec<usize>, usize, usize) {
     let mut lengths = Vec::new();
     let (mut same, mut pairs) = (0, 0);
     for n in &m.nodes {
-        for h in [90u16, 180] {
+        for h in [Heading::East, Heading::South] {
             // A run starts where no edge arrives from behind.
-            if m.edge_ahead(n.x, n.y, (h + 180) % 360).is_some() {
+            if m.edge_ahead(n.x, n.y, h.back()).is_some() {
                 continue;
             }
             let (mut x, mut y, mut len, mut prev): (i32, i32, usize, Option<Floor>) = (n.x, n.y, 0, None);
@@ -322,14 +322,14 @@ fn a_view_facing_a_dead_end_sees_its_item_against_the_far_wall() {
         let m = generate(s);
         let scene = Scene::new(&m);
         for a in &m.nodes {
-            for &h in &HEADINGS {
+            for h in Heading::ALL {
                 let Some((_, b)) = m.edge_ahead(a.x, a.y, h) else { continue };
                 let nb = &m.nodes[b];
-                let dead_end = HEADINGS.iter().filter(|&&d| m.edge_ahead(nb.x, nb.y, d).is_some()).count() == 1;
+                let dead_end = Heading::ALL.iter().filter(|&&d| m.edge_ahead(nb.x, nb.y, d).is_some()).count() == 1;
                 if nb.item == Item::Empty || !dead_end {
                     continue;
                 }
-                let (_, cover) = scene.render_with_items(a.x as f32, a.y as f32, h as f32, 48);
+                let (_, cover) = scene.render_with_items(a.x as f32, a.y as f32, h.degrees() as f32, 48);
                 // One segment away, the primary rays hit every kind (shares measured at 64 × 64:
                 // barstool 0.44 %, chair 0.7–1.3 %, hatrack 0.95 %, lamp 1.05 %, sofa 1.5 %, easel
                 // 1.6–2.6 %).
@@ -342,7 +342,7 @@ fn a_view_facing_a_dead_end_sees_its_item_against_the_far_wall() {
                     assert!((16.0..32.0).contains(&mean), "world {s}: {} seen off centre (column {mean})", nb.item);
                 }
                 cases += 1;
-                let label = view_label(&m, a.x, a.y, h, &cover);
+                let label = view_label(&m, a.x, a.y, h.degrees(), &cover);
                 // The sofa and the easel cover more than ITEM_VISIBLE_MIN from there: the label names
                 // them unless the item of A itself covers more of the frame.
                 if matches!(nb.item, Item::Sofa | Item::Easel) {
@@ -350,9 +350,9 @@ fn a_view_facing_a_dead_end_sees_its_item_against_the_far_wall() {
                     visible += (label.item_visible == nb.item.name() || cover.share(a.item) > share) as usize;
                 }
                 // Turned away, the same item is not in the frame.
-                let (dx, dy) = heading_delta(h);
+                let (dx, dy) = h.delta();
                 assert_eq!((nb.x - a.x, nb.y - a.y), (dx, dy));
-                let (_, back) = scene.render_with_items(a.x as f32, a.y as f32, ((h + 180) % 360) as f32, 48);
+                let (_, back) = scene.render_with_items(a.x as f32, a.y as f32, h.back().degrees() as f32, 48);
                 let other_has = m.nodes.iter().filter(|n| n.item == nb.item).count() > 1 || a.item == nb.item;
                 if !other_has {
                     assert_eq!(back.samples[nb.item.index()], 0, "world {s}: {} seen facing away", nb.item);

@@ -9,9 +9,9 @@ use std::path::Path;
 use anyhow::{bail, ensure, Context, Result};
 
 use crate::model::Model;
-use crate::observe::{view_directions, MapFrameSet, MapFrames, Observation, Observer};
+use crate::observe::{MapFrameSet, MapFrames, Observation, Observer};
+use crate::pose::Pose;
 use crate::sail::Map;
-use crate::world::Pose;
 
 const MAGIC: &[u8; 8] = b"SNATLAS1";
 
@@ -129,9 +129,9 @@ impl Atlas {
 impl Observer for Atlas {
     fn observe(&mut self, pose: Pose) -> Result<Observation<'_>> {
         let f = self.feature;
-        for (v, dir) in view_directions(pose.heading).into_iter().enumerate() {
+        for (v, dir) in pose.heading.views().into_iter().enumerate() {
             let i = *self.index.get(&(pose.x, pose.y)).with_context(|| format!("pose {pose} is not a node of map {}", self.map))?;
-            let d = (dir / 90) as usize;
+            let d = dir.index();
             self.buf[v * f..(v + 1) * f].copy_from_slice(&self.data[(i * 4 + d) * f..(i * 4 + d + 1) * f]);
         }
         Ok(Observation::Features(&self.buf))

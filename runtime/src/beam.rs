@@ -8,8 +8,9 @@ use std::cmp::Ordering;
 use anyhow::Result;
 use heapless::Vec as HVec;
 
+use crate::pose::Pose;
 use crate::sail::Map;
-use crate::world::{self, Action, Pose};
+use crate::world::{self, Action};
 
 /// Capacity of the beam: the widest beam a model can be loaded with.
 pub const MAX_BEAM: usize = 16;
@@ -49,12 +50,9 @@ impl World<'_> {
         match self {
             World::Known(map) => world::step(map, pose, action).expect("MOVE is masked where illegal"),
             World::Unknown => match action {
-                Action::Move => {
-                    let (dx, dy) = world::heading_delta(pose.heading);
-                    Pose::new(pose.x + dx, pose.y + dy, pose.heading)
-                }
-                Action::Left => Pose::new(pose.x, pose.y, (pose.heading + 270) % 360),
-                Action::Right => Pose::new(pose.x, pose.y, (pose.heading + 90) % 360),
+                Action::Move => pose.ahead(),
+                Action::Left => pose.turned_left(),
+                Action::Right => pose.turned_right(),
                 Action::Stop => pose,
             },
         }
@@ -193,6 +191,7 @@ impl Beam {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::pose::Heading;
 
     /// Log-probabilities that depend only on the actions taken so far.
     struct Table(fn(&[Action]) -> [f32; 4]);
@@ -211,7 +210,7 @@ mod tests {
 
     fn decode(width: usize, world: World, table: fn(&[Action]) -> [f32; 4]) -> (Vec<Action>, f32) {
         let mut beam = Beam::new(width, 30);
-        beam.reset(Pose::new(0, 0, 90));
+        beam.reset(Pose::new(0, 0, Heading::East));
         while !beam.round(&mut Table(table), world).unwrap() {}
         (beam.answer().actions.to_vec(), beam.answer().score)
     }
@@ -259,13 +258,13 @@ mod tests {
         let nodes = vec![Node { x: 0, y: 0, item: Item::Empty }, Node { x: 1, y: 0, item: Item::Empty }];
         let map = Map::new("grid", nodes, vec![Edge { a: 0, b: 1, wall: Wall::Fish, floor: Floor::Wood }]).unwrap();
         let mut beam = Beam::new(4, 30);
-        beam.reset(Pose::new(0, 0, 0));
+        beam.reset(Pose::new(0, 0, Heading::North));
         let wants_move = |a: &[Action]| if a.is_empty() { [-0.1, -3.0, -3.0, -3.0] } else { [-5.0, -5.0, -5.0, -0.01] };
         while !beam.round(&mut Table(wants_move), World::Known(&map)).unwrap() {}
         let best = beam.answer();
         assert!(!best.actions.starts_with(&[Action::Move]), "MOVE into a wall: {:?}", best.actions);
         // Facing +x the edge exists and MOVE is taken.
-        beam.reset(Pose::new(0, 0, 90));
+        beam.reset(Pose::new(0, 0, Heading::East));
         while !beam.round(&mut Table(wants_move), World::Known(&map)).unwrap() {}
         assert_eq!(beam.answer().actions[0], Action::Move);
         assert_eq!(beam.answer().pose.x, 1);
@@ -274,7 +273,7 @@ mod tests {
     #[test]
     fn an_unfinished_search_stops_at_max_steps() {
         let mut beam = Beam::new(2, 5);
-        beam.reset(Pose::new(0, 0, 0));
+        beam.reset(Pose::new(0, 0, Heading::North));
         while !beam.round(&mut Table(|_| [-1.0, -0.1, -1.0, -9.0]), World::Unknown).unwrap() {}
         assert_eq!(beam.rounds(), 5);
         assert!(!beam.answer().finished);

@@ -21,9 +21,9 @@ use crate::beam::World;
 use crate::eval::split_episodes;
 use crate::model::{Kind, Model};
 use crate::navigator::Navigator;
-use crate::observe::view_directions;
+use crate::pose::{Heading, Pose};
 use crate::sail::{check_map_name, Sail};
-use crate::world::{Pose, Split, HEADINGS};
+use crate::world::Split;
 
 pub const SCHEMA: &str = "sailnav-bench/1";
 
@@ -207,7 +207,7 @@ struct Frames {
 impl Frames {
     fn render(map: &crate::sail::Map, size: u32) -> Frames {
         use rayon::prelude::*;
-        let jobs: Vec<(i32, i32, u16)> = map.nodes.iter().flat_map(|n| HEADINGS.map(|d| (n.x, n.y, d))).collect();
+        let jobs: Vec<(i32, i32, u16)> = map.nodes.iter().flat_map(|n| Heading::ALL.map(|d| (n.x, n.y, d.degrees()))).collect();
         let views = jobs.par_iter().map(|&(x, y, d)| ((x, y, d), crate::render::render_node_direction(map, x, y, d, size))).collect();
         Frames { n: (size * size * 3) as usize, views }
     }
@@ -215,8 +215,8 @@ impl Frames {
     /// The four views of `pose` into `buf` (FRONT, LEFT, BACK, RIGHT).
     fn receive(&self, pose: Pose, buf: &mut [u8]) -> Result<()> {
         let n = self.n;
-        for (v, d) in view_directions(pose.heading).into_iter().enumerate() {
-            let src = self.views.get(&(pose.x, pose.y, d)).with_context(|| format!("pose {pose} is not a node"))?;
+        for (v, d) in pose.heading.views().into_iter().enumerate() {
+            let src = self.views.get(&(pose.x, pose.y, d.degrees())).with_context(|| format!("pose {pose} is not a node"))?;
             buf[v * n..(v + 1) * n].copy_from_slice(src);
         }
         Ok(())
@@ -275,7 +275,7 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
         let f4 = 4 * nav.model.feature_width();
         let mut out = vec![0.0f32; f4];
         // Distinct poses in a cycle: every call sees new frames.
-        let poses: Vec<Pose> = map.nodes.iter().flat_map(|n| HEADINGS.map(|h| Pose::new(n.x, n.y, h))).collect();
+        let poses: Vec<Pose> = map.nodes.iter().flat_map(|n| Heading::ALL.map(|h| Pose::new(n.x, n.y, h))).collect();
         for i in 0..total_steps {
             let t0 = Instant::now();
             frames.receive(poses[i % poses.len()], &mut live)?;

@@ -42,9 +42,10 @@ use crate::model::{Kind, Manifest, Model};
 use crate::navigator::Navigator;
 use crate::paragraph::sentences;
 use crate::observe::Observer;
+use crate::pose::{Heading, Pose};
 use crate::sail::Map;
 use crate::tokenizer::TokenError;
-use crate::world::{Action, Pose, HEADINGS};
+use crate::world::Action;
 use crate::{msg, signal};
 use iceoryx2::node::NodeWaitFailure;
 use iceoryx2::service::port_factory::PortFactory as _;
@@ -472,7 +473,7 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
                 reject(&mut c, Refusal::Size, msg!("{}x{} with {} bytes, the model needs 4 views of {fw}x{fh}x3 = {frame_bytes} bytes", h.width, h.height, payload.len()));
                 continue;
             }
-            if h.heading != HEADING_UNKNOWN && !HEADINGS.contains(&(h.heading as u16)) {
+            if h.heading != HEADING_UNKNOWN && Heading::from_degrees(h.heading as u16).is_err() {
                 reject(&mut c, Refusal::Heading, msg!("heading {} is not 0, 90, 180, 270 or unknown", h.heading));
                 continue;
             }
@@ -495,7 +496,7 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
                 reject(&mut c, Refusal::Stale, msg!("captured {:.3} ms before {what}", (run.not_before_ns - h.timestamp_ns) as f64 / 1e6));
                 continue;
             }
-            if h.heading != HEADING_UNKNOWN && h.heading as u16 != nav.pose().heading {
+            if h.heading != HEADING_UNKNOWN && h.heading as u16 != nav.pose().heading.degrees() {
                 c.heading_mismatches += 1;
             }
             // A valid frame set: exactly one action.
@@ -552,7 +553,7 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
                 action: action.index() as u32,
                 x: after.x,
                 y: after.y,
-                heading: after.heading as u32,
+                heading: after.heading.degrees().into(),
                 last: last as u32,
             };
             run.not_before_ns = pub_ns;
@@ -707,23 +708,22 @@ fn handle_request(
         Ok(t) => t,
         Err(e) => return reject(Reject::NotUtf8, msg!("the text is not UTF-8 (invalid byte at {})", e.valid_up_to())),
     };
-    let heading_ok = HEADINGS.contains(&(r.start_heading as u16)) && r.start_heading < 360;
+    let heading = u16::try_from(r.start_heading).ok().and_then(|d| Heading::from_degrees(d).ok());
     let start = match (map, r.has_start == 1) {
         (Some(m), true) => {
-            let p = Pose::new(r.start_x, r.start_y, r.start_heading as u16);
-            if !heading_ok || m.node_at(p.x, p.y).is_none() {
+            let Some(h) = heading.filter(|_| m.node_at(r.start_x, r.start_y).is_some()) else {
                 return reject(Reject::BadStart, msg!("start ({}, {}, {}) is not a node and heading of map {}", r.start_x, r.start_y, r.start_heading, m.name));
-            }
-            p
+            };
+            Pose::new(r.start_x, r.start_y, h)
         }
         (Some(m), false) => return reject(Reject::BadStart, msg!("the daemon knows map {}: the request needs a start pose (has_start = 1)", m.name)),
         (None, true) => {
-            if !heading_ok {
+            let Some(h) = heading else {
                 return reject(Reject::BadStart, msg!("start heading {} is not 0, 90, 180 or 270", r.start_heading));
-            }
-            Pose::new(r.start_x, r.start_y, r.start_heading as u16)
+            };
+            Pose::new(r.start_x, r.start_y, h)
         }
-        (None, false) => Pose::new(0, 0, 0),
+        (None, false) => Pose::new(0, 0, Heading::North),
     };
     // A paragraph: every sentence must be readable before the first one runs.
     if let Some(i) = text.bytes().position(|b| b.is_ascii_control() && !b.is_ascii_whitespace()) {

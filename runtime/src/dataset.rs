@@ -61,8 +61,8 @@ struct ParagraphFile<'a> {
     id: &'a str,
     map: &'a str,
     text: &'a str,
-    start: crate::world::Pose,
-    goal: crate::world::Pose,
+    start: crate::pose::Pose,
+    goal: crate::pose::Pose,
     split: &'a [String],
 }
 

@@ -10,9 +10,9 @@ use std::path::Path;
 use anyhow::{bail, Context, Result};
 use image::{Rgb, RgbImage};
 
+use crate::pose::Pose;
 use crate::render::textures;
 use crate::sail::{Floor, Item, Map, Wall};
-use crate::world::{heading_delta, Pose};
 
 const BG: [u8; 3] = [92, 94, 102];
 const INK: [u8; 3] = [235, 235, 235];
@@ -242,7 +242,7 @@ pub fn draw_map(map: &Map, path: Option<&[Pose]>, second_path: Option<&[Pose]>, 
         }
         for p in poses {
             let (cx, cy) = pt(p);
-            let (dx, dy) = heading_delta(p.heading - p.heading % 90);
+            let (dx, dy) = p.heading.delta();
             let (dx, dy) = (dx as f32, dy as f32);
             let (l, wdt) = (s * 0.16 + 3.0, s * 0.08 + 2.0);
             let tip = (cx + dx * l, cy + dy * l);
@@ -300,9 +300,6 @@ pub fn map_job(map: &Map, path: Option<Vec<Pose>>, out: &Path) -> Result<()> {
         for (i, pose) in p.iter().enumerate() {
             if map.node_at(pose.x, pose.y).is_none() {
                 bail!("path pose {i} {pose} is not a node of map {}: the path leaves the map", map.name);
-            }
-            if pose.heading % 90 != 0 {
-                bail!("path pose {i} {pose}: heading is not a multiple of 90");
             }
         }
         for (i, w) in p.windows(2).enumerate() {

@@ -13,8 +13,9 @@ use crate::eval::split_episodes;
 use iceoryx2::service::port_factory::PortFactory as _;
 use crate::ipc::{self, *};
 use crate::model::Manifest;
+use crate::pose::Pose;
 use crate::sail::{check_map_name, Sail};
-use crate::world::{position_success, success, Action, Pose, Split};
+use crate::world::{position_success, success, Action, Split};
 
 /// A child process that is sent SIGTERM (then killed) when dropped.
 pub struct Proc {
@@ -201,7 +202,7 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
     let mut counters = Counters::default();
     let t = Duration::from_secs(30);
     for (ep_id, ep_text, ep_start, ep_goal) in &episodes {
-        let tp = SimRequest { op: SimOp::Teleport as u32, x: ep_start.x, y: ep_start.y, heading: ep_start.heading as u32 };
+        let tp = SimRequest { op: SimOp::Teleport as u32, x: ep_start.x, y: ep_start.y, heading: ep_start.heading.degrees().into() };
         let r = ipc::call(&op.node, &sim_client.1, tp, t)?;
         if r.ok != 1 {
             bail!("the sim refused to teleport to {ep_start}");
@@ -241,7 +242,7 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
             let r = ipc::call(&op.node, &sim_client.1, SimRequest { op: SimOp::Where as u32, ..Default::default() }, t)?;
             let done = acts.iter().any(|a| a.instruction_id == id && a.last == 1) || end.kind() == Some(StatusKind::Dropped);
             if (done && r.actions_applied >= applied_before + mine) || t0.elapsed() > Duration::from_secs(10) {
-                break pose_of(r.x, r.y, r.heading);
+                break pose_of(r.x, r.y, r.heading)?;
             }
             op.node.wait(Duration::from_millis(1)).ok();
         };

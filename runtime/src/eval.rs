@@ -21,9 +21,10 @@ use crate::model::Kind;
 use crate::navigator::Navigator;
 use crate::observe::{FrameSource, MapFrameSet, MapFrames, Observation, Observer};
 use crate::perturb::Perturb;
+use crate::pose::Pose;
 use crate::run::Run;
 use crate::sail::{Sail, MAP_NAMES};
-use crate::world::{position_success, split_of, success, Action, Episode, Pose, Split};
+use crate::world::{position_success, split_of, success, Action, Episode, Split};
 
 /// The paper's Table 1 (success, position and heading, averaged over the three folds).
 pub const PAPER_LANGUAGE_ONLY: f64 = 60.50;

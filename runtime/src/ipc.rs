@@ -23,7 +23,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFactory;
 
-use crate::world::{Action, Pose};
+use crate::pose::{BadHeading, Heading, Pose};
+use crate::world::Action;
 
 /// Version of the frame layout (header fields + 4 views FRONT, LEFT, BACK, RIGHT, each H × W × 3
 /// RGB, row-major). A daemon rejects any other.
@@ -196,7 +197,7 @@ impl InstructionRequest {
             r.has_start = 1;
             r.start_x = p.x;
             r.start_y = p.y;
-            r.start_heading = p.heading as u32;
+            r.start_heading = p.heading.degrees().into();
         }
         r
     }
@@ -841,8 +842,10 @@ impl Operator {
     }
 }
 
-pub fn pose_of(x: i32, y: i32, heading: u32) -> Pose {
-    Pose::new(x, y, heading as u16)
+/// The pose of a sim request or response. Its heading is read as the sim always has: the low 16
+/// bits, modulo 360 (450 is 90).
+pub fn pose_of(x: i32, y: i32, heading: u32) -> Result<Pose, BadHeading> {
+    Ok(Pose::new(x, y, Heading::from_degrees(heading as u16 % 360)?))
 }
 
 /// An error for iceoryx2 results, with context.

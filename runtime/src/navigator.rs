@@ -10,7 +10,8 @@ use heapless::Vec as HVec;
 use crate::beam::{Beam, Hyp, Scorer, World, MAX_BEAM};
 use crate::model::{Kind, Model};
 use crate::observe::{Observation, Observer};
-use crate::world::{Action, Pose};
+use crate::pose::{Heading, Pose};
+use crate::world::Action;
 
 /// Where one round's time and allocations went (reset by `round`).
 #[derive(Clone, Copy, Debug, Default)]
@@ -108,7 +109,7 @@ impl HeadCache {
     /// The slot holding `pose`, else the empty slot where it would go.
     fn slot(&self, pose: Pose) -> usize {
         let mask = Self::SLOTS - 1;
-        let mut i = (pose.x as u32).wrapping_mul(0x9E37_79B1) ^ (pose.y as u32).wrapping_mul(0x85EB_CA77) ^ u32::from(pose.heading);
+        let mut i = (pose.x as u32).wrapping_mul(0x9E37_79B1) ^ (pose.y as u32).wrapping_mul(0x85EB_CA77) ^ u32::from(pose.heading.degrees());
         loop {
             let k = i as usize & mask;
             match self.poses[k] {
@@ -249,7 +250,7 @@ impl Scorer for Scoring<'_> {
             let buf = dec.input_f32(ix)?;
             for (r, &i) in core.rows.iter().enumerate() {
                 buf[r * 4..r * 4 + 4].fill(0.0);
-                buf[r * 4 + beam[i].pose.heading_index()] = 1.0;
+                buf[r * 4 + beam[i].pose.heading.index()] = 1.0;
             }
         }
         let buf = dec.input_f32(core.ix.prev)?;
@@ -374,7 +375,7 @@ impl Navigator {
         };
         let beam = Beam::new(k, m.max_steps);
         let live = Live {
-            pose: Pose::new(0, 0, 0),
+            pose: Pose::new(0, 0, Heading::North),
             prev: None,
             h: vec![0.0; hd],
             c: vec![0.0; hd],

@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 
 use crate::perturb::Perturb;
+use crate::pose::{Heading, Pose};
 use crate::sail::Map;
-use crate::world::{Pose, HEADINGS};
 
 pub enum Observation<'a> {
     /// 4 × H × W × 3 bytes.
@@ -18,11 +18,6 @@ pub enum Observation<'a> {
 
 pub trait Observer {
     fn observe(&mut self, pose: Pose) -> Result<Observation<'_>>;
-}
-
-/// The absolute directions of the four views of a pose: heading, heading − 90, + 180, + 90.
-pub fn view_directions(heading: u16) -> [u16; 4] {
-    [heading % 360, (heading + 270) % 360, (heading + 180) % 360, (heading + 90) % 360]
 }
 
 /// Renders the four views of each pose with the renderer.
@@ -41,8 +36,8 @@ impl<'a> Rendered<'a> {
 impl Observer for Rendered<'_> {
     fn observe(&mut self, pose: Pose) -> Result<Observation<'_>> {
         let n = (self.size * self.size * 3) as usize;
-        for (v, dir) in view_directions(pose.heading).into_iter().enumerate() {
-            let img = crate::render::render_node_direction(self.map, pose.x, pose.y, dir, self.size);
+        for (v, dir) in pose.heading.views().into_iter().enumerate() {
+            let img = crate::render::render_node_direction(self.map, pose.x, pose.y, dir.degrees(), self.size);
             self.buf[v * n..(v + 1) * n].copy_from_slice(&img);
         }
         Ok(Observation::Frames(&self.buf))
@@ -74,7 +69,7 @@ pub fn read_png(path: &Path, width: usize, height: usize) -> Result<Vec<u8>> {
 impl Observer for PngFolder {
     fn observe(&mut self, pose: Pose) -> Result<Observation<'_>> {
         let n = self.size * self.size * 3;
-        for (v, dir) in view_directions(pose.heading).into_iter().enumerate() {
+        for (v, dir) in pose.heading.views().into_iter().enumerate() {
             let path = self.dir.join(format!("{}_{}_{}.png", pose.x, pose.y, dir));
             let img = read_png(&path, self.size, self.size)?;
             self.buf[v * n..(v + 1) * n].copy_from_slice(&img);
@@ -148,13 +143,13 @@ impl<'a> MapFrames<'a> {
     }
 
     /// The view from node (x, y) in absolute direction `dir`: RGB bytes, size × size × 3.
-    pub fn frame(&self, x: i32, y: i32, dir: u16) -> Result<Vec<u8>> {
+    pub fn frame(&self, x: i32, y: i32, dir: Heading) -> Result<Vec<u8>> {
         let mut rgb = match &self.source {
-            FrameSource::Renderer => crate::render::render_node_direction(self.map, x, y, dir, self.size as u32),
+            FrameSource::Renderer => crate::render::render_node_direction(self.map, x, y, dir.degrees(), self.size as u32),
             FrameSource::Folder(d) => read_png(&d.join(format!("{x}_{y}_{dir}.png")), self.size, self.size)?,
         };
         if let Some(p) = &self.perturb {
-            p.apply_node(&mut rgb, self.size as u32, self.map.name, x, y, dir);
+            p.apply_node(&mut rgb, self.size as u32, self.map.name, x, y, dir.degrees());
         }
         Ok(rgb)
     }
@@ -163,7 +158,7 @@ impl<'a> MapFrames<'a> {
     /// The first missing or malformed file in that order is the error.
     pub fn read(&self) -> Result<MapFrameSet<'a>> {
         use rayon::prelude::*;
-        let jobs: Vec<(i32, i32, u16)> = self.map.nodes.iter().flat_map(|n| HEADINGS.map(|d| (n.x, n.y, d))).collect();
+        let jobs: Vec<(i32, i32, Heading)> = self.map.nodes.iter().flat_map(|n| Heading::ALL.map(|d| (n.x, n.y, d))).collect();
         let frames: Vec<Result<Vec<u8>>> = jobs.par_iter().map(|&(x, y, d)| self.frame(x, y, d)).collect();
         let frames = frames.into_iter().collect::<Result<Vec<_>>>()?;
         let index = self.map.nodes.iter().enumerate().map(|(i, n)| ((n.x, n.y), i)).collect();
@@ -181,16 +176,16 @@ pub struct MapFrameSet<'a> {
 }
 
 impl MapFrameSet<'_> {
-    /// The view from node (x, y) in absolute direction `dir` (a multiple of 90).
-    pub fn view(&self, x: i32, y: i32, dir: u16) -> Option<&[u8]> {
+    /// The view from node (x, y) in absolute direction `dir`.
+    pub fn view(&self, x: i32, y: i32, dir: Heading) -> Option<&[u8]> {
         let i = *self.index.get(&(x, y))?;
-        self.frames.get(i * 4 + (dir / 90) as usize).map(Vec::as_slice)
+        self.frames.get(i * 4 + dir.index()).map(Vec::as_slice)
     }
 
     /// The four views of a pose in observation order (FRONT, LEFT, BACK, RIGHT), concatenated.
     pub fn pose(&self, pose: Pose) -> Result<Vec<u8>> {
         let mut out = Vec::with_capacity(4 * self.size * self.size * 3);
-        for dir in view_directions(pose.heading) {
+        for dir in pose.heading.views() {
             out.extend_from_slice(self.view(pose.x, pose.y, dir).with_context(|| format!("pose {pose} is not a node of map {}", self.map.name))?);
         }
         Ok(out)

@@ -37,10 +37,11 @@ use crate::eval::Blind;
 use crate::model::Kind;
 use crate::navigator::Navigator;
 use crate::observe::{FrameSource, MapFrameSet, MapFrames, Observer};
+use crate::pose::Pose;
 use crate::run::Run;
 use crate::sail::{load_paragraphs, Instruction, Sail, MAP_NAMES};
 use crate::tokenizer::words;
-use crate::world::{position_success, split_of, success, Action, Pose, Split};
+use crate::world::{position_success, split_of, success, Action, Split};
 
 /// Published multi-sentence (paragraph) success on SAIL, percent: Artzi & Zettlemoyer (2013)
 /// and Mei et al. (2016) report results in this range.

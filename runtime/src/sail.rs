@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::world::Pose;
+use crate::pose::{Heading, Pose};
 
 /// The three SAIL maps, in the order every table of this project uses.
 pub const MAP_NAMES: [&str; 3] = ["grid", "jelly", "l"];
@@ -139,9 +139,9 @@ impl Map {
     }
 
     /// The edge leaving (x, y) in the given absolute heading, and the node it reaches.
-    pub fn edge_ahead(&self, x: i32, y: i32, heading: u16) -> Option<(&Edge, usize)> {
+    pub fn edge_ahead(&self, x: i32, y: i32, heading: Heading) -> Option<(&Edge, usize)> {
         let a = self.node_at(x, y)?;
-        let (dx, dy) = crate::world::heading_delta(heading);
+        let (dx, dy) = heading.delta();
         let b = self.node_at(x + dx, y + dy)?;
         self.edge_between(a, b).map(|e| (e, b))
     }
@@ -278,10 +278,9 @@ pub fn parse_path(s: &str) -> Result<Vec<Pose>, String> {
         }
         let nums: Result<Vec<i32>, _> = parts.iter().map(|p| p.parse::<i32>()).collect();
         let nums = nums.map_err(|_| format!("({tuple}) has a non-integer"))?;
-        if nums[2].rem_euclid(90) != 0 {
-            return Err(format!("({tuple}) heading is not a multiple of 90"));
-        }
-        poses.push(Pose::new(nums[0], nums[1], nums[2].rem_euclid(360) as u16));
+        // Any multiple of 90 names a heading (-90 is 270, 450 is 90).
+        let heading = Heading::from_degrees(nums[2].rem_euclid(360) as u16).map_err(|_| format!("({tuple}) heading is not a multiple of 90"))?;
+        poses.push(Pose::new(nums[0], nums[1], heading));
     }
     if poses.is_empty() {
         return Err("is empty".into());

@@ -13,8 +13,9 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Result};
 
 use crate::ipc::{self, *};
+use crate::pose::{Heading, Pose};
 use crate::sail::Map;
-use crate::world::{self, Pose};
+use crate::world;
 
 #[derive(Clone, Debug)]
 pub struct SimOptions {
@@ -40,7 +41,7 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
         Some(p) => p,
         None => {
             let n = &map.nodes[0];
-            Pose::new(n.x, n.y, 0)
+            Pose::new(n.x, n.y, Heading::North)
         }
     };
     if map.node_at(pose.x, pose.y).is_none() {
@@ -68,16 +69,16 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
             let r = *req.payload();
             let mut ok = 1;
             if r.op == SimOp::Teleport as u32 {
-                let p = pose_of(r.x, r.y, r.heading);
-                if map.node_at(p.x, p.y).is_some() && world::HEADINGS.contains(&p.heading) {
-                    pose = p;
-                    busy = false;
-                    publish_now = true;
-                } else {
-                    ok = 0;
+                match pose_of(r.x, r.y, r.heading) {
+                    Ok(p) if map.node_at(p.x, p.y).is_some() => {
+                        pose = p;
+                        busy = false;
+                        publish_now = true;
+                    }
+                    _ => ok = 0,
                 }
             }
-            let resp = SimResponse { ok, x: pose.x, y: pose.y, heading: pose.heading as u32, frames_published: published, actions_applied: applied, blocked_moves: blocked };
+            let resp = SimResponse { ok, x: pose.x, y: pose.y, heading: pose.heading.degrees().into(), frames_published: published, actions_applied: applied, blocked_moves: blocked };
             let _ = req.send_copy(resp);
         }
         while let Some(s) = ctx(status.receive(), "status receive")? {
@@ -118,7 +119,7 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
             publish_now = false;
             let frames = render(pose);
             seq += 1;
-            let h = publish_frames(&publisher, seq, pose.heading as u32, opts.size, opts.size, &frames)?;
+            let h = publish_frames(&publisher, seq, pose.heading.degrees().into(), opts.size, opts.size, &frames)?;
             let _ = ready.notify();
             last_pub_ns = h.timestamp_ns;
             last_pub = Instant::now();

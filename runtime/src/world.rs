@@ -1,52 +1,12 @@
-//! The rules of moving in a SAIL map: poses, the four actions, gold action sequences, the
+//! The rules of moving in a SAIL map: the four actions, gold action sequences, the
 //! evaluation protocol's splits and the success test.
 
 use std::fmt;
 
 use serde::{Deserialize, Serialize};
 
+use crate::pose::Pose;
 use crate::sail::{Instruction, Map, MAP_NAMES};
-
-/// Headings in the order of the model's one-hot input.
-pub const HEADINGS: [u16; 4] = [0, 90, 180, 270];
-
-/// Unit step of an absolute heading: 0 faces −y, 90 +x, 180 +y, 270 −x ((0,0) is upper left).
-pub fn heading_delta(heading: u16) -> (i32, i32) {
-    match heading % 360 {
-        0 => (0, -1),
-        90 => (1, 0),
-        180 => (0, 1),
-        270 => (-1, 0),
-        h => panic!("heading {h} is not a multiple of 90"),
-    }
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub struct Pose {
-    pub x: i32,
-    pub y: i32,
-    /// Degrees, one of 0, 90, 180, 270.
-    pub heading: u16,
-}
-
-impl Pose {
-    pub fn new(x: i32, y: i32, heading: u16) -> Pose {
-        Pose { x, y, heading: heading % 360 }
-    }
-    /// Index of the heading in `HEADINGS`.
-    pub fn heading_index(self) -> usize {
-        (self.heading / 90) as usize
-    }
-    pub fn same_position(self, other: Pose) -> bool {
-        self.x == other.x && self.y == other.y
-    }
-}
-
-impl fmt::Display for Pose {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "({}, {}, {})", self.x, self.y, self.heading)
-    }
-}
 
 /// The four actions, in the order of the model's outputs (fixed by the ONNX contract).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -101,8 +61,8 @@ pub fn step(map: &Map, pose: Pose, action: Action) -> Result<Pose, MoveError> {
             let (_, b) = map.edge_ahead(pose.x, pose.y, pose.heading).ok_or(MoveError::NoEdgeAhead(pose))?;
             Pose::new(map.nodes[b].x, map.nodes[b].y, pose.heading)
         }
-        Action::Left => Pose::new(pose.x, pose.y, (pose.heading + 270) % 360),
-        Action::Right => Pose::new(pose.x, pose.y, (pose.heading + 90) % 360),
+        Action::Left => pose.turned_left(),
+        Action::Right => pose.turned_right(),
         Action::Stop => pose,
     })
 }
@@ -153,10 +113,10 @@ pub fn gold_actions(map: &Map, ins: &Instruction) -> Result<Vec<Action>, GoldErr
     for (i, w) in ins.path.windows(2).enumerate() {
         let (a, b) = (w[0], w[1]);
         if a.same_position(b) {
-            match (b.heading + 360 - a.heading) % 360 {
-                90 => actions.push(Action::Right),
-                270 => actions.push(Action::Left),
-                180 => actions.extend([Action::Right, Action::Right]),
+            match a.heading.right_turns_to(b.heading) {
+                1 => actions.push(Action::Right),
+                3 => actions.push(Action::Left),
+                2 => actions.extend([Action::Right, Action::Right]),
                 _ => return Err(err(i, "the pose does not change".into())),
             }
         } else {

@@ -16,10 +16,10 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::dataset::WorldFile;
+use crate::pose::Heading;
 use crate::render::math::Rng;
 use crate::render::{progress, random_view, view_label, ItemCoverage, LabelsFile, Photometric, Scene, ViewRecord};
 use crate::sail::{Edge, Floor, Item, Map, Node, Wall};
-use crate::world::{heading_delta, HEADINGS};
 
 /// The `name` of every generated map (and `labels.json`'s `map`).
 pub const NAME: &str = "generated";
@@ -89,7 +89,7 @@ pub fn generate(seed: u64) -> Map {
     // Per node, per heading index (0, 90, 180, 270): the neighbour joined that way.
     let mut links: Vec<[Option<usize>; 4]> = Vec::new();
     let step = |(x, y): (usize, usize), d: usize| -> Option<(usize, usize)> {
-        let (dx, dy) = heading_delta(HEADINGS[d]);
+        let (dx, dy) = Heading::ALL[d].delta();
         let (nx, ny) = (x as i32 + dx, y as i32 + dy);
         (nx >= 0 && ny >= 0 && (nx as usize) < w && (ny as usize) < h).then_some((nx as usize, ny as usize))
     };

@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::pose::Heading;
 use crate::sail::{Item, Map};
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -27,16 +28,10 @@ pub struct SceneLabel {
     pub steps_to_wall: u32,
 }
 
-/// `direction` rounded to the nearest multiple of 90, in 0..360.
-pub fn snap_direction(direction: f32) -> u16 {
-    let d = (direction / 90.0).round() as i64;
-    (d.rem_euclid(4) * 90) as u16
-}
-
 /// The label of node (x, y) facing absolute `direction` (rounded to a multiple of 90). A point
 /// that is not a node of the map gets an all-closed label with no item.
 pub fn scene_label(map: &Map, x: i32, y: i32, direction: u16) -> SceneLabel {
-    let dir = snap_direction(direction as f32);
+    let dir = Heading::nearest(direction as f32);
     let item_here = map.node_at(x, y).map(|n| map.nodes[n].item.name()).unwrap_or("").to_string();
     let ahead = map.edge_ahead(x, y, dir);
     let (mut floor_ahead, mut wall_ahead, mut item_ahead, mut floor_ahead2, mut item_ahead2) = (None, None, None, None, None);
@@ -67,8 +62,8 @@ pub fn scene_label(map: &Map, x: i32, y: i32, direction: u16) -> SceneLabel {
         floor_ahead2,
         item_ahead2,
         continues: ahead.is_some(),
-        open_left: map.edge_ahead(x, y, (dir + 270) % 360).is_some(),
-        open_right: map.edge_ahead(x, y, (dir + 90) % 360).is_some(),
+        open_left: map.edge_ahead(x, y, dir.left()).is_some(),
+        open_right: map.edge_ahead(x, y, dir.right()).is_some(),
         steps_to_wall: steps,
     }
 }

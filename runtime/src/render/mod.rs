@@ -21,13 +21,13 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rayon::prelude::*;
 use serde::Serialize;
 
-pub use label::{scene_label, snap_direction, view_label, ItemCoverage, SceneLabel, ViewLabel, ITEM_VISIBLE_MIN};
+pub use label::{scene_label, view_label, ItemCoverage, SceneLabel, ViewLabel, ITEM_VISIBLE_MIN};
 pub use photometric::Photometric;
 pub use scene::{Scene, EYE_H, K as CELLS_PER_SEGMENT, WALL_H};
 
 use crate::perturb::Perturb;
+use crate::pose::{Heading, Pose};
 use crate::sail::Map;
-use crate::world::{Pose, HEADINGS};
 use math::{sincos_deg, v3, Rng};
 
 /// Camera pitch below the horizon, degrees.
@@ -122,9 +122,7 @@ pub fn render_view(map: &Map, x: f32, y: f32, yaw_deg: f32, size: u32) -> Vec<u8
 /// h+180, h+90).
 pub fn render_pose(map: &Map, pose: Pose, size: u32) -> [Vec<u8>; 4] {
     let scene = Scene::new(map);
-    let h = pose.heading as u32;
-    let dirs = [h, h + 270, h + 180, h + 90].map(|d| (d % 360) as f32);
-    dirs.map(|d| scene.render(pose.x as f32, pose.y as f32, d, size))
+    pose.heading.views().map(|d| scene.render(pose.x as f32, pose.y as f32, d.degrees() as f32, size))
 }
 
 /// The view from node (x, y) in absolute `direction` (degrees).
@@ -173,7 +171,7 @@ struct ViewJob {
 fn node_jobs(map: &Map) -> Vec<ViewJob> {
     let mut jobs = Vec::new();
     for n in &map.nodes {
-        for &d in &HEADINGS {
+        for d in Heading::ALL.map(Heading::degrees) {
             jobs.push(ViewJob { file: format!("{}_{}_{}.png", n.x, n.y, d), x: n.x as f32, y: n.y as f32, yaw: d as f32, node: (n.x, n.y), direction: d, aug: None });
         }
     }
@@ -206,18 +204,18 @@ pub(crate) fn random_view(map: &Map, rng: &mut Rng, hallway_share: f64, pos_jitt
         let (dx, dy) = ((nb.x - na.x) as f64, (nb.y - na.y) as f64);
         x = na.x as f64 + dx * t + dy.abs() * side;
         y = na.y as f64 + dy * t + dx.abs() * side;
-        let toward = if dx > 0.0 { 90 } else if dx < 0.0 { 270 } else if dy > 0.0 { 180 } else { 0 };
-        dir = if rng.unit() < 0.5 { toward } else { (toward + 180) % 360 };
+        let toward = if dx > 0.0 { Heading::East } else if dx < 0.0 { Heading::West } else if dy > 0.0 { Heading::South } else { Heading::North };
+        dir = if rng.unit() < 0.5 { toward } else { toward.back() };
         node = (na.x, na.y);
     } else {
         let n = &map.nodes[rng.below(map.nodes.len())];
         x = n.x as f64 + rng.range(-pos_jitter, pos_jitter) / k;
         y = n.y as f64 + rng.range(-pos_jitter, pos_jitter) / k;
-        dir = HEADINGS[rng.below(4)];
+        dir = Heading::ALL[rng.below(4)];
         node = (n.x, n.y);
     }
-    let yaw = (dir as f64 + yaw_off).rem_euclid(360.0);
-    RandomView { x: x as f32, y: y as f32, yaw: yaw as f32, node, direction: dir }
+    let yaw = (dir.degrees() as f64 + yaw_off).rem_euclid(360.0);
+    RandomView { x: x as f32, y: y as f32, yaw: yaw as f32, node, direction: dir.degrees() }
 }
 
 /// `count` seeded random views along hallways and near nodes, with yaw offsets up to ±15°.

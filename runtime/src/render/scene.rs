@@ -10,8 +10,8 @@
 use super::math::{clamp01, exp_neg, mix, scale, v3, Rgb, V3};
 use super::objects::{self, Hit, Object};
 use super::textures;
+use crate::pose::Heading;
 use crate::sail::{Floor, Item, Map};
-use crate::world::HEADINGS;
 
 /// Cells per map unit (node centre to node centre).
 pub const K: i32 = 3;
@@ -75,7 +75,7 @@ impl Scene {
             let (cx, cz) = s.node_cell(n.x, n.y);
             s.set(cx, cz, Cell::Node(i as u16));
             s.node_centre.push((cx as f32 + 0.5, cz as f32 + 0.5));
-            for (k, &hd) in HEADINGS.iter().enumerate() {
+            for (k, hd) in Heading::ALL.into_iter().enumerate() {
                 if let Some((e, _)) = map.edge_ahead(n.x, n.y, hd) {
                     let ei = map.edges.iter().position(|x| std::ptr::eq(x, e)).unwrap();
                     s.node_edges[i][k] = Some(ei as u16);
