@@ -12,6 +12,8 @@ pub mod tokenizer;
 pub mod model;
 pub mod beam;
 pub mod observe;
+pub(crate) mod math;
+pub mod photometric;
 pub mod perturb;
 pub mod atlas;
 pub mod navigator;

@@ -1,7 +1,7 @@
 //! Named camera changes for robustness checks: what `eval --perturb`, `render --perturb` and
 //! `runtime robustness` apply to every frame before the backbone.
 //!
-//! Each is one fixed setting of `render::Photometric` (the same code that randomises the
+//! Each is one fixed setting of `photometric::Photometric` (the same code that randomises the
 //! generated worlds' views), so the arithmetic lives in one place: per channel in f32, then
 //! rounded and clamped to 0–255.
 //!
@@ -20,7 +20,7 @@
 
 use anyhow::{anyhow, Result};
 
-use crate::render::Photometric;
+use crate::photometric::Photometric;
 use crate::sail::named_enum;
 
 named_enum!(

@@ -16,9 +16,10 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::dataset::WorldFile;
+use crate::math::Rng;
+use crate::photometric::Photometric;
 use crate::pose::Heading;
-use crate::render::math::Rng;
-use crate::render::{progress, random_view, view_label, ItemCoverage, LabelsFile, Photometric, Scene, ViewRecord};
+use crate::render::{progress, random_view, view_label, ItemCoverage, LabelsFile, Scene, ViewRecord};
 use crate::sail::{Edge, Floor, Item, Map, Node, Wall};
 
 /// The `name` of every generated map (and `labels.json`'s `map`).

@@ -7,9 +7,7 @@
 //! seeded SplitMix64.
 
 mod label;
-pub(crate) mod math;
 mod objects;
-pub mod photometric;
 mod scene;
 pub mod textures;
 
@@ -22,13 +20,12 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 pub use label::{scene_label, view_label, ItemCoverage, SceneLabel, ViewLabel, ITEM_VISIBLE_MIN};
-pub use photometric::Photometric;
 pub use scene::{Scene, EYE_H, K as CELLS_PER_SEGMENT, WALL_H};
 
+use crate::math::{sincos_deg, v3, Rng};
 use crate::perturb::Perturb;
 use crate::pose::{Heading, Pose};
 use crate::sail::Map;
-use math::{sincos_deg, v3, Rng};
 
 /// Camera pitch below the horizon, degrees.
 pub const PITCH_DEG: f64 = 30.0;

@@ -2,7 +2,7 @@
 //! cylinders, spheres). Sizes are in hallway widths; an object stands in one corner of its node
 //! square and fits inside it.
 
-use super::math::{v3, Rgb, V3};
+use crate::math::{v3, Rgb, V3};
 use crate::sail::Item;
 
 #[derive(Clone, Copy, Debug)]

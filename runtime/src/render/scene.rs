@@ -7,7 +7,7 @@
 //! hang on both side walls in the middle of each segment; each item stands inside its node square,
 //! against a wall where there is one.
 
-use super::math::{clamp01, exp_neg, mix, scale, v3, Rgb, V3};
+use crate::math::{clamp01, exp_neg, mix, scale, v3, Rgb, V3};
 use super::objects::{self, Hit, Object};
 use super::textures;
 use crate::pose::Heading;

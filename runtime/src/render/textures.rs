@@ -6,7 +6,7 @@
 
 use std::sync::OnceLock;
 
-use super::math::{clamp01, hash2, mix, rand2, smoothstep, vnoise, Rgb};
+use crate::math::{clamp01, hash2, mix, rand2, smoothstep, vnoise, Rgb};
 use crate::sail::{Floor, Wall};
 
 /// Floor of a node square on a side where no hallway leaves: plain pale stone.

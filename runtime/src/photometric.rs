@@ -5,7 +5,7 @@
 //! on every platform (IEEE arithmetic only, the blur kernel from `exp_neg`, noise from SplitMix64,
 //! pixels in a fixed order).
 
-use super::math::{exp_neg, Rng};
+use crate::math::{exp_neg, Rng};
 
 /// One draw of the photometric parameters. `Photometric::IDENTITY` leaves a frame unchanged.
 #[derive(Clone, Copy, Debug, PartialEq)]

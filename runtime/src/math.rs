@@ -1,4 +1,5 @@
-//! Small, platform-independent math for the renderer.
+//! Small, platform-independent math for the renderer and the photometric code: vectors,
+//! colours, `sincos_deg`, `exp_neg`, value noise and a seeded SplitMix64 (`Rng`).
 //!
 //! Per-pixel code uses only IEEE arithmetic and `sqrt` (both correctly rounded everywhere), never
 //! the platform's `sin`/`cos`/`exp`, so a frame's bytes do not depend on the C library.
