@@ -140,10 +140,10 @@ fn steady_state_loop_has_a_fixed_footprint() {
     let mut live = Live { frames: views.concat() };
     // The same frames every step would be reused without a backbone run: measure the worst
     // case, the backbone on every step, and then the reusing path.
-    nav.model.set_view_reuse(false);
+    nav.set_view_reuse(false);
     let l = "vg greedy, live frames, backbone every round";
     check(l, &run(l, &mut nav, World::Unknown, &mut live, start));
-    nav.model.set_view_reuse(true);
+    nav.set_view_reuse(true);
     let l = "vg greedy, live frames, views reused";
     check(l, &run(l, &mut nav, World::Unknown, &mut live, start));
     drop(nav);

@@ -252,7 +252,7 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     };
     let map = sail.map(&heldout)?;
     let mut nav = Navigator::new(Model::load(&dir, beam)?)?;
-    nav.model.set_view_reuse(opts.view_reuse && !opts.backbone_only);
+    nav.set_view_reuse(opts.view_reuse && !opts.backbone_only);
     let img = nav.model.image().context("vg model without image spec")?.clone();
     let size = img.width as u32;
     let (arch, weights) = model_info(&nav.model);

@@ -326,29 +326,15 @@ pub struct Model {
     pub batches: Vec<usize>,
     /// The beam width: rows of the widest plans.
     pub batch: usize,
-    /// The last frame set the backbone ran on and its features (view reuse, `backbone_features`).
-    seen: Seen,
-}
-
-/// The four views of the last backbone run and their features, to reuse when the next frame set
-/// shows the same four images (a turn in place shows them in another order). Sized at load.
-struct Seen {
-    frames: Vec<u8>,
-    features: Vec<f32>,
-    valid: bool,
-    /// Off: always run the backbone (for benchmarks of the plain path).
-    enabled: bool,
 }
 
 /// What one `backbone_features` call did.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct BackboneCall {
-    /// u8 frames → normalised f32 input (and the view comparison).
+    /// u8 frames → normalised f32 input.
     pub preprocess: std::time::Duration,
     /// The tract run and the copy of its output.
     pub backbone: std::time::Duration,
-    /// Whether the backbone ran (false: all four views were the last run's, features reused).
-    pub ran: bool,
     /// Allocations (count, bytes) inside the tract run, when a counter is installed (`probe`).
     pub tract_allocs: (u64, u64),
 }
@@ -391,9 +377,7 @@ impl Model {
             Kind::Vg => (graph("backbone", 1)?, batches.iter().map(|&b| Ok(graph("head", b)?.expect("checked by Manifest::check"))).collect::<Result<Vec<_>>>()?),
             Kind::Lo => (None, Vec::new()),
         };
-        let views = manifest.image.as_ref().map_or(0, |i| 4 * i.height * i.width * 3);
-        let seen = Seen { frames: vec![0; views], features: vec![0.0; 4 * manifest.dims.feature], valid: false, enabled: true };
-        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, heads, decoders, batches, batch, seen };
+        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, heads, decoders, batches, batch };
         model.check_wiring(&mpath)?;
         Ok(model)
     }
@@ -450,17 +434,10 @@ impl Model {
 }
 
 impl Model {
-    /// Whether `backbone_features` may reuse the last run's features for identical views (on by
-    /// default; the features of identical bytes are the ones the backbone computed for them).
-    pub fn set_view_reuse(&mut self, on: bool) {
-        self.seen.enabled = on;
-        self.seen.valid = false;
-    }
-
     /// Runs the backbone on four frames (FRONT, LEFT, BACK, RIGHT; RGB bytes H × W × 3 each)
-    /// and writes the 4 × F features into `out`. Normalisation as the manifest says. When each
-    /// of the four views is byte-for-byte one of the last run's views (the same pose, or a turn
-    /// in place), the backbone does not run and those views' features are copied.
+    /// and writes the 4 × F features into `out`. Normalisation as the manifest says. It runs on
+    /// every call: the model keeps nothing between calls (reusing the features of the views seen
+    /// last is the navigator's, `Navigator::set_view_reuse`).
     pub fn backbone_features(&mut self, frames: &[u8], out: &mut [f32]) -> Result<BackboneCall> {
         let img = self.manifest.image.as_ref().context("a language-only model has no backbone")?;
         let bb = self.backbone.as_mut().context("a language-only model has no backbone")?;
@@ -470,25 +447,6 @@ impl Model {
         ensure!(out.len() == 4 * f, "feature buffer of {} for 4 x {f} features", out.len());
         let mut call = BackboneCall::default();
         let t0 = std::time::Instant::now();
-        let seen = &mut self.seen;
-        if seen.enabled && seen.valid {
-            let n = h * w * 3;
-            let mut from = [0usize; 4];
-            let all = (0..4).all(|v| match (0..4).find(|&s| frames[v * n..(v + 1) * n] == seen.frames[s * n..(s + 1) * n]) {
-                Some(s) => {
-                    from[v] = s;
-                    true
-                }
-                None => false,
-            });
-            if all {
-                for (v, &s) in from.iter().enumerate() {
-                    out[v * f..(v + 1) * f].copy_from_slice(&seen.features[s * f..(s + 1) * f]);
-                }
-                call.preprocess = t0.elapsed();
-                return Ok(call);
-            }
-        }
         preprocess(frames, img, bb.input_f32(0)?);
         let t1 = std::time::Instant::now();
         call.preprocess = t1 - t0;
@@ -499,12 +457,6 @@ impl Model {
         let feats = bb.output_f32(0)?;
         ensure!(out.len() == feats.len(), "feature buffer of {} for {} features", out.len(), feats.len());
         out.copy_from_slice(feats);
-        call.ran = true;
-        if seen.enabled {
-            seen.frames.copy_from_slice(frames);
-            seen.features.copy_from_slice(feats);
-            seen.valid = true;
-        }
         call.backbone = t1.elapsed();
         Ok(call)
     }

@@ -76,7 +76,56 @@ struct Core {
     rows: HVec<usize, MAX_BEAM>,
     /// Head outputs of the poses seen since `begin`.
     seen: HeadCache,
+    /// The last frame set the backbone ran on and its features.
+    last_views: LastViews,
     stats: StepStats,
+}
+
+/// The four views of the last backbone run and their features, to reuse when the next frame set
+/// shows the same four images (a turn in place shows them in another order). The features of
+/// identical bytes are the ones the backbone computed for them. Sized at construction; kept
+/// across instructions.
+struct LastViews {
+    frames: Vec<u8>,
+    features: Vec<f32>,
+    valid: bool,
+    /// Off: always run the backbone (for benchmarks of the plain path).
+    enabled: bool,
+}
+
+impl LastViews {
+    fn new(frame_bytes: usize, f4: usize) -> LastViews {
+        LastViews { frames: vec![0; frame_bytes], features: vec![0.0; f4], valid: false, enabled: true }
+    }
+
+    /// When each of the four views of `frames` is byte for byte one of the last run's views (the
+    /// same pose, or a turn in place), copies those views' features into `out` and says so.
+    fn reuse(&self, frames: &[u8], out: &mut [f32]) -> bool {
+        if !self.enabled || !self.valid || frames.len() != self.frames.len() || out.len() != self.features.len() {
+            return false;
+        }
+        let (n, f) = (frames.len() / 4, out.len() / 4);
+        let mut from = [0usize; 4];
+        for (v, slot) in from.iter_mut().enumerate() {
+            match (0..4).find(|&s| frames[v * n..(v + 1) * n] == self.frames[s * n..(s + 1) * n]) {
+                Some(s) => *slot = s,
+                None => return false,
+            }
+        }
+        for (v, &s) in from.iter().enumerate() {
+            out[v * f..(v + 1) * f].copy_from_slice(&self.features[s * f..(s + 1) * f]);
+        }
+        true
+    }
+
+    /// Remembers the frames and features of a backbone run.
+    fn keep(&mut self, frames: &[u8], features: &[f32]) {
+        if self.enabled {
+            self.frames.copy_from_slice(frames);
+            self.features.copy_from_slice(features);
+            self.valid = true;
+        }
+    }
 }
 
 /// The head's output v for the last features u seen at each pose since `begin`. A beam revisits
@@ -193,16 +242,20 @@ impl Scorer for Scoring<'_> {
                         core.stats.observe += t0.elapsed();
                         match obs {
                             Observation::Frames(frames) => {
-                                let call = model.backbone_features(frames, dst)?;
-                                let stats = &mut core.stats;
-                                stats.preprocess += call.preprocess;
-                                stats.backbone += call.backbone;
-                                stats.tract_allocs.0 += call.tract_allocs.0;
-                                stats.tract_allocs.1 += call.tract_allocs.1;
-                                if call.ran {
-                                    stats.backbone_runs += 1;
+                                let t1 = Instant::now();
+                                if core.last_views.reuse(frames, dst) {
+                                    core.stats.preprocess += t1.elapsed();
+                                    core.stats.backbone_reused += 1;
                                 } else {
-                                    stats.backbone_reused += 1;
+                                    let compare = t1.elapsed();
+                                    let call = model.backbone_features(frames, dst)?;
+                                    core.last_views.keep(frames, dst);
+                                    let stats = &mut core.stats;
+                                    stats.preprocess += compare + call.preprocess;
+                                    stats.backbone += call.backbone;
+                                    stats.tract_allocs.0 += call.tract_allocs.0;
+                                    stats.tract_allocs.1 += call.tract_allocs.1;
+                                    stats.backbone_runs += 1;
                                 }
                             }
                             Observation::Features(x) => {
@@ -371,6 +424,7 @@ impl Navigator {
             slot_of_row: HVec::new(),
             rows: HVec::new(),
             seen: HeadCache::new(f4, m.dims.visual),
+            last_views: LastViews::new(m.image.as_ref().map_or(0, |i| 4 * i.height * i.width * 3), f4),
             stats: StepStats::default(),
         };
         let beam = Beam::new(k, m.max_steps);
@@ -451,6 +505,13 @@ impl Navigator {
         // Like the offline beam, the sequence is cut after max steps.
         self.live.stopped = action == Action::Stop || self.live.steps >= max;
         Ok(action)
+    }
+
+    /// Whether a frame set whose four views are each one of the last backbone run's reuses that
+    /// run's features instead of running the backbone (on by default).
+    pub fn set_view_reuse(&mut self, on: bool) {
+        self.core.last_views.enabled = on;
+        self.core.last_views.valid = false;
     }
 
     /// The robot's pose as the navigator tracks it (after `begin` and each `step`).
