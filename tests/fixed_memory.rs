@@ -23,7 +23,7 @@ use sailnav::model::{Kind, Model};
 use sailnav::navigator::Navigator;
 use sailnav::observe::{Live, Observer};
 use sailnav::sail::{sail_dir, Sail};
-use sailnav::world::Pose;
+use sailnav::pose::{Heading, Pose};
 
 #[global_allocator]
 static HEAP: FixedHeap = FixedHeap::new();
@@ -130,7 +130,7 @@ fn steady_state_loop_has_a_fixed_footprint() {
     sailnav::probe::install_counter(heap::counted);
     let sail = Sail::load(&sail_dir(None)).unwrap();
     let map = sail.map("jelly").unwrap();
-    let start = Pose::new(18, 19, 90);
+    let start = Pose::new(18, 19, Heading::East);
 
     let vg = first_model(Kind::Vg).expect("models/ holds no visually grounded model");
     // Greedy on live frames: the robot's loop (backbone every step).
@@ -140,10 +140,10 @@ fn steady_state_loop_has_a_fixed_footprint() {
     let mut live = Live { frames: views.concat() };
     // The same frames every step would be reused without a backbone run: measure the worst
     // case, the backbone on every step, and then the reusing path.
-    nav.model.set_view_reuse(false);
+    nav.set_view_reuse(false);
     let l = "vg greedy, live frames, backbone every round";
     check(l, &run(l, &mut nav, World::Unknown, &mut live, start));
-    nav.model.set_view_reuse(true);
+    nav.set_view_reuse(true);
     let l = "vg greedy, live frames, views reused";
     check(l, &run(l, &mut nav, World::Unknown, &mut live, start));
     drop(nav);

@@ -22,10 +22,10 @@ use crate::dataset::split_episodes;
 use crate::drive::DriveReport;
 use crate::model::{Kind, Model};
 use crate::navigator::Navigator;
-use crate::observe::view_directions;
+use crate::pose::{Heading, Pose};
 use crate::probe::percentile;
 use crate::sail::Sail;
-use crate::world::{Pose, Split, HEADINGS};
+use crate::world::Split;
 
 pub const SCHEMA: &str = "sailnav-bench/1";
 
@@ -210,7 +210,7 @@ struct Frames {
 impl Frames {
     fn render(map: &crate::sail::Map, size: u32) -> Frames {
         use rayon::prelude::*;
-        let jobs: Vec<(i32, i32, u16)> = map.nodes.iter().flat_map(|n| HEADINGS.map(|d| (n.x, n.y, d))).collect();
+        let jobs: Vec<(i32, i32, u16)> = map.nodes.iter().flat_map(|n| Heading::ALL.map(|d| (n.x, n.y, d.degrees()))).collect();
         let views = jobs.par_iter().map(|&(x, y, d)| ((x, y, d), crate::render::render_node_direction(map, x, y, d, size))).collect();
         Frames { n: (size * size * 3) as usize, views }
     }
@@ -218,8 +218,8 @@ impl Frames {
     /// The four views of `pose` into `buf` (FRONT, LEFT, BACK, RIGHT).
     fn receive(&self, pose: Pose, buf: &mut [u8]) -> Result<()> {
         let n = self.n;
-        for (v, d) in view_directions(pose.heading).into_iter().enumerate() {
-            let src = self.views.get(&(pose.x, pose.y, d)).with_context(|| format!("pose {pose} is not a node"))?;
+        for (v, d) in pose.heading.views().into_iter().enumerate() {
+            let src = self.views.get(&(pose.x, pose.y, d.degrees())).with_context(|| format!("pose {pose} is not a node"))?;
             buf[v * n..(v + 1) * n].copy_from_slice(src);
         }
         Ok(())
@@ -253,7 +253,7 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     let heldout = if manifest.heldout.is_none() && opts.heldout.is_none() { "jelly" } else { manifest.fold(opts.heldout.as_deref())? };
     let map = sail.map(&heldout)?;
     let mut nav = Navigator::new(Model::load(&dir, beam)?)?;
-    nav.model.set_view_reuse(opts.view_reuse && !opts.backbone_only);
+    nav.set_view_reuse(opts.view_reuse && !opts.backbone_only);
     let img = nav.model.image().context("vg model without image spec")?.clone();
     let size = img.width as u32;
     let (arch, weights) = model_info(&nav.model);
@@ -276,7 +276,7 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
         let f4 = 4 * nav.model.feature_width();
         let mut out = vec![0.0f32; f4];
         // Distinct poses in a cycle: every call sees new frames.
-        let poses: Vec<Pose> = map.nodes.iter().flat_map(|n| HEADINGS.map(|h| Pose::new(n.x, n.y, h))).collect();
+        let poses: Vec<Pose> = map.nodes.iter().flat_map(|n| Heading::ALL.map(|h| Pose::new(n.x, n.y, h))).collect();
         for i in 0..total_steps {
             let t0 = Instant::now();
             frames.receive(poses[i % poses.len()], &mut live)?;

@@ -21,10 +21,11 @@ use crate::model::Kind;
 use crate::navigator::Navigator;
 use crate::observe::{Blind, FrameSource, MapFrameSet, MapFrames, Observer};
 use crate::perturb::Perturb;
+use crate::pose::Pose;
 use crate::probe::percentile;
 use crate::run::Run;
 use crate::sail::{Sail, MAP_NAMES};
-use crate::world::{position_success, success, Action, Pose, Split};
+use crate::world::{position_success, success, Action, Split};
 
 /// The paper's Table 1 (success, position and heading, averaged over the three folds).
 pub const PAPER_LANGUAGE_ONLY: f64 = 60.50;

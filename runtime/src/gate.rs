@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use crate::ipc::{FrameHeader, Msg, Refusal, FUTURE_TOLERANCE_NS, HEADING_UNKNOWN, LAYOUT_VERSION};
 use crate::msg;
-use crate::world::HEADINGS;
+use crate::pose::Heading;
 
 /// The camera stream the daemon follows: the publisher, the highest sequence number received
 /// from it, and which of the 64 numbers below that one were skipped and have not arrived since.
@@ -77,7 +77,7 @@ pub struct Window {
     /// Actions so far (0: `not_before_ns` is the acceptance).
     pub steps: u32,
     /// The navigator's heading, which a frame set's known heading should match.
-    pub heading: u16,
+    pub heading: Heading,
 }
 
 /// A frame set that passed the gate.
@@ -160,7 +160,7 @@ impl<O: PartialEq + Copy> FrameGate<O> {
             return refuse(Refusal::Size, msg!("{}x{} with {len} bytes, the model needs 4 views of {fw}x{fh}x3 = {frame_bytes} bytes", h.width, h.height));
         }
         // Compared as u32: a cast to u16 first would pass 65 626 as 90.
-        if h.heading != HEADING_UNKNOWN && !HEADINGS.iter().any(|&d| d as u32 == h.heading) {
+        if h.heading != HEADING_UNKNOWN && !Heading::ALL.iter().any(|d| d.degrees() as u32 == h.heading) {
             return refuse(Refusal::Heading, msg!("heading {} is not 0, 90, 180, 270 or unknown", h.heading));
         }
         let Some(run) = running else {
@@ -178,7 +178,7 @@ impl<O: PartialEq + Copy> FrameGate<O> {
             let what = if run.steps == 0 { "the instruction was accepted" } else { "the last action was published" };
             return refuse(Refusal::Stale, msg!("captured {:.3} ms before {what}", (run.not_before_ns - h.timestamp_ns) as f64 / 1e6));
         }
-        Ok(Accepted::Valid { heading_mismatch: h.heading != HEADING_UNKNOWN && h.heading as u16 != run.heading })
+        Ok(Accepted::Valid { heading_mismatch: h.heading != HEADING_UNKNOWN && h.heading != run.heading.degrees() as u32 })
     }
 }
 
@@ -201,7 +201,7 @@ mod tests {
 
     /// An instruction accepted 1 s before `NOW`, no action yet, the robot facing 90.
     fn running() -> Option<Window> {
-        Some(Window { not_before_ns: NOW - 1_000_000_000, steps: 0, heading: 90 })
+        Some(Window { not_before_ns: NOW - 1_000_000_000, steps: 0, heading: Heading::East })
     }
 
     /// The verdict, with the refusal as (code, message) for exact comparison.
