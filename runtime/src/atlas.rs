@@ -7,6 +7,7 @@ use std::io::Write;
 use std::path::Path;
 
 use anyhow::{bail, ensure, Context, Result};
+use tract_onnx::prelude::tract_ndarray::{s, Array3, Axis};
 
 use crate::model::Model;
 use crate::observe::{MapFrameSet, MapFrames, Observation, Observer};
@@ -21,8 +22,8 @@ pub struct Atlas {
     pub backbone_sha256: String,
     pub feature: usize,
     index: HashMap<(i32, i32), usize>,
-    /// nodes × 4 directions (0, 90, 180, 270) × F.
-    data: Vec<f32>,
+    /// [node, absolute direction (0, 90, 180, 270), feature].
+    data: Array3<f32>,
     buf: Vec<f32>,
 }
 
@@ -63,20 +64,20 @@ impl Atlas {
         let f = model.feature_width();
         let n = img.height * img.width * 3;
         let all = &frames.frames;
-        let mut data = vec![0.0; map.nodes.len() * 4 * f];
+        let mut data = Array3::zeros((map.nodes.len(), 4, f));
         let mut set = vec![0u8; 4 * n];
-        for i in 0..map.nodes.len() {
+        for (i, mut node) in data.axis_iter_mut(Axis(0)).enumerate() {
             for d in 0..4 {
                 set[d * n..(d + 1) * n].copy_from_slice(&all[i * 4 + d]);
             }
-            model.backbone_features(&set, &mut data[i * 4 * f..(i + 1) * 4 * f])?;
+            model.backbone_features(&set, node.as_slice_mut().expect("a node's rows are contiguous"))?;
             ensure!(progress(i + 1, map.nodes.len()), "the atlas build of map {} was cancelled after {} of {} nodes", map.name, i + 1, map.nodes.len());
         }
         let backbone = &model.manifest.graphs["backbone"].file;
         Ok(Atlas::from_parts(map, model.manifest.files[backbone].clone(), f, data))
     }
 
-    fn from_parts(map: &Map, backbone_sha256: String, feature: usize, data: Vec<f32>) -> Atlas {
+    fn from_parts(map: &Map, backbone_sha256: String, feature: usize, data: Array3<f32>) -> Atlas {
         let index = map.nodes.iter().enumerate().map(|(i, n)| ((n.x, n.y), i)).collect();
         Atlas { map: map.name.to_string(), backbone_sha256, feature, index, data, buf: vec![0.0; 4 * feature] }
     }
@@ -84,9 +85,11 @@ impl Atlas {
     /// Features of one view: node (x, y) looking in an absolute direction.
     pub fn view(&self, x: i32, y: i32, direction: u16) -> Option<&[f32]> {
         let i = *self.index.get(&(x, y))?;
-        let d = (direction / 90) as usize;
-        let f = self.feature;
-        Some(&self.data[(i * 4 + d) * f..(i * 4 + d + 1) * f])
+        Some(self.row(i, (direction / 90) as usize))
+    }
+
+    fn row(&self, node: usize, direction: usize) -> &[f32] {
+        self.data.slice(s![node, direction, ..]).to_slice().expect("an atlas row is contiguous")
     }
 
     /// Writes the atlas: magic, a JSON header line, then little-endian f32 data.
@@ -95,7 +98,7 @@ impl Atlas {
         let mut out = Vec::with_capacity(self.data.len() * 4 + 256);
         out.extend_from_slice(MAGIC);
         writeln!(out, "{header}")?;
-        for v in &self.data {
+        for v in self.data.iter() {
             out.extend_from_slice(&v.to_le_bytes());
         }
         std::fs::write(path, out).with_context(|| format!("cannot write {}", path.display()))
@@ -119,9 +122,10 @@ impl Atlas {
         }
         let f = model.feature_width();
         let data: Vec<f32> = bytes[nl + 1..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-        if data.len() != map.nodes.len() * 4 * f {
-            bail!(what(&format!("holds {} values, expected {} nodes x 4 x {f}", data.len(), map.nodes.len())));
-        }
+        let n = data.len();
+        let Ok(data) = Array3::from_shape_vec((map.nodes.len(), 4, f), data) else {
+            bail!(what(&format!("holds {n} values, expected {} nodes x 4 x {f}", map.nodes.len())));
+        };
         Ok(Atlas::from_parts(map, model.manifest.files[backbone].clone(), f, data))
     }
 }
@@ -129,10 +133,10 @@ impl Atlas {
 impl Observer for Atlas {
     fn observe(&mut self, pose: Pose) -> Result<Observation<'_>> {
         let f = self.feature;
+        let i = *self.index.get(&(pose.x, pose.y)).with_context(|| format!("pose {pose} is not a node of map {}", self.map))?;
         for (v, dir) in pose.heading.views().into_iter().enumerate() {
-            let i = *self.index.get(&(pose.x, pose.y)).with_context(|| format!("pose {pose} is not a node of map {}", self.map))?;
-            let d = dir.index();
-            self.buf[v * f..(v + 1) * f].copy_from_slice(&self.data[(i * 4 + d) * f..(i * 4 + d + 1) * f]);
+            let row = self.data.slice(s![i, dir.index(), ..]);
+            self.buf[v * f..(v + 1) * f].copy_from_slice(row.as_slice().expect("an atlas row is contiguous"));
         }
         Ok(Observation::Features(&self.buf))
     }

@@ -281,7 +281,7 @@ fn load(opts: &DaemonOptions, startup: &Startup) -> Result<Loaded> {
     if width > 1 && opts.map.is_none() && vg {
         bail!("--beam {width} plans over imagined poses: it needs --map (and its atlas); without a map the daemon is greedy");
     }
-    let mut model = Model::load(&opts.model, width)?;
+    let mut model = Model::load_with(&opts.model, manifest, width)?;
     let (fw, fh) = match model.image() {
         Some(img) => (img.width as u32, img.height as u32),
         None => (opts.frame_size, opts.frame_size),

@@ -332,14 +332,14 @@ pub struct Model {
     pub vocab: Vocab,
     pub encoder: Graph,
     pub backbone: Option<Graph>,
-    /// One per rung of `batches` (empty for a language-only model).
+    /// One per rung of `rungs` (empty for a language-only model).
     pub heads: Vec<Graph>,
-    /// One per rung of `batches`.
+    /// One per rung of `rungs`.
     pub decoders: Vec<Graph>,
     /// Rows of each rung's plans, ascending; the last is the beam width.
-    pub batches: Vec<usize>,
+    rungs: Vec<usize>,
     /// The beam width: rows of the widest plans.
-    pub batch: usize,
+    beam: usize,
 }
 
 /// What one `backbone_features` call did.
@@ -362,10 +362,14 @@ pub fn set_threads(n: usize) {
 
 impl Model {
     /// Loads `dir`, checks every file's sha256 and every graph against the manifest, and plans
-    /// the head and decoder for `batch` rows (the beam width; 1 for greedy).
-    pub fn load(dir: &Path, batch: usize) -> Result<Model> {
-        ensure!(batch >= 1 && batch <= crate::beam::MAX_BEAM, "beam width {batch} is outside 1..={}", crate::beam::MAX_BEAM);
-        let manifest = Manifest::load(dir)?;
+    /// the head and decoder for up to `beam` rows (the beam width; 1 for greedy).
+    pub fn load(dir: &Path, beam: usize) -> Result<Model> {
+        Model::load_with(dir, Manifest::load(dir)?, beam)
+    }
+
+    /// `load` with the manifest the caller already read (and resolved the run's beam from).
+    pub fn load_with(dir: &Path, manifest: Manifest, beam: usize) -> Result<Model> {
+        ensure!(beam >= 1 && beam <= crate::beam::MAX_BEAM, "beam width {beam} is outside 1..={}", crate::beam::MAX_BEAM);
         let mpath = dir.join("manifest.json");
         for (file, want) in &manifest.files {
             let got = sha256_file(&dir.join(file)).map_err(|e| bad(&mpath, &format!("files.{file}"), e))?;
@@ -383,15 +387,15 @@ impl Model {
                 None => Ok(None),
             }
         };
-        let mut batches: Vec<usize> = [1, 2, 4, 8].into_iter().filter(|&b| b < batch).collect();
-        batches.push(batch);
+        let mut rungs: Vec<usize> = [1, 2, 4, 8].into_iter().filter(|&b| b < beam).collect();
+        rungs.push(beam);
         let encoder = graph("encoder", 1)?.expect("checked by Manifest::check");
-        let decoders = batches.iter().map(|&b| Ok(graph("decoder", b)?.expect("checked by Manifest::check"))).collect::<Result<Vec<_>>>()?;
+        let decoders = rungs.iter().map(|&b| Ok(graph("decoder", b)?.expect("checked by Manifest::check"))).collect::<Result<Vec<_>>>()?;
         let (backbone, heads) = match manifest.kind {
-            Kind::Vg => (graph("backbone", 1)?, batches.iter().map(|&b| Ok(graph("head", b)?.expect("checked by Manifest::check"))).collect::<Result<Vec<_>>>()?),
+            Kind::Vg => (graph("backbone", 1)?, rungs.iter().map(|&b| Ok(graph("head", b)?.expect("checked by Manifest::check"))).collect::<Result<Vec<_>>>()?),
             Kind::Lo => (None, Vec::new()),
         };
-        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, heads, decoders, batches, batch };
+        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, heads, decoders, rungs, beam };
         model.check_wiring(&mpath)?;
         Ok(model)
     }
@@ -434,7 +438,12 @@ impl Model {
 
     /// The rung whose plans hold `rows` rows with the fewest to spare.
     pub fn rung(&self, rows: usize) -> usize {
-        self.batches.iter().position(|&b| b >= rows).unwrap_or(self.batches.len() - 1)
+        self.rungs.iter().position(|&b| b >= rows).unwrap_or(self.rungs.len() - 1)
+    }
+
+    /// The beam width the plans were made for (rows of the widest rung).
+    pub fn beam(&self) -> usize {
+        self.beam
     }
 
     pub fn image(&self) -> Option<&ImageSpec> {
@@ -476,18 +485,14 @@ impl Model {
     }
 }
 
-/// u8 H × W × 3 per view → f32 [4, 3, H, W], (x · scale − mean) / std per channel.
+/// u8 [view, H, W, RGB] → f32 [view, RGB, H, W], (x · scale − mean) / std per channel.
 pub fn preprocess(frames: &[u8], img: &ImageSpec, out: &mut [f32]) {
-    let plane = img.height * img.width;
-    for v in 0..4 {
-        let src = &frames[v * plane * 3..(v + 1) * plane * 3];
-        let dst = &mut out[v * 3 * plane..(v + 1) * 3 * plane];
-        for c in 0..3 {
-            let (mean, std, scale) = (img.mean[c], img.std[c], img.scale);
-            let d = &mut dst[c * plane..(c + 1) * plane];
-            for (p, o) in d.iter_mut().enumerate() {
-                *o = (src[p * 3 + c] as f32 * scale - mean) / std;
-            }
-        }
+    use tract_ndarray::{ArrayView4, ArrayViewMut4, Axis, Zip};
+    let (h, w) = (img.height, img.width);
+    let src = ArrayView4::from_shape((4, h, w, 3), frames).expect("checked by the caller: 4 views of H x W x 3");
+    let mut dst = ArrayViewMut4::from_shape((4, 3, h, w), out).expect("the backbone's input is [4, 3, H, W]");
+    for c in 0..3 {
+        let (mean, std, scale) = (img.mean[c], img.std[c], img.scale);
+        Zip::from(dst.index_axis_mut(Axis(1), c)).and(src.index_axis(Axis(3), c)).for_each(|o, &x| *o = (x as f32 * scale - mean) / std);
     }
 }

@@ -402,7 +402,7 @@ impl Navigator {
             c_out: dec.output_index("c_out")?,
             attention: dec.output_index("attention")?,
         };
-        let k = model.batch;
+        let k = model.beam();
         let (hd, t) = (m.dims.decoder_hidden, m.max_tokens);
         let f4 = if vg { 4 * m.dims.feature } else { 0 };
         let core = Core {
