@@ -13,6 +13,23 @@ def test_two_epoch_smoke_training_lowers_loss(tmp_path, episodes):
     assert len(h) == 2 and h[1]["loss"] < h[0]["loss"]
 
 
+def test_ema_keeps_an_average_that_is_selected_saved_and_resumed(tmp_path, episodes):
+    kw = dict(patience=5, batch=8, max_train=24, out_dir=tmp_path, quiet=True, ema=0.9, name="ema")
+    shadow, *_, state, _, out = train.train_nav("lo", "jelly", epochs=1, **kw)
+    assert state["updates"] == 3  # 24 sentences in batches of 8
+    last = torch.load(out / "last.pt", weights_only=False)
+    live, avg = last["model"], last["ema"]
+    # The average trails the live weights; the first epoch is always the best so far, and best.pt
+    # holds the average, which is what train_nav returns.
+    assert any(not torch.equal(live[k], avg[k]) for k in live)
+    best = torch.load(out / "best.pt", weights_only=False)["model"]
+    assert all(torch.equal(best[k], avg[k]) and torch.equal(shadow.state_dict()[k], avg[k]) for k in avg)
+    # Resuming for two more epochs continues the stored average.
+    shadow3, *_, state3, _, _ = train.train_nav("lo", "jelly", epochs=3, **kw)
+    assert state3["epoch"] == 3 and state3["updates"] == 9
+    assert any(not torch.equal(shadow3.state_dict()[k], avg[k]) for k in avg)
+
+
 def test_vg_smoke_steps_lower_loss(episodes):
     torch.manual_seed(0)
     worlds = data.load_worlds()
