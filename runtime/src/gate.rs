@@ -140,7 +140,8 @@ impl<O: PartialEq + Copy> FrameGate<O> {
         // came are gaps.
         let seq = self.stream.receive(h.sequence);
         match seq {
-            Seq::New { skipped } => *sequence_gaps += skipped,
+            // Saturating: a camera whose numbers jump towards u64::MAX must not wrap the count.
+            Seq::New { skipped } => *sequence_gaps = sequence_gaps.saturating_add(skipped),
             Seq::Late { filled: true, .. } => *sequence_gaps -= 1,
             _ => {}
         }
@@ -218,6 +219,99 @@ mod tests {
 
     fn refused(why: Refusal, m: &str) -> Result<Accepted, (Refusal, String)> {
         Err((why, m.to_string()))
+    }
+
+    /// xorshift64*: a seeded stream of numbers for the randomised tests (no dependency).
+    struct Rng(u64);
+
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
+        }
+        fn below(&mut self, n: u64) -> u64 {
+            self.next() % n
+        }
+    }
+
+    #[test]
+    fn random_headers_get_the_verdict_a_reference_gives() {
+        // 200 000 frame sets from two cameras, with random (mostly well-formed) fields, against a
+        // reference written from the README's rules: the first failing check names the refusal,
+        // a frame set is answered only while an instruction runs, and the gap count is the
+        // numbers of the current camera's stream never received (numbers stay within 64 of the
+        // last one here, the window the gate remembers).
+        let mut rng = Rng(0x5eed_1234_abcd_0001);
+        let mut g = gate();
+        let mut gaps = 0u64;
+        let (mut origin, mut seen, mut first, mut last) = (None::<u32>, std::collections::BTreeSet::new(), 0u64, 0u64);
+        for _ in 0..200_000 {
+            let camera = if rng.below(50) == 0 { 2 } else { 1 };
+            let sequence = if seen.is_empty() || origin != Some(camera) { 1 + rng.below(1000) } else { (last + 8).saturating_sub(rng.below(16)) };
+            let ago = [0, 1_000_000, 2_500_000_000][rng.below(3) as usize] + rng.below(1000);
+            let mut h = FrameHeader { sequence, ..header(sequence, 0) };
+            h.timestamp_ns = if rng.below(20) == 0 { NOW + 1_000_000 + rng.below(2) } else { NOW - ago.min(NOW) };
+            h.layout_version = if rng.below(30) == 0 { LAYOUT_VERSION + 1 } else { LAYOUT_VERSION };
+            h.width = if rng.below(30) == 0 { W * 2 } else { W };
+            h.heading = [HEADING_UNKNOWN, 0, 90, 180, 270, 45, 360, 65_536 + 90][rng.below(8) as usize];
+            let len = if rng.below(30) == 0 { BYTES - 1 } else { BYTES };
+            let run = match rng.below(3) {
+                0 => None,
+                _ => Some(Window { not_before_ns: NOW - 1_500_000_000, steps: rng.below(3) as u32, heading: Heading::ALL[rng.below(4) as usize] }),
+            };
+            // The reference.
+            if origin != Some(camera) {
+                (origin, seen, first, last) = (Some(camera), Default::default(), sequence, sequence);
+            }
+            let fresh = seen.is_empty() || sequence > last;
+            let repeated = !seen.insert(sequence);
+            if fresh {
+                last = sequence;
+            }
+            // Gaps: numbers after the stream's first one, up to the last, that never came.
+            let want_gaps = (first..=last).filter(|n| !seen.contains(n)).count() as u64;
+            let known = [0, 90, 180, 270].contains(&h.heading);
+            let want = if h.layout_version != LAYOUT_VERSION {
+                Err(Refusal::Layout)
+            } else if !fresh {
+                Err(Refusal::Sequence)
+            } else if h.width != W || len != BYTES {
+                Err(Refusal::Size)
+            } else if h.heading != HEADING_UNKNOWN && !known {
+                Err(Refusal::Heading)
+            } else if run.is_none() {
+                Ok(Accepted::Idle)
+            } else if h.timestamp_ns > NOW + FUTURE_TOLERANCE_NS || NOW - h.timestamp_ns.min(NOW) > 2_000_000_000 || h.timestamp_ns < run.unwrap().not_before_ns {
+                Err(Refusal::Stale)
+            } else {
+                Ok(Accepted::Valid { heading_mismatch: known && h.heading != run.unwrap().heading.degrees() as u32 })
+            };
+            let got = g.check(&h, camera, len, NOW, run, &mut gaps);
+            assert_eq!(got.as_ref().map_err(|r| r.why).copied(), want, "{h:?} len {len} run {run:?} (repeated {repeated})");
+            if let Err(r) = &got {
+                assert!(!r.message.as_str().is_empty());
+            }
+            // Gaps of earlier streams stay counted: compare this stream's share.
+            if origin == Some(camera) && seen.len() == 1 {
+                gaps = want_gaps;
+            }
+            assert_eq!(gaps, want_gaps, "gap count after {h:?}");
+        }
+    }
+
+    #[test]
+    fn sequence_numbers_jumping_to_the_top_saturate_the_gap_count() {
+        let (mut g, mut gaps) = (gate(), 0);
+        assert_eq!(check(&mut g, header(1, 0), None, &mut gaps), Ok(Accepted::Idle));
+        assert_eq!(check(&mut g, header(u64::MAX - 1, 0), None, &mut gaps), Ok(Accepted::Idle));
+        assert_eq!(gaps, u64::MAX - 3);
+        assert_eq!(check(&mut g, header(1, 0), Some(Window { steps: 0, not_before_ns: 0, heading: Heading::North }), &mut gaps).unwrap_err().0, Refusal::Sequence);
+        g.reset();
+        assert_eq!(check(&mut g, header(1, 0), None, &mut gaps), Ok(Accepted::Idle));
+        assert_eq!(check(&mut g, header(u64::MAX, 0), None, &mut gaps), Ok(Accepted::Idle));
+        assert_eq!(gaps, u64::MAX, "saturates, does not wrap");
     }
 
     #[test]
