@@ -34,6 +34,9 @@ CONFIGS = {
                                    "--modality-dropout", "0.3", "--no-heading", "--late"],
     "oracle-swap-md5-nohead": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
                                "--modality-dropout", "0.5", "--no-heading"],
+    # the oracle with the perception backbone's heads: item_visible per view (what that view shows) for item_here
+    "oracle-vis-swap-md-nohead": ["--kind", "vg", "--features", "oracle-visible", *SHIPPED, "--swap", "1",
+                                  "--modality-dropout", "0.3", "--no-heading"],
     # + templated sentences on the training maps that can only be followed by looking (export/templates.py)
     "oracle-swap-md-nohead-t2k": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
                                   "--modality-dropout", "0.3", "--no-heading", "--templates", "2000"],

@@ -138,9 +138,12 @@ def perception_files(cnn):
 
 def load_features(heldout, worlds, features="cnn", cnn="compact"):
     """cnn: the fold's frozen backbone features (train backbone); oracle: the renderer's ground-truth labels, one-hot
-    per head and view (an upper bound for training experiments, never shipped)."""
+    per head and view (an upper bound for training experiments, never shipped); oracle-visible: the same with the
+    perception backbone's heads (item_visible, what each view shows, instead of item_here)."""
     if features == "oracle":
         return oracle_features(worlds)
+    if features == "oracle-visible":
+        return oracle_features(worlds, PERCEPTION_HEADS)
     if features == "lite0":  # the paper's recipe: a frozen ImageNet backbone (python -m export.lite0)
         p = TRAIN_DIR / "features-lite0.npz"
         if not p.exists():
@@ -160,15 +163,16 @@ def load_features(heldout, worlds, features="cnn", cnn="compact"):
     return Features({m: z[m] for m in data.MAPS}, worlds, columns=None)
 
 
-def oracle_features(worlds):
-    cols = label_columns()
+def oracle_features(worlds, heads=None):
+    heads = heads or LABEL_HEADS
+    cols = label_columns(heads)
     table = {}
     for m in data.MAPS:
         w = worlds[m]
         t = np.zeros((len(w.nodes), 4, len(cols)), np.float32)
         for v in data.load_labels(data.ensure_frames(m))["views"]:
             off = 0
-            for h in LABEL_HEADS:
+            for h in heads:
                 t[w.node_index[tuple(v["node"])], v["direction"] // 90, off + label_index(h, v["label"][h])] = 1.0
                 off += len(label_classes(h))
         table[m] = t
@@ -367,7 +371,7 @@ def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, b
     }
     if backbone_rec:
         training["backbone"] = backbone_rec
-    if cfg.get("features") == "oracle":  # an upper bound, never a model the robot runs: no final checkpoint
+    if cfg.get("features", "").startswith("oracle"):  # an upper bound, never a model the robot runs: no final checkpoint
         (out / "results.json").write_text(json.dumps(training, indent=1))
         return training
     ck = {"name": f"{kind}-{heldout}", "kind": kind, "heldout": heldout, "vocab": vocab.words,
@@ -599,7 +603,7 @@ def main():
     ap.add_argument("--dropout", type=float, default=0.0)
     ap.add_argument("--word-dropout", type=float, default=0.0)
     ap.add_argument("--feat-dropout", type=float, default=0.0)
-    ap.add_argument("--features", choices=["cnn", "oracle", "perception", "lite0"], default="cnn")
+    ap.add_argument("--features", choices=["cnn", "oracle", "oracle-visible", "perception", "lite0"], default="cnn")
     ap.add_argument("--cnn", choices=list(CNN_KERNEL), default="compact",
                     help="the perception backbone's convolutions: 3x3 (compact) or 2x2 tiles (patch)")
     ap.add_argument("--swap", type=float, default=0.0, help="share of batches trained on an entity swap")

@@ -84,3 +84,18 @@ def test_entity_swap_refuses_features_without_named_columns():
     sw = train.EntitySwap(np.random.default_rng(0))
     with pytest.raises(ValueError, match="label-class features"):
         sw.features(agent.Features({"grid": np.zeros((1, 4, 8), np.float32)}, {}))
+
+
+def test_oracle_visible_labels_say_which_view_shows_the_item():
+    worlds = data.load_worlds()
+    here, vis = train.oracle_features(worlds), train.oracle_features(worlds, train.PERCEPTION_HEADS)
+    cols_here, cols_vis = train.label_columns(), train.label_columns(train.PERCEPTION_HEADS)
+    assert len(cols_here) == len(cols_vis)
+    item = lambda cols, head: [i for i, c in enumerate(cols) if c[0] == head]
+    for m in data.MAPS:
+        h, v = here.table[m][:, :, item(cols_here, "item_here")], vis.table[m][:, :, item(cols_vis, "item_visible")]
+        assert (h == h[:, :1]).all(), "item_here is one label for the four views of a node"
+        assert (v != v[:, :1]).any(axis=(1, 2)).sum() > 0, f"{m}: no node shows its item in some views only"
+        # The other heads are the same columns with the same values.
+        rest = [i for i, c in enumerate(cols_here) if c[0] != "item_here"]
+        assert np.array_equal(here.table[m][:, :, rest], vis.table[m][:, :, rest])
