@@ -109,31 +109,26 @@ fn blur(v: &mut [f32], size: usize, sigma: f32) {
     }
     let mut tmp = vec![0.0f32; v.len()];
     let at = |i: isize| i.clamp(0, size as isize - 1) as usize;
-    // Along rows into tmp, then along columns back into v.
-    for y in 0..size {
-        for x in 0..size {
-            for ch in 0..3 {
-                let mut a = w[0] * v[(y * size + x) * 3 + ch];
-                for (i, &wi) in w.iter().enumerate().skip(1) {
-                    let (l, rr) = (at(x as isize - i as isize), at(x as isize + i as isize));
-                    a += wi * (v[(y * size + l) * 3 + ch] + v[(y * size + rr) * 3 + ch]);
+    // Along rows into tmp, then along columns back into v: the same taps in both passes.
+    let pass = |src: &[f32], dst: &mut [f32], along_rows: bool| {
+        for y in 0..size {
+            for x in 0..size {
+                // The pixel k along the pass's line, and where (x, y) stands on it.
+                let at_k = |k: usize| if along_rows { y * size + k } else { k * size + x };
+                let c = if along_rows { x } else { y };
+                for ch in 0..3 {
+                    let mut a = w[0] * src[(y * size + x) * 3 + ch];
+                    for (i, &wi) in w.iter().enumerate().skip(1) {
+                        let (lo, hi) = (at(c as isize - i as isize), at(c as isize + i as isize));
+                        a += wi * (src[at_k(lo) * 3 + ch] + src[at_k(hi) * 3 + ch]);
+                    }
+                    dst[(y * size + x) * 3 + ch] = a;
                 }
-                tmp[(y * size + x) * 3 + ch] = a;
             }
         }
-    }
-    for y in 0..size {
-        for x in 0..size {
-            for ch in 0..3 {
-                let mut a = w[0] * tmp[(y * size + x) * 3 + ch];
-                for (i, &wi) in w.iter().enumerate().skip(1) {
-                    let (u, d) = (at(y as isize - i as isize), at(y as isize + i as isize));
-                    a += wi * (tmp[(u * size + x) * 3 + ch] + tmp[(d * size + x) * 3 + ch]);
-                }
-                v[(y * size + x) * 3 + ch] = a;
-            }
-        }
-    }
+    };
+    pass(v, &mut tmp, true);
+    pass(&tmp, v, false);
 }
 
 #[cfg(test)]
