@@ -46,7 +46,6 @@ pub struct BenchOptions {
     pub view_reuse: bool,
     /// Time preprocessing + backbone alone on frame sets of distinct poses.
     pub backbone_only: bool,
-    pub ipc: bool,
 }
 
 impl BenchOptions {
@@ -63,7 +62,6 @@ impl BenchOptions {
             threads: 1,
             view_reuse: true,
             backbone_only: false,
-            ipc: false,
         }
     }
 }
@@ -233,9 +231,6 @@ fn model_info(model: &Model) -> (String, String) {
 }
 
 pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
-    if opts.ipc {
-        bail!("--ipc runs through bench_ipc (separate processes), not bench_latency");
-    }
     if opts.steps == 0 {
         bail!("--steps must be at least 1");
     }

@@ -61,7 +61,7 @@ fn run(cli: Cli) -> Result<()> {
             let mut o = bench::BenchOptions::new();
             (o.model, o.beam, o.steps, o.warmup, o.heldout) = (model, beam, steps, warmup, heldout);
             o.threads = threads.unwrap_or(o.threads);
-            (o.view_reuse, o.backbone_only, o.ipc) = (!no_view_reuse, backbone_only, ipc);
+            (o.view_reuse, o.backbone_only) = (!no_view_reuse, backbone_only);
             match ipc {
                 true => report(&bench::bench_ipc(&dir, &o)?, json.as_deref())?,
                 false => report(&bench::bench_latency(&Sail::load(&dir)?, &o)?, json.as_deref())?,
