@@ -51,6 +51,10 @@ CONFIGS = {
     # the shipped recipe, selecting and keeping a moving average of the weights (less selection noise)
     "px-patch-swap-md-nohead-ema": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
                                     "--swap", "1", "--modality-dropout", "0.3", "--no-heading", "--ema", "0.995"],
+    # the shipped recipe distilled from its own three seeds (teachers: px-patch-swap-md-nohead on the same fold)
+    "px-patch-swap-md-nohead-kd": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
+                                   "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
+                                   "--distill-from", "px-patch-swap-md-nohead", "--distill", "0.5"],
     # the paper's recipe done honestly: frozen ImageNet EfficientNet-Lite0 features (no named columns: no swap)
     "lite0-md-nohead": ["--kind", "vg", "--features", "lite0", *SHIPPED, "--feat-dropout", "0.3",
                         "--modality-dropout", "0.3", "--no-heading"],

@@ -116,18 +116,54 @@ def batched_greedy(model, vocab, worlds, feats, eps):
 
 # ---------------------------------------------------------------- navigation training
 
-def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=0.0, modality_dropout=0.0):
+def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=0.0, modality_dropout=0.0,
+             teachers=(), distill=0.0):
     """swap: share of batches trained on a random entity swap (features and words); modality_dropout: share of
-    sequences trained with the features zeroed, so the model also learns to follow the words alone."""
+    sequences trained with the features zeroed, so the model also learns to follow the words alone.
+    teachers: trained models whose mean action distribution the loss also matches, with weight `distill`
+    (ensemble distillation: one model learns what several seeds agree on). They see the same episode, swapped
+    alike, but clean: every word and the features."""
     if feats is not None and swap > 0 and rng.random() < swap:
         sw = EntitySwap(rng)
         feats = sw.features(feats)
         eps = [dict(e, text=sw.text(e["text"], rng)) for e in eps]
     blind = set(np.flatnonzero(rng.random(len(eps)) < modality_dropout).tolist()) if feats is not None and modality_dropout > 0 else ()
     tok, mask = encode_batch(vocab, eps, word_dropout, rng)
-    u, hd, pa, tgt = step_batch(eps, worlds, feats, model.kind, blind)
-    lp = model.teacher_forcing(tok, mask, u, hd, pa)
-    return F.nll_loss(lp.reshape(-1, 4), tgt.reshape(-1), ignore_index=-100)
+    u, hd, pa, tgt = step_batch(eps, worlds, feats, model.kind)
+    seen = u
+    if blind:
+        seen = u.clone()
+        seen[sorted(blind)] = 0.0
+    lp = model.teacher_forcing(tok, mask, seen, hd, pa)
+    nll = F.nll_loss(lp.reshape(-1, 4), tgt.reshape(-1), ignore_index=-100)
+    if not teachers:
+        return nll
+    with torch.no_grad():
+        clean, cmask = encode_batch(vocab, eps)
+        lps = torch.stack([t.teacher_forcing(clean, cmask, u, hd, pa) for t in teachers])
+        target = (torch.logsumexp(lps, 0) - math.log(len(teachers))).exp()  # the teachers' mean probabilities
+    valid = (tgt != -100).float()
+    soft = -((target * lp).sum(-1) * valid).sum() / valid.sum()  # cross-entropy to the mean: KL + a constant
+    return (1 - distill) * nll + distill * soft
+
+
+def load_teachers(config, heldout, vocab, runs=None):
+    """The seeds of sweep configuration `config` trained on this fold (build/runs/<config>-<fold>-s<seed>/final.pt),
+    frozen, for ensemble distillation. Their vocabulary must be this run's (the same training half)."""
+    runs = Path(runs or data.ROOT / "build" / "runs")
+    paths = sorted(runs.glob(f"{config}-{heldout}-s*/final.pt"))
+    if not paths:
+        raise SystemExit(f"--distill {config}: no trained seed in {runs}/{config}-{heldout}-s*/final.pt; "
+                         f"train them first (python -m export.sweep run {config} --folds {heldout})")
+    out = []
+    for p in paths:
+        ck = torch.load(p, map_location="cpu", weights_only=False)
+        if ck["vocab"] != vocab.words:
+            raise SystemExit(f"--distill: {p} was trained with another vocabulary than this run's")
+        t = Navigator(ck["kind"], len(vocab), ck["feat_dim"], heading=ck.get("heading", True), late=ck.get("late", False))
+        t.load_state_dict(ck["model"])
+        out.append(t.eval().requires_grad_(False))
+    return out, [str(p.relative_to(data.ROOT)) if p.is_relative_to(data.ROOT) else str(p) for p in paths]
 
 
 def perception_files(cnn):
@@ -262,10 +298,11 @@ class EntitySwap:
 def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=0.0, word_dropout=0.0,
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
               features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0,
-              ema=0.0):
+              ema=0.0, distill_from=None, distill=0.5):
     """ema > 0: dev selection, best.pt and the exported model use an exponential moving average of the weights
     (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
-    that best-of-epochs selection on a small dev half otherwise picks up."""
+    that best-of-epochs selection on a small dev half otherwise picks up.
+    distill_from: a sweep configuration whose seeds on this fold are the teachers (nav_loss), weight `distill`."""
     set_seed(seed)
     name = name or f"{kind}-{heldout}"
     out = Path(out_dir) / name
@@ -286,6 +323,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     feat_dim = feats.table[data.MAPS[0]].shape[-1] if feats else 0
     model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout, heading=heading,
                       late=late)
+    teachers, teacher_paths = load_teachers(distill_from, heldout, vocab) if distill_from else ((), [])
     opt = torch.optim.Adam(model.parameters())
     rng = np.random.default_rng(seed)
     state = {"epoch": 0, "best_dev": -1.0, "best_epoch": 0, "history": [], "wall": 0.0, "updates": 0}
@@ -307,10 +345,12 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     if kind == "vg":
         cfg.update(features=features, swap=swap, modality_dropout=modality_dropout, heading=heading, late=late,
                    templates=templates)
+    if kind == "vg" and features == "perception":
+        cfg.update(cnn=cnn)
     if ema > 0:
         cfg.update(ema=ema)
-        if features == "perception":
-            cfg.update(cnn=cnn)
+    if teachers:
+        cfg.update(distill=distill, teachers=teacher_paths)
     if state["epoch"] == 0:
         say(f"# {name} {json.dumps(cfg)}")
     while state["epoch"] < epochs and state["epoch"] - state["best_epoch"] < patience:
@@ -320,7 +360,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         tot, nb = 0.0, 0
         for i in range(0, len(order), batch):
             eps = [train[j] for j in order[i:i + batch]]
-            loss = nav_loss(model, vocab, worlds, feats, eps, word_dropout, rng, swap, modality_dropout)
+            loss = nav_loss(model, vocab, worlds, feats, eps, word_dropout, rng, swap, modality_dropout, teachers, distill)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -613,6 +653,9 @@ def main():
     ap.add_argument("--templates", type=int, default=0,
                     help="templated episodes on the training maps added to the training half (export/templates.py)")
     ap.add_argument("--ema", type=float, default=0.0, help="select and keep a moving average of the weights (decay per batch)")
+    ap.add_argument("--distill-from", metavar="CONFIG",
+                    help="ensemble distillation: the seeds of this sweep configuration on the fold are the teachers")
+    ap.add_argument("--distill", type=float, default=0.5, help="weight of the teachers' distribution in the loss")
     ap.add_argument("--name")
     ap.add_argument("--out-dir", type=Path, default=TRAIN_DIR)
     ap.add_argument("--threads", type=int, default=1)
@@ -632,7 +675,7 @@ def main():
     r = train_nav(a.kind, a.heldout, a.epochs, a.patience, a.batch, a.seed, a.dropout, a.word_dropout, a.name,
                   out_dir=a.out_dir, feat_dropout=a.feat_dropout, features=a.features, swap=a.swap,
                   modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn,
-                  templates=a.templates, ema=a.ema)
+                  templates=a.templates, ema=a.ema, distill_from=a.distill_from, distill=a.distill)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 

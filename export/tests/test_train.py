@@ -99,3 +99,51 @@ def test_oracle_visible_labels_say_which_view_shows_the_item():
         # The other heads are the same columns with the same values.
         rest = [i for i, c in enumerate(cols_here) if c[0] != "item_here"]
         assert np.array_equal(here.table[m][:, :, rest], vis.table[m][:, :, rest])
+
+
+def _random_features(worlds, dim=16, seed=0):
+    rng = np.random.default_rng(seed)
+    return agent.Features({m: rng.standard_normal((len(worlds[m].nodes), 4, dim)).astype(np.float32)
+                           for m in data.MAPS}, worlds)
+
+
+def _kl_to_teachers(student, teachers, vocab, worlds, feats, eps):
+    with torch.no_grad():
+        tok, mask = train.encode_batch(vocab, eps)
+        u, hd, pa, tgt = train.step_batch(eps, worlds, feats, "vg")
+        lps = torch.stack([t.teacher_forcing(tok, mask, u, hd, pa) for t in teachers])
+        target = torch.logsumexp(lps, 0) - np.log(len(teachers))
+        lp = student.teacher_forcing(tok, mask, u, hd, pa)
+        kl = (target.exp() * (target - lp)).sum(-1)
+        return kl[tgt != -100].mean().item()
+
+
+def test_distillation_pulls_the_student_to_the_teachers_mean_and_weight_zero_is_the_plain_loss(episodes):
+    torch.manual_seed(0)
+    worlds = data.load_worlds()
+    feats = _random_features(worlds)
+    eps = episodes["grid"][:16]
+    vocab = data.Vocab.build(e["text"] for e in eps)
+    teachers = [Navigator("vg", len(vocab), 16).eval().requires_grad_(False) for _ in range(2)]
+    student = Navigator("vg", len(vocab), 16)
+    plain = train.nav_loss(student, vocab, worlds, feats, eps)
+    assert torch.equal(train.nav_loss(student, vocab, worlds, feats, eps, teachers=teachers, distill=0.0), plain)
+    before = _kl_to_teachers(student, teachers, vocab, worlds, feats, eps)
+    opt = torch.optim.Adam(student.parameters(), lr=1e-2)
+    for _ in range(40):  # the gold actions have weight 0: only the teachers teach
+        loss = train.nav_loss(student, vocab, worlds, feats, eps, teachers=teachers, distill=1.0)
+        opt.zero_grad(); loss.backward(); opt.step()
+    after = _kl_to_teachers(student, teachers, vocab, worlds, feats, eps)
+    assert after < 0.3 * before, (before, after)
+
+
+def test_load_teachers_names_what_is_missing_or_mismatched(tmp_path, episodes):
+    vocab = data.Vocab.build(e["text"] for e in episodes["grid"][:16])
+    with pytest.raises(SystemExit, match=r"no trained seed .*cfg-grid-s\*/final\.pt.*export\.sweep run cfg"):
+        train.load_teachers("cfg", "grid", vocab, runs=tmp_path)
+    other = data.Vocab.build(e["text"] for e in episodes["jelly"][:16])
+    (tmp_path / "cfg-grid-s1").mkdir()
+    torch.save({"vocab": other.words, "kind": "lo", "feat_dim": 0, "model": Navigator("lo", len(other)).state_dict()},
+               tmp_path / "cfg-grid-s1" / "final.pt")
+    with pytest.raises(SystemExit, match=r"cfg-grid-s1/final\.pt was trained with another vocabulary"):
+        train.load_teachers("cfg", "grid", vocab, runs=tmp_path)
