@@ -76,6 +76,29 @@ class Agent:
         return out
 
 
+class Ensemble:
+    """Several agents deciding as one: at every step the mean of their action probabilities, each agent keeping
+    its own recurrent state. The teachers of ensemble distillation (train.py --distill-from), measured."""
+
+    def __init__(self, agents):
+        self.agents = agents
+
+    def run(self, ep, K):
+        m, w = ep["map"], self.agents[0].worlds[ep["map"]]
+        enc = [a.encode(ep["text"]) for a in self.agents]
+
+        def score(poses, prevs, hs, cs):
+            lps, H, C = [], [], []
+            for i, (a, (states, mask, _, _)) in enumerate(zip(self.agents, enc)):
+                lp, h, c = a.decode(m, states, mask, poses, prevs, [x[i] for x in hs], [x[i] for x in cs])
+                lps.append(lp); H.append(h); C.append(c)
+            lp = np.log(np.exp(np.stack(lps)).mean(0)).astype(np.float32)
+            return lp, list(zip(*H)), list(zip(*C))  # per hypothesis, a tuple of the agents' states
+
+        h0, c0 = tuple(e[2] for e in enc), tuple(e[3] for e in enc)
+        return beam_search(score, w.can_move, w.step, ep["start_pose"], h0, c0, K=K)
+
+
 def evaluate(agent, eps, K):
     ok = pos = 0
     for ep in eps:

@@ -98,7 +98,8 @@ class OrtEngine:
 class TorchEngine:
     def __init__(self, model_dir, manifest, threads):
         import torch
-        from .model import (CNN_KERNEL, DecoderGraphVG, EncoderGraph, Navigator, fold_batchnorm, make_backbone)
+        from .model import (CNN_KERNEL, DecoderGraphVG, EncoderGraph, Navigator, fold_batchnorm, load_navigator,
+                            make_backbone)
         torch.set_num_threads(threads)
         self.torch = torch
         self.name = f"PyTorch {torch.__version__} eager (torch.set_num_threads({threads}), no_grad)"
@@ -106,9 +107,7 @@ class TorchEngine:
         arch = (manifest.get("backbone") or {}).get("arch", "compact")
         if ref.exists():
             ck = torch.load(ref, map_location="cpu", weights_only=False)
-            nav = Navigator(ck["kind"], len(ck["vocab"]), ck["feat_dim"], heading=ck.get("heading", True),
-                            late=ck.get("late", False), classes=ck.get("classes"))
-            nav.load_state_dict(ck["model"])
+            nav = load_navigator(ck)
             bb = make_backbone(ck.get("arch", "compact"), ck.get("head_sizes"))
             bb.load_state_dict(ck["backbone"])
         else:  # random-weight latency models (export.export --random): same architecture, fresh random weights

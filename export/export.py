@@ -18,7 +18,7 @@ import torch
 
 from . import data
 from .model import (CNN_KERNEL, DEC_HIDDEN, ENC_HIDDEN, FC_HIDDEN, LITE0_IMAGE, VISUAL, DecoderGraphLO, DecoderGraphVG,
-                    EncoderGraph, Navigator, fold_batchnorm, make_backbone)
+                    EncoderGraph, Navigator, fold_batchnorm, load_navigator, make_backbone)
 
 OPSET = 17
 PARITY_TOL = 1e-5
@@ -250,9 +250,7 @@ def export_checkpoint(ckpt_path, out):
     vocab = data.Vocab(ck["vocab"])
     if ck.get("arch") == "perception":
         ck = perception_to_compact(ck)
-    model = Navigator(ck["kind"], len(vocab), ck["feat_dim"], heading=ck.get("heading", True),
-                      late=ck.get("late", False), classes=ck.get("classes"))
-    model.load_state_dict(ck["model"])
+    model = load_navigator(ck)
     backbone = None
     if ck["kind"] == "vg":
         backbone = make_backbone(ck["arch"])

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from . import data
-from .model import Navigator, make_backbone
+from .model import load_navigator, make_backbone
 from .agent import Agent, Features, normalise
 
 PER_MAP = 12          # episodes per map: 4 longest, 2 STOP-only, 6 evenly spaced
@@ -42,9 +42,7 @@ def pick_episodes(eps):
 def load_reference(model_dir):
     ck = torch.load(Path(model_dir) / "reference.pt", map_location="cpu", weights_only=False)
     vocab = data.Vocab(ck["vocab"])
-    model = Navigator(ck["kind"], len(vocab), ck["feat_dim"], heading=ck.get("heading", True), late=ck.get("late", False), classes=ck.get("classes"))
-    model.load_state_dict(ck["model"])
-    model.eval()
+    model = load_navigator(ck)
     backbone = None
     if ck["kind"] == "vg":
         backbone = make_backbone(ck.get("arch", "compact"), ck.get("head_sizes"))

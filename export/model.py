@@ -179,6 +179,14 @@ class Navigator(nn.Module):
         return torch.stack(out, 1)
 
 
+def load_navigator(ck):
+    """The navigator of a checkpoint (a run's final.pt, a shipped reference.pt) with its weights, in eval mode."""
+    nav = Navigator(ck["kind"], len(ck["vocab"]), ck["feat_dim"], heading=ck.get("heading", True),
+                    late=ck.get("late", False), classes=ck.get("classes"))
+    nav.load_state_dict(ck["model"])
+    return nav.eval()
+
+
 # ---------------------------------------------------------------- backbones
 
 class CompactCNN(nn.Module):

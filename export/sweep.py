@@ -3,6 +3,7 @@
 python -m export.sweep run oracle-swap-md oracle-nohead      # runs what is missing, resumes what was cut off
 python -m export.sweep table                                  # mean and spread per configuration from runs.jsonl
 python -m export.sweep ship px-swap-md-nohead --as vg         # best-on-dev seed per fold -> models/vg-<fold>
+python -m export.sweep ensemble px-patch-swap-md-nohead       # the seeds deciding together (mean probabilities)
 
 Each run trains into build/runs/<config>-<fold>-s<seed>/ (train.log, last.pt, best.pt, results.json); a finished
 run appends one line to export/runs.jsonl (committed: the record of every run tried, winners and losers).
@@ -171,9 +172,42 @@ def ship(config, prefix, models=data.ROOT / "models"):
         print(f"{out}: seed {best['seed']} (dev beam {best['dev_beam']:.4f}), parity {diffs}", flush=True)
 
 
+def ensemble(config, folds=data.MAPS, K=10):
+    """Dev and test success of all recorded seeds of `config` deciding together (agent.Ensemble), per fold: what
+    distillation from them could reach at best."""
+    import torch
+    from .agent import Agent, Ensemble, evaluate
+    from .model import load_navigator
+    from .train import load_features
+    torch.set_num_threads(1)
+    worlds, episodes, done = data.load_worlds(), data.load_episodes(), recorded()
+    out = {}
+    for fold in folds:
+        seeds = sorted(s for (c, f, s) in done if c == config and f == fold)
+        if not seeds:
+            raise SystemExit(f"no recorded run of {config} on {fold}: run it first")
+        args = CONFIGS[config]
+        feature = args[args.index("--features") + 1] if "--features" in args else "cnn"
+        cnn = args[args.index("--cnn") + 1] if "--cnn" in args else "compact"
+        feats = load_features(fold, worlds, feature, cnn) if args[args.index("--kind") + 1] == "vg" else None
+        agents = []
+        for s in seeds:
+            path = run_dir(config, fold, s) / "final.pt"
+            if not path.exists():
+                raise SystemExit(f"{path} is missing (oracle runs keep no model)")
+            ck = torch.load(path, map_location="cpu", weights_only=False)
+            agents.append(Agent(load_navigator(ck), data.Vocab(ck["vocab"]), worlds, feats))
+        _, dev, test = data.splits(episodes, fold)
+        out[fold] = {"seeds": seeds, **{h: evaluate(Ensemble(agents), eps, K)["success"]
+                                        for h, eps in (("dev", dev), ("test", test))}}
+        print(f"{config} {fold} seeds {seeds}: dev {100 * out[fold]['dev']:.2f} test {100 * out[fold]['test']:.2f} "
+              f"(beam {K})", flush=True)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["run", "table", "ship"])
+    ap.add_argument("what", choices=["run", "table", "ship", "ensemble"])
     ap.add_argument("configs", nargs="*")
     ap.add_argument("--folds", nargs="+", default=data.MAPS, choices=data.MAPS)
     ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
@@ -183,6 +217,9 @@ def main():
     if a.what == "ship":
         for c in a.configs:
             ship(c, a.prefix)
+    elif a.what == "ensemble":
+        for c in a.configs:
+            ensemble(c, a.folds)
     elif a.what == "run":
         run(a.configs, a.folds, a.seeds, a.parallel)
     else:

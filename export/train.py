@@ -22,7 +22,7 @@ from . import data
 from .data import MAX_STEPS, STOP
 from .agent import Agent, Features, evaluate, normalise, one_hot
 from .templates import episodes as templated
-from .model import CNN_KERNEL, CompactCNN, Navigator, Perception
+from .model import CNN_KERNEL, CompactCNN, Navigator, Perception, load_navigator
 
 TRAIN_DIR = data.ROOT / "build" / "train"
 
@@ -160,9 +160,7 @@ def load_teachers(config, heldout, vocab, runs=None):
         ck = torch.load(p, map_location="cpu", weights_only=False)
         if ck["vocab"] != vocab.words:
             raise SystemExit(f"--distill: {p} was trained with another vocabulary than this run's")
-        t = Navigator(ck["kind"], len(vocab), ck["feat_dim"], heading=ck.get("heading", True), late=ck.get("late", False))
-        t.load_state_dict(ck["model"])
-        out.append(t.eval().requires_grad_(False))
+        out.append(load_navigator(ck).requires_grad_(False))
     return out, [str(p.relative_to(data.ROOT)) if p.is_relative_to(data.ROOT) else str(p) for p in paths]
 
 

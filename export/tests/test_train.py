@@ -147,3 +147,22 @@ def test_load_teachers_names_what_is_missing_or_mismatched(tmp_path, episodes):
                tmp_path / "cfg-grid-s1" / "final.pt")
     with pytest.raises(SystemExit, match=r"cfg-grid-s1/final\.pt was trained with another vocabulary"):
         train.load_teachers("cfg", "grid", vocab, runs=tmp_path)
+
+
+def test_an_ensemble_decides_by_the_mean_of_its_agents_probabilities(episodes):
+    torch.manual_seed(0)
+    worlds = data.load_worlds()
+    feats = _random_features(worlds)
+    eps = episodes["grid"][:6]
+    vocab = data.Vocab.build(e["text"] for e in eps)
+    a, b = (agent.Agent(Navigator("vg", len(vocab), 16), vocab, worlds, feats) for _ in range(2))
+    # One agent twice is that agent: the same answers, to the float.
+    for ep in eps:
+        one, two = a.run(ep, 3), agent.Ensemble([a, a]).run(ep, 3)
+        assert one.actions == two.actions and abs(float(one.score) - float(two.score)) < 1e-5
+    # Two agents: the greedy answer's score is the sum of log mean probabilities of the actions taken.
+    ep = eps[0]
+    hy = agent.Ensemble([a, b]).run(ep, 1)
+    ta, tb = a.teacher(dict(ep, gold=hy.actions)), b.teacher(dict(ep, gold=hy.actions))
+    expect = sum(np.log((np.exp(x[act]) + np.exp(y[act])) / 2) for x, y, act in zip(ta, tb, hy.actions))
+    assert abs(float(hy.score) - expect) < 1e-4
