@@ -41,7 +41,7 @@ use crate::ipc::{self, *};
 use crate::model::{Kind, Manifest, Model};
 use crate::navigator::Navigator;
 use crate::paragraph::sentences;
-use crate::observe::{Blind, Observer};
+use crate::observe::Blind;
 use crate::pose::{Heading, Pose};
 use crate::sail::Map;
 use crate::tokenizer::TokenError;
@@ -307,17 +307,13 @@ fn load(opts: &DaemonOptions, startup: &Startup) -> Result<Loaded> {
     Ok(Loaded { model, atlas, width, fw, fh })
 }
 
-fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Result<()> {
-    let Loaded { model, mut atlas, width, fw, fh } = loaded;
+fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, c: Counters) -> Result<()> {
+    let Loaded { model, atlas, width, fw, fh } = loaded;
     let vg = model.kind() == Kind::Vg;
     let name = model.manifest.name.clone();
-    let mut nav = Navigator::new(model)?;
+    let nav = Navigator::new(model)?;
     let Ports { node, frames_svc, frames, actions, status, server, ready, status_svc } = p;
 
-    let world = match &opts.map {
-        Some(m) => World::Known(m),
-        None => World::Unknown,
-    };
     let mode = if width > 1 { Mode::RecedingHorizon } else { Mode::Greedy };
     let mode_text = match (mode, opts.map.as_ref(), vg) {
         (Mode::RecedingHorizon, Some(m), true) => msg!("receding-horizon beam (width {width}) on map {} with the atlas for imagined poses, live frames at the robot's", m.name),
@@ -326,219 +322,377 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, mut c: Counters) -> Res
         (_, Some(m), _) => msg!("greedy (width 1) on map {}", m.name),
         _ => msg!("greedy (width 1) without a map: live frames only, dead-reckoned pose"),
     };
-    let mut gate: FrameGate = FrameGate::new(fw, fh, opts.max_frame_age);
-    let send_status = |s: StatusMsg| {
-        let _ = status.send_copy(s);
-    };
+    let gate: FrameGate = FrameGate::new(fw, fh, opts.max_frame_age);
     log(&msg!("model {name}, robot {:?}, frames {fw}x{fh} ({} bytes); mode: {}", opts.robot, gate.frame_bytes(), mode_text.as_str()));
-    send_status(StatusMsg::new(StatusKind::Ready, mode as u32, 0, 0, c, mode_text.as_str()));
+    let scratch = vec![0i64; nav.model.manifest.max_tokens];
+    let mut s = Serving {
+        opts,
+        nav,
+        atlas,
+        vg,
+        mode_text,
+        gate,
+        running: None,
+        next_id: 1,
+        c,
+        scratch,
+        watch: crate::heap::LoopWatch::new(30),
+        status: &status,
+        actions: &actions,
+    };
+    s.send_status(StatusMsg::new(StatusKind::Ready, mode as u32, 0, 0, s.c, s.mode_text.as_str()));
 
-    let mut running: Option<Running> = None;
-    let mut next_id = 1u64;
     let mut housekeeping = Instant::now();
-    let mut blind = Blind;
-    // Token scratch for checking every sentence of a paragraph before accepting it.
-    let mut scratch = vec![0i64; nav.model.manifest.max_tokens];
-    // Poll fast while an instruction runs, slower when idle.
-    let poll = |busy: bool| if busy { Duration::from_micros(50) } else { Duration::from_millis(1) };
-    // The heap's check of this loop (heap.rs), logged at shutdown; warm-up: one instruction's worth.
-    let mut watch = crate::heap::LoopWatch::new(30);
-
     // While an instruction runs the daemon sleeps in the frames-ready listener: a notifying camera
-    // wakes it at once; one that does not is drained every FRAMES_FALLBACK.
+    // wakes it at once; one that does not is drained every FRAMES_FALLBACK. Idle, it polls every 1 ms.
     let wait = |busy: bool| {
         if busy {
             let _ = ready.timed_wait(|_| {}, FRAMES_FALLBACK);
             stop_signal(node.wait(Duration::ZERO))
         } else {
-            stop_signal(node.wait(poll(false)))
+            stop_signal(node.wait(Duration::from_millis(1)))
         }
     };
     let sig = loop {
-        if let Some(sig) = wait(running.is_some()) {
+        if let Some(sig) = wait(s.running.is_some()) {
             break sig;
         }
-        // Instructions.
         while let Some(req) = ctx(server.receive(), "instruction receive")? {
-            let r = *req.payload();
-            let mut resp = handle_request(&r, &mut nav, &opts.map, &mut running, &mut next_id, &mut c, &send_status, &mut scratch, mode_text.as_str());
-            resp.state = if running.is_some() { DaemonState::Running } else { DaemonState::Idle } as u32;
+            let resp = s.request(req.payload());
             if req.send_copy(resp).is_err() {
                 log(&msg!("could not answer an instruction request (client gone)"));
             }
-            if resp.accepted == 1 && r.op == Op::Start as u32 {
-                log(&msg!("instruction {} accepted at {}: {:?}", resp.instruction_id, nav.pose(), text_prefix(&r)));
-            } else if resp.accepted == 0 {
-                log(&msg!("instruction request rejected ({:?}): {}", resp.reject(), resp.message()));
-            }
         }
-        // Frames.
         while let Some(sample) = ctx(frames.receive(), "frames receive")? {
-            let t_recv = Instant::now();
-            let recv_ns = now_ns();
-            c.frames_received += 1;
-            let h = *sample.user_header();
-            let payload: &[u8] = sample.payload();
-            let origin = sample.header().publisher_id();
-            let id = running.as_ref().map_or(0, |r| r.id);
-            let window = running.as_ref().map(|r| r.window(nav.pose().heading));
-            let heading_mismatch = match gate.check(&h, origin, payload.len(), recv_ns, window, &mut c.sequence_gaps) {
-                Ok(Accepted::Valid { heading_mismatch }) => heading_mismatch,
-                Ok(Accepted::Idle) => {
-                    c.frames_idle += 1;
-                    continue;
-                }
-                Err(Refused { why, message: m }) => {
-                    c.count_refusal(why);
-                    log(&msg!("frame set {} rejected ({why:?}): {}; rejected so far {}", h.sequence, m.as_str(), c.rejected()));
-                    send_status(StatusMsg::new(StatusKind::FrameRejected, why as u32, id, h.sequence, c, m.as_str()));
-                    continue;
-                }
-            };
-            // The gate answers Valid only while an instruction runs.
-            let Some(run) = running.as_mut() else { continue };
-            if heading_mismatch {
-                c.heading_mismatches += 1;
-            }
-            // A valid frame set: exactly one action.
-            c.frames_valid += 1;
-            watch.begin();
-            run.last_valid = Instant::now();
-            let pose = nav.pose();
-            let result = {
-                let mut obs = LiveWithAtlas { pose, frames: payload, atlas: atlas.as_mut() };
-                let observer: &mut dyn Observer = if vg { &mut obs } else { &mut blind };
-                nav.step(world, observer)
-            };
-            let action = match result {
-                Ok(a) => a,
-                Err(e) => {
-                    let m = msg!("step failed: {e:#}");
-                    log(&m);
-                    c.instructions_dropped += 1;
-                    send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Error as u32, run.id, h.sequence, c, m.as_str()));
-                    running = None;
-                    continue;
-                }
-            };
-            run.steps += 1;
-            let after = nav.pose();
-            // A STOP that ends a sentence before the last: the next sentence begins where the
-            // robot is, and this action is not the instruction's last.
-            let next_sentence = nav.stopped() && action == Action::Stop && run.sentence + 1 < run.sentences;
-            if next_sentence {
-                run.sentence += 1;
-                let begun = match sentence_of(run, run.sentence) {
-                    Some(s) => nav.begin(s, after),
-                    None => Err(anyhow::anyhow!("sentence {} is missing", run.sentence + 1)),
-                };
-                if let Err(e) = begun {
-                    let m = msg!("sentence {} of {} failed to begin: {e:#}", run.sentence + 1, run.sentences);
-                    log(&m);
-                    c.instructions_dropped += 1;
-                    send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Error as u32, run.id, h.sequence, c, m.as_str()));
-                    running = None;
-                    continue;
-                }
-            }
-            let last = nav.stopped();
-            let pub_ns = now_ns();
-            let latency_ns = t_recv.elapsed().as_nanos() as u64;
-            let handoff_ns = recv_ns.saturating_sub(h.timestamp_ns);
-            let a = ActionMsg {
-                instruction_id: run.id,
-                frame_sequence: h.sequence,
-                latency_ns,
-                handoff_ns,
-                step: run.steps,
-                action: action.index() as u32,
-                x: after.x,
-                y: after.y,
-                heading: after.heading.degrees().into(),
-                last: last as u32,
-            };
-            run.not_before_ns = pub_ns;
-            match actions.send_copy(a) {
-                Ok(_) => c.actions += 1,
-                Err(e) => log(&msg!("could not publish the action: {e:?}")),
-            }
-            watch.end();
-            if opts.log_steps {
-                let st = nav.stats();
-                log(&msg!(
-                    "instruction {} step {} frame {}: {} -> {} ({}); step {:.2} ms (backbone {:.2}, decoder {:.2}, {} backbone runs), handoff {:.3} ms",
-                    run.id,
-                    run.steps,
-                    h.sequence,
-                    pose,
-                    action.name(),
-                    after,
-                    latency_ns as f64 / 1e6,
-                    st.backbone.as_secs_f64() * 1e3,
-                    st.decoder.as_secs_f64() * 1e3,
-                    st.backbone_runs,
-                    handoff_ns as f64 / 1e6
-                ));
-            }
-            if next_sentence {
-                send_sentence(&send_status, run, h.sequence, c);
-            }
-            if last {
-                let code = if action == Action::Stop {
-                    Finish::Stop
-                } else if run.sentence + 1 < run.sentences {
-                    Finish::SentenceMaxSteps
-                } else {
-                    Finish::MaxSteps
-                };
-                c.instructions_finished += 1;
-                let why = match code {
-                    Finish::Stop => msg!("STOP"),
-                    Finish::MaxSteps => msg!("max steps"),
-                    Finish::SentenceMaxSteps => msg!("sentence {} of {} reached max steps; sentences {}..{} not run", run.sentence + 1, run.sentences, run.sentence + 2, run.sentences),
-                };
-                let m = msg!("instruction {} finished after {} steps at {} ({})", run.id, run.steps, after, why.as_str());
-                log(&m);
-                send_status(StatusMsg::new(StatusKind::Finished, code as u32, run.id, h.sequence, c, m.as_str()));
-                running = None;
-            }
+            let received = (Instant::now(), now_ns());
+            s.frame_set(sample.user_header(), sample.payload(), sample.header().publisher_id(), received);
         }
         // Housekeeping: is the camera still there?
         if housekeeping.elapsed() > Duration::from_millis(100) {
             housekeeping = Instant::now();
-            if let Some(run) = &running {
+            if s.running.is_some() {
                 node.try_cleanup_dead_nodes();
-                let drop = if frames_svc.dynamic_config().number_of_publishers() == 0 {
-                    Some((DropReason::CameraGone, msg!("instruction {} dropped after {} steps: the camera is gone (no frames publisher)", run.id, run.steps)))
-                } else if run.last_valid.elapsed() > opts.frame_timeout {
-                    Some((DropReason::FrameTimeout, msg!("instruction {} dropped after {} steps: no valid frame set for {} ms", run.id, run.steps, opts.frame_timeout.as_millis())))
-                } else {
-                    None
-                };
-                if let Some((code, m)) = drop {
-                    log(&m);
-                    c.instructions_dropped += 1;
-                    send_status(StatusMsg::new(StatusKind::Dropped, code as u32, run.id, 0, c, m.as_str()));
-                    running = None;
-                    gate.reset();
-                }
+                s.check_camera(frames_svc.dynamic_config().number_of_publishers() > 0);
             }
         }
     };
-    let m = msg!(
-        "shutting down ({sig}); frames {} received, {} valid, {} idle, {} rejected (size {}, layout {}, sequence {}, stale {}, heading {}), {} gaps; {} actions; instructions {} accepted, {} rejected, {} finished, {} dropped",
-        c.frames_received, c.frames_valid, c.frames_idle, c.rejected(), c.rejected_size, c.rejected_layout, c.rejected_sequence, c.rejected_stale, c.rejected_heading, c.sequence_gaps,
-        c.actions, c.instructions_accepted, c.instructions_rejected, c.instructions_finished, c.instructions_dropped
-    );
-    log(&m);
-    eprintln!("daemon: {watch}");
-    if let Some(run) = &running {
-        c.instructions_dropped += 1;
-        send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Cancelled as u32, run.id, 0, c, "the daemon is shutting down"));
-    }
-    send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::Signal as u32, 0, 0, c, m.as_str()));
+    s.shut_down(sig);
     linger(&status_svc);
     Ok(())
+}
+
+/// The serving loop's state after start-up: the navigator, the instruction that runs, the frame
+/// gate and the counters. Each event of the loop (a request, a frame set, a camera check, the
+/// shutdown) is one method.
+struct Serving<'a> {
+    opts: &'a DaemonOptions,
+    nav: Navigator,
+    atlas: Option<Atlas>,
+    vg: bool,
+    mode_text: ipc::Msg,
+    gate: FrameGate,
+    running: Option<Running>,
+    next_id: u64,
+    c: Counters,
+    /// Token scratch for checking every sentence of a paragraph before accepting it.
+    scratch: Vec<i64>,
+    /// The heap's check of this loop (heap.rs), logged at shutdown; warm-up: one instruction's worth.
+    watch: crate::heap::LoopWatch,
+    status: &'a StatusPublisher,
+    actions: &'a ActionsPublisher,
+}
+
+impl Serving<'_> {
+    fn send_status(&self, s: StatusMsg) {
+        let _ = self.status.send_copy(s);
+    }
+
+    /// Ends the running instruction with a DROPPED event (and says why in the log).
+    fn drop_running(&mut self, why: DropReason, frame_sequence: u64, m: &ipc::Msg) {
+        let Some(run) = self.running.take() else { return };
+        log(m);
+        self.c.instructions_dropped += 1;
+        self.send_status(StatusMsg::new(StatusKind::Dropped, why as u32, run.id, frame_sequence, self.c, m.as_str()));
+    }
+
+    /// One instruction request: its answer, with the state it leaves the daemon in.
+    fn request(&mut self, r: &InstructionRequest) -> InstructionResponse {
+        let mut resp = self.answer(r);
+        resp.state = if self.running.is_some() { DaemonState::Running } else { DaemonState::Idle } as u32;
+        if resp.accepted == 1 && r.op == Op::Start as u32 {
+            log(&msg!("instruction {} accepted at {}: {:?}", resp.instruction_id, self.nav.pose(), text_prefix(r)));
+        } else if resp.accepted == 0 {
+            log(&msg!("instruction request rejected ({:?}): {}", resp.reject(), resp.message()));
+        }
+        resp
+    }
+
+    fn answer(&mut self, r: &InstructionRequest) -> InstructionResponse {
+        let opts = self.opts;
+        let reject = |s: &mut Self, why: Reject, m: ipc::Msg| {
+            s.c.instructions_rejected += 1;
+            s.send_status(StatusMsg::new(StatusKind::InstructionRejected, why as u32, 0, 0, s.c, m.as_str()));
+            InstructionResponse::new(0, false, why, m.as_str())
+        };
+        match Op::from_u32(r.op) {
+            Some(Op::State) => {
+                return match self.running.as_ref() {
+                    Some(run) => InstructionResponse::new(run.id, true, Reject::None, msg!("running instruction {}: {} steps, sentence {} of {}", run.id, run.steps, run.sentence + 1, run.sentences).as_str()),
+                    None => InstructionResponse::new(0, true, Reject::None, msg!("idle, ready for an instruction; mode: {}", self.mode_text.as_str()).as_str()),
+                };
+            }
+            Some(Op::Cancel) => {
+                return match self.running.take() {
+                    Some(run) => {
+                        self.c.instructions_dropped += 1;
+                        let m = msg!("instruction {} cancelled after {} steps", run.id, run.steps);
+                        self.send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Cancelled as u32, run.id, 0, self.c, m.as_str()));
+                        InstructionResponse::new(run.id, true, Reject::None, m.as_str())
+                    }
+                    None => reject(self, Reject::NotRunning, msg!("nothing to cancel: no instruction is running")),
+                };
+            }
+            Some(Op::Start) => {}
+            None => return reject(self, Reject::BadOp, msg!("unknown op {} (1 = start, 2 = cancel, 3 = state)", r.op)),
+        }
+        if let Some(run) = self.running.as_ref() {
+            let m = msg!("instruction {} is running (step {}); instructions are not queued: cancel it or wait until it finishes", run.id, run.steps);
+            return reject(self, Reject::Busy, m);
+        }
+        if r.text_len as usize > MAX_TEXT {
+            return reject(self, Reject::TooLong, msg!("text_len {} exceeds the {MAX_TEXT}-byte text field", r.text_len));
+        }
+        let text = match std::str::from_utf8(&r.text[..r.text_len as usize]) {
+            Ok(t) => t,
+            Err(e) => return reject(self, Reject::NotUtf8, msg!("the text is not UTF-8 (invalid byte at {})", e.valid_up_to())),
+        };
+        let heading = u16::try_from(r.start_heading).ok().and_then(|d| Heading::from_degrees(d).ok());
+        let start = match (&opts.map, r.has_start == 1) {
+            (Some(m), true) => {
+                let Some(h) = heading.filter(|_| m.node_at(r.start_x, r.start_y).is_some()) else {
+                    return reject(self, Reject::BadStart, msg!("start ({}, {}, {}) is not a node and heading of map {}", r.start_x, r.start_y, r.start_heading, m.name));
+                };
+                Pose::new(r.start_x, r.start_y, h)
+            }
+            (Some(m), false) => return reject(self, Reject::BadStart, msg!("the daemon knows map {}: the request needs a start pose (has_start = 1)", m.name)),
+            (None, true) => {
+                let Some(h) = heading else {
+                    return reject(self, Reject::BadStart, msg!("start heading {} is not 0, 90, 180 or 270", r.start_heading));
+                };
+                Pose::new(r.start_x, r.start_y, h)
+            }
+            (None, false) => Pose::new(0, 0, Heading::North),
+        };
+        // A paragraph: every sentence must be readable before the first one runs.
+        if let Some(i) = text.bytes().position(|b| b.is_ascii_control() && !b.is_ascii_whitespace()) {
+            return reject(self, Reject::ControlCharacter, msg!("{}", TokenError::Control(i)));
+        }
+        let n = sentences(text).count();
+        if n == 0 {
+            return reject(self, Reject::Empty, msg!("the instruction is empty: no sentence has words (sentences end at . ! ?; a bare position label such as \"this is 4\" is not a sentence)"));
+        }
+        for (k, s) in sentences(text).enumerate() {
+            if let Err(e) = self.nav.model.vocab.encode_into(s, &mut self.scratch) {
+                let why = if matches!(e, TokenError::TooLong { .. }) { Reject::TooLong } else { Reject::Error };
+                // The sentence's first 40 characters name it (no allocation: a slice).
+                let head = &s[..s.char_indices().nth(40).map_or(s.len(), |(i, _)| i)];
+                return reject(self, why, msg!("sentence {} of {n} ({head:?}...): {e}", k + 1));
+            }
+        }
+        let first = sentences(text).next().unwrap_or(text);
+        if let Err(e) = self.nav.begin(first, start) {
+            let (why, m) = match e.downcast_ref::<TokenError>() {
+                Some(TokenError::Empty) => (Reject::Empty, msg!("{e}")),
+                Some(TokenError::TooLong { .. }) => (Reject::TooLong, msg!("{e}")),
+                Some(TokenError::Control(_)) => (Reject::ControlCharacter, msg!("{e}")),
+                None => (Reject::Error, msg!("{e:#}")),
+            };
+            return reject(self, why, m);
+        }
+        let id = self.next_id;
+        self.next_id += 1;
+        self.c.instructions_accepted += 1;
+        let accepted = StatusMsg::new(StatusKind::Accepted, 0, id, 0, self.c, text);
+        let mut buf = [0u8; MAX_TEXT];
+        buf[..text.len()].copy_from_slice(text.as_bytes());
+        let run = Running { id, text: buf, text_len: text.len(), sentence: 0, sentences: n, not_before_ns: accepted.timestamp_ns, last_valid: Instant::now(), steps: 0 };
+        self.send_status(accepted);
+        send_sentence(self.status, &run, 0, self.c);
+        self.running = Some(run);
+        InstructionResponse::new(id, true, Reject::None, "accepted")
+    }
+
+    /// One frame set from the camera, received at `received` (monotonic, wall ns): through the
+    /// gate, and a valid one while an instruction runs answered with exactly one action.
+    fn frame_set(&mut self, h: &FrameHeader, payload: &[u8], origin: iceoryx2::identifiers::UniquePublisherId, received: (Instant, u64)) {
+        let (t_recv, recv_ns) = received;
+        self.c.frames_received += 1;
+        let id = self.running.as_ref().map_or(0, |r| r.id);
+        let window = self.running.as_ref().map(|r| r.window(self.nav.pose().heading));
+        let heading_mismatch = match self.gate.check(h, origin, payload.len(), recv_ns, window, &mut self.c.sequence_gaps) {
+            Ok(Accepted::Valid { heading_mismatch }) => heading_mismatch,
+            Ok(Accepted::Idle) => {
+                self.c.frames_idle += 1;
+                return;
+            }
+            Err(Refused { why, message: m }) => {
+                self.c.count_refusal(why);
+                log(&msg!("frame set {} rejected ({why:?}): {}; rejected so far {}", h.sequence, m.as_str(), self.c.rejected()));
+                self.send_status(StatusMsg::new(StatusKind::FrameRejected, why as u32, id, h.sequence, self.c, m.as_str()));
+                return;
+            }
+        };
+        // The gate answers Valid only while an instruction runs.
+        if self.running.is_none() {
+            return;
+        }
+        if heading_mismatch {
+            self.c.heading_mismatches += 1;
+        }
+        self.c.frames_valid += 1;
+        self.step(h, payload, t_recv, recv_ns);
+    }
+
+    /// The navigator's step on a valid frame set, and what follows from it: the next sentence,
+    /// the action published, the instruction finished.
+    fn step(&mut self, h: &FrameHeader, payload: &[u8], t_recv: Instant, recv_ns: u64) {
+        // The heap's window is the step up to the action's publish (not the logging after it).
+        self.watch.begin();
+        let opts = self.opts;
+        if let Some(run) = self.running.as_mut() {
+            run.last_valid = Instant::now();
+        }
+        let pose = self.nav.pose();
+        let world = match &opts.map {
+            Some(m) => World::Known(m),
+            None => World::Unknown,
+        };
+        let result = if self.vg {
+            self.nav.step(world, &mut LiveWithAtlas { pose, frames: payload, atlas: self.atlas.as_mut() })
+        } else {
+            self.nav.step(world, &mut Blind)
+        };
+        let action = match result {
+            Ok(a) => a,
+            Err(e) => {
+                self.watch.end();
+                return self.drop_running(DropReason::Error, h.sequence, &msg!("step failed: {e:#}"));
+            }
+        };
+        let Some(run) = self.running.as_mut() else { return };
+        run.steps += 1;
+        let after = self.nav.pose();
+        // A STOP that ends a sentence before the last: the next sentence begins where the robot
+        // is, and this action is not the instruction's last.
+        let next_sentence = self.nav.stopped() && action == Action::Stop && run.sentence + 1 < run.sentences;
+        if next_sentence {
+            run.sentence += 1;
+            let begun = match sentence_of(run, run.sentence) {
+                Some(s) => self.nav.begin(s, after),
+                None => Err(anyhow::anyhow!("sentence {} is missing", run.sentence + 1)),
+            };
+            if let Err(e) = begun {
+                let m = msg!("sentence {} of {} failed to begin: {e:#}", run.sentence + 1, run.sentences);
+                self.watch.end();
+                return self.drop_running(DropReason::Error, h.sequence, &m);
+            }
+        }
+        let last = self.nav.stopped();
+        let pub_ns = now_ns();
+        let latency_ns = t_recv.elapsed().as_nanos() as u64;
+        let handoff_ns = recv_ns.saturating_sub(h.timestamp_ns);
+        let a = ActionMsg {
+            instruction_id: run.id,
+            frame_sequence: h.sequence,
+            latency_ns,
+            handoff_ns,
+            step: run.steps,
+            action: action.index() as u32,
+            x: after.x,
+            y: after.y,
+            heading: after.heading.degrees().into(),
+            last: last as u32,
+        };
+        run.not_before_ns = pub_ns;
+        match self.actions.send_copy(a) {
+            Ok(_) => self.c.actions += 1,
+            Err(e) => log(&msg!("could not publish the action: {e:?}")),
+        }
+        self.watch.end();
+        if opts.log_steps {
+            let st = self.nav.stats();
+            log(&msg!(
+                "instruction {} step {} frame {}: {} -> {} ({}); step {:.2} ms (backbone {:.2}, decoder {:.2}, {} backbone runs), handoff {:.3} ms",
+                run.id,
+                run.steps,
+                h.sequence,
+                pose,
+                action.name(),
+                after,
+                latency_ns as f64 / 1e6,
+                st.backbone.as_secs_f64() * 1e3,
+                st.decoder.as_secs_f64() * 1e3,
+                st.backbone_runs,
+                handoff_ns as f64 / 1e6
+            ));
+        }
+        if next_sentence {
+            send_sentence(self.status, run, h.sequence, self.c);
+        }
+        if last {
+            let code = if action == Action::Stop {
+                Finish::Stop
+            } else if run.sentence + 1 < run.sentences {
+                Finish::SentenceMaxSteps
+            } else {
+                Finish::MaxSteps
+            };
+            self.c.instructions_finished += 1;
+            let why = match code {
+                Finish::Stop => msg!("STOP"),
+                Finish::MaxSteps => msg!("max steps"),
+                Finish::SentenceMaxSteps => msg!("sentence {} of {} reached max steps; sentences {}..{} not run", run.sentence + 1, run.sentences, run.sentence + 2, run.sentences),
+            };
+            let m = msg!("instruction {} finished after {} steps at {} ({})", run.id, run.steps, after, why.as_str());
+            log(&m);
+            let finished = StatusMsg::new(StatusKind::Finished, code as u32, run.id, h.sequence, self.c, m.as_str());
+            self.running = None;
+            self.send_status(finished);
+        }
+    }
+
+    /// Every 100 ms while an instruction runs: drops it when the camera is gone or silent.
+    fn check_camera(&mut self, camera_present: bool) {
+        let Some(run) = &self.running else { return };
+        let drop = if !camera_present {
+            Some((DropReason::CameraGone, msg!("instruction {} dropped after {} steps: the camera is gone (no frames publisher)", run.id, run.steps)))
+        } else if run.last_valid.elapsed() > self.opts.frame_timeout {
+            Some((DropReason::FrameTimeout, msg!("instruction {} dropped after {} steps: no valid frame set for {} ms", run.id, run.steps, self.opts.frame_timeout.as_millis())))
+        } else {
+            None
+        };
+        if let Some((code, m)) = drop {
+            self.drop_running(code, 0, &m);
+            self.gate.reset();
+        }
+    }
+
+    /// On a signal: the counters in the log, the running instruction dropped, SHUTDOWN.
+    fn shut_down(mut self, sig: &str) {
+        let c = &self.c;
+        let m = msg!(
+            "shutting down ({sig}); frames {} received, {} valid, {} idle, {} rejected (size {}, layout {}, sequence {}, stale {}, heading {}), {} gaps; {} actions; instructions {} accepted, {} rejected, {} finished, {} dropped",
+            c.frames_received, c.frames_valid, c.frames_idle, c.rejected(), c.rejected_size, c.rejected_layout, c.rejected_sequence, c.rejected_stale, c.rejected_heading, c.sequence_gaps,
+            c.actions, c.instructions_accepted, c.instructions_rejected, c.instructions_finished, c.instructions_dropped
+        );
+        log(&m);
+        eprintln!("daemon: {}", self.watch);
+        if let Some(run) = self.running.take() {
+            self.c.instructions_dropped += 1;
+            self.send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Cancelled as u32, run.id, 0, self.c, "the daemon is shutting down"));
+        }
+        self.send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::Signal as u32, 0, 0, self.c, m.as_str()));
+    }
 }
 
 /// Sentence `k` (0-based) of the running instruction.
@@ -549,9 +703,9 @@ fn sentence_of(run: &Running, k: usize) -> Option<&str> {
 
 /// The SENTENCE event of the running sentence; `frame_sequence` = the frame set whose action
 /// ended the one before (0 for the first).
-fn send_sentence(send_status: &dyn Fn(StatusMsg), run: &Running, frame_sequence: u64, c: Counters) {
+fn send_sentence(status: &StatusPublisher, run: &Running, frame_sequence: u64, c: Counters) {
     let m = msg!("sentence {} of {}: {}", run.sentence + 1, run.sentences, sentence_of(run, run.sentence).unwrap_or(""));
-    send_status(StatusMsg::new(StatusKind::Sentence, run.sentence as u32 + 1, run.id, frame_sequence, c, m.as_str()));
+    let _ = status.send_copy(StatusMsg::new(StatusKind::Sentence, run.sentence as u32 + 1, run.id, frame_sequence, c, m.as_str()));
 }
 
 fn text_prefix(r: &InstructionRequest) -> &str {
@@ -560,109 +714,6 @@ fn text_prefix(r: &InstructionRequest) -> &str {
         Ok(s) => s,
         Err(e) => std::str::from_utf8(&b[..e.valid_up_to()]).unwrap_or(""),
     }
-}
-
-fn handle_request(
-    r: &InstructionRequest,
-    nav: &mut Navigator,
-    map: &Option<Map>,
-    running: &mut Option<Running>,
-    next_id: &mut u64,
-    c: &mut Counters,
-    send_status: &dyn Fn(StatusMsg),
-    scratch: &mut [i64],
-    mode: &str,
-) -> InstructionResponse {
-    let mut reject = |why: Reject, m: ipc::Msg| {
-        c.instructions_rejected += 1;
-        send_status(StatusMsg::new(StatusKind::InstructionRejected, why as u32, 0, 0, *c, m.as_str()));
-        InstructionResponse::new(0, false, why, m.as_str())
-    };
-    match Op::from_u32(r.op) {
-        Some(Op::State) => {
-            return match running.as_ref() {
-                Some(run) => InstructionResponse::new(run.id, true, Reject::None, msg!("running instruction {}: {} steps, sentence {} of {}", run.id, run.steps, run.sentence + 1, run.sentences).as_str()),
-                None => InstructionResponse::new(0, true, Reject::None, msg!("idle, ready for an instruction; mode: {mode}").as_str()),
-            };
-        }
-        Some(Op::Cancel) => {
-            return match running.take() {
-                Some(run) => {
-                    c.instructions_dropped += 1;
-                    let m = msg!("instruction {} cancelled after {} steps", run.id, run.steps);
-                    send_status(StatusMsg::new(StatusKind::Dropped, DropReason::Cancelled as u32, run.id, 0, *c, m.as_str()));
-                    InstructionResponse::new(run.id, true, Reject::None, m.as_str())
-                }
-                None => reject(Reject::NotRunning, msg!("nothing to cancel: no instruction is running")),
-            };
-        }
-        Some(Op::Start) => {}
-        None => return reject(Reject::BadOp, msg!("unknown op {} (1 = start, 2 = cancel, 3 = state)", r.op)),
-    }
-    if let Some(run) = running.as_ref() {
-        return reject(Reject::Busy, msg!("instruction {} is running (step {}); instructions are not queued: cancel it or wait until it finishes", run.id, run.steps));
-    }
-    if r.text_len as usize > MAX_TEXT {
-        return reject(Reject::TooLong, msg!("text_len {} exceeds the {MAX_TEXT}-byte text field", r.text_len));
-    }
-    let text = match std::str::from_utf8(&r.text[..r.text_len as usize]) {
-        Ok(t) => t,
-        Err(e) => return reject(Reject::NotUtf8, msg!("the text is not UTF-8 (invalid byte at {})", e.valid_up_to())),
-    };
-    let heading = u16::try_from(r.start_heading).ok().and_then(|d| Heading::from_degrees(d).ok());
-    let start = match (map, r.has_start == 1) {
-        (Some(m), true) => {
-            let Some(h) = heading.filter(|_| m.node_at(r.start_x, r.start_y).is_some()) else {
-                return reject(Reject::BadStart, msg!("start ({}, {}, {}) is not a node and heading of map {}", r.start_x, r.start_y, r.start_heading, m.name));
-            };
-            Pose::new(r.start_x, r.start_y, h)
-        }
-        (Some(m), false) => return reject(Reject::BadStart, msg!("the daemon knows map {}: the request needs a start pose (has_start = 1)", m.name)),
-        (None, true) => {
-            let Some(h) = heading else {
-                return reject(Reject::BadStart, msg!("start heading {} is not 0, 90, 180 or 270", r.start_heading));
-            };
-            Pose::new(r.start_x, r.start_y, h)
-        }
-        (None, false) => Pose::new(0, 0, Heading::North),
-    };
-    // A paragraph: every sentence must be readable before the first one runs.
-    if let Some(i) = text.bytes().position(|b| b.is_ascii_control() && !b.is_ascii_whitespace()) {
-        return reject(Reject::ControlCharacter, msg!("{}", TokenError::Control(i)));
-    }
-    let n = sentences(text).count();
-    if n == 0 {
-        return reject(Reject::Empty, msg!("the instruction is empty: no sentence has words (sentences end at . ! ?; a bare position label such as \"this is 4\" is not a sentence)"));
-    }
-    for (k, s) in sentences(text).enumerate() {
-        if let Err(e) = nav.model.vocab.encode_into(s, scratch) {
-            let why = if matches!(e, TokenError::TooLong { .. }) { Reject::TooLong } else { Reject::Error };
-            // The sentence's first 40 characters name it (no allocation: a slice).
-            let head = &s[..s.char_indices().nth(40).map_or(s.len(), |(i, _)| i)];
-            return reject(why, msg!("sentence {} of {n} ({head:?}...): {e}", k + 1));
-        }
-    }
-    let first = sentences(text).next().unwrap_or(text);
-    if let Err(e) = nav.begin(first, start) {
-        let (why, m) = match e.downcast_ref::<TokenError>() {
-            Some(TokenError::Empty) => (Reject::Empty, msg!("{e}")),
-            Some(TokenError::TooLong { .. }) => (Reject::TooLong, msg!("{e}")),
-            Some(TokenError::Control(_)) => (Reject::ControlCharacter, msg!("{e}")),
-            None => (Reject::Error, msg!("{e:#}")),
-        };
-        return reject(why, m);
-    }
-    let id = *next_id;
-    *next_id += 1;
-    c.instructions_accepted += 1;
-    let accepted = StatusMsg::new(StatusKind::Accepted, 0, id, 0, *c, text);
-    let mut buf = [0u8; MAX_TEXT];
-    buf[..text.len()].copy_from_slice(text.as_bytes());
-    let run = Running { id, text: buf, text_len: text.len(), sentence: 0, sentences: n, not_before_ns: accepted.timestamp_ns, last_valid: Instant::now(), steps: 0 };
-    send_status(accepted);
-    send_sentence(send_status, &run, 0, *c);
-    *running = Some(run);
-    InstructionResponse::new(id, true, Reject::None, "accepted")
 }
 
 /// Loads the map named `name` (for `--map`).
