@@ -9,6 +9,10 @@
 //! backbone, head, decoder (the tract calls), decoder + beam (everything of the step that is not
 //! frames, preprocessing, backbone or head: decoder calls, atlas look-ups, beam bookkeeping),
 //! total.
+//!
+//! `--ort` (feature `ort`) runs the same loop, navigator, beam and episodes a second time with
+//! the graphs on onnxruntime's C API (`native.rs`), and puts the two side by side with the
+//! episodes whose actions differ.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -20,7 +24,8 @@ use crate::atlas::{Atlas, LiveWithAtlas};
 use crate::beam::World;
 use crate::dataset::split_episodes;
 use crate::drive::DriveReport;
-use crate::model::{Kind, Model};
+use crate::model::{Engine, Kind, Model};
+use crate::observe::Blind;
 use crate::navigator::Navigator;
 use crate::pose::{Heading, Pose};
 use crate::probe::percentile;
@@ -46,6 +51,10 @@ pub struct BenchOptions {
     pub view_reuse: bool,
     /// Time preprocessing + backbone alone on frame sets of distinct poses.
     pub backbone_only: bool,
+    /// Also run the same loop on onnxruntime (the native peer; needs the `ort` feature).
+    pub ort: bool,
+    /// The onnxruntime library (default: `$ORT_DYLIB_PATH`, else the pinned wheel in `.venv`).
+    pub ort_lib: Option<PathBuf>,
 }
 
 impl BenchOptions {
@@ -62,6 +71,8 @@ impl BenchOptions {
             threads: 1,
             view_reuse: true,
             backbone_only: false,
+            ort: false,
+            ort_lib: None,
         }
     }
 }
@@ -164,6 +175,9 @@ pub struct BenchReport {
     pub machine: Machine,
     /// The committed action sequence of every episode run (names), to compare engines.
     pub actions: Vec<Vec<&'static str>>,
+    /// The same run on onnxruntime (`--ort`), after this one, in the same process.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub native: Option<Box<Peer>>,
 }
 
 /// The model to bench when none is named: models/vg-jelly, else the first vg model.
@@ -230,6 +244,44 @@ fn model_info(model: &Model) -> (String, String) {
     (s("arch"), s("weights"))
 }
 
+/// The engine of the native peer (`--ort`): onnxruntime loaded from `--ort-lib`,
+/// `ORT_DYLIB_PATH` or the pinned wheel in `.venv`.
+#[cfg(feature = "ort")]
+fn native_engine(opts: &BenchOptions) -> Result<Engine> {
+    let lib = crate::native::lib_path(opts.ort_lib.as_deref());
+    Ok(Engine::Ort(crate::native::Ort::load(&lib, opts.threads)?))
+}
+
+#[cfg(not(feature = "ort"))]
+fn native_engine(_: &BenchOptions) -> Result<Engine> {
+    bail!("this runtime was built without the `ort` feature, so it has no onnxruntime peer: cargo build --release --features ort")
+}
+
+/// What both engines of a run share: the model's manifest, the beam, the map, its test half and
+/// its rendered frames.
+struct Setup<'a> {
+    dir: PathBuf,
+    manifest: crate::model::Manifest,
+    beam: usize,
+    heldout: &'static str,
+    map: &'a crate::sail::Map,
+    episodes: Vec<crate::world::Episode>,
+    /// None for a language-only model, which never looks.
+    frames: Option<Frames>,
+}
+
+/// The native peer's run beside the runtime's: its report and whether it took the same actions.
+#[derive(Clone, Debug, Serialize)]
+pub struct Peer {
+    #[serde(flatten)]
+    pub report: BenchReport,
+    /// Episodes both engines ran to the end (the last one of a run is cut at --steps).
+    pub episodes_compared: usize,
+    /// Of those, the ones whose committed actions differ from the runtime's, by index into
+    /// `actions` (a float near-tie between two actions can flip one).
+    pub episodes_differ: Vec<usize>,
+}
+
 pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     if opts.steps == 0 {
         bail!("--steps must be at least 1");
@@ -238,23 +290,41 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
         Some(m) => m.clone(),
         None => default_model(&opts.models_dir)?,
     };
+    // The peer's library first: a missing one fails before minutes of the runtime's run.
+    let native = if opts.ort { Some(native_engine(opts)?) } else { None };
     crate::model::set_threads(opts.threads);
     let manifest = crate::model::Manifest::load(&dir)?;
-    if manifest.kind != Kind::Vg {
-        bail!("{}: a language-only model has no frames to bench (use a vg-* model)", dir.display());
+    if manifest.kind != Kind::Vg && opts.backbone_only {
+        bail!("{}: a language-only model has no backbone to bench (use a vg-* model)", dir.display());
     }
     let beam = manifest.beam(opts.beam, true);
     // A bench model exported with random weights holds out no map: any test half will do.
     let heldout = if manifest.heldout.is_none() && opts.heldout.is_none() { "jelly" } else { manifest.fold(opts.heldout.as_deref())? };
-    let map = sail.map(&heldout)?;
-    let mut nav = Navigator::new(Model::load(&dir, beam)?)?;
+    let map = sail.map(heldout)?;
+    let episodes = split_episodes(sail, heldout, Split::Test)?;
+    let frames = manifest.image.as_ref().filter(|_| manifest.kind == Kind::Vg).map(|img| Frames::render(map, img.width as u32));
+    let setup = Setup { dir, manifest, beam, heldout, map, episodes, frames };
+    let mut report = measure(&setup, &Engine::Tract, opts)?;
+    if let Some(engine) = native {
+        let peer = measure(&setup, &engine, opts)?;
+        // Episodes run in the same order on both; only the last of each run may be cut short.
+        let complete = report.actions.len().min(peer.actions.len()).saturating_sub(1);
+        let differ = (0..complete).filter(|&i| report.actions[i] != peer.actions[i]).collect();
+        report.native = Some(Box::new(Peer { report: peer, episodes_compared: complete, episodes_differ: differ }));
+    }
+    Ok(report)
+}
+
+/// The robot's step loop (or the backbone alone) on one engine: the model loaded on it, then
+/// `opts.warmup + opts.steps` steps over the test half's episodes in file order.
+fn measure(setup: &Setup, engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
+    let (dir, beam, heldout, map) = (setup.dir.as_path(), setup.beam, setup.heldout, setup.map);
+    let mut nav = Navigator::new(Model::load_on(dir, setup.manifest.clone(), beam, engine)?)?;
     nav.set_view_reuse(opts.view_reuse && !opts.backbone_only);
-    let img = nav.model.image().context("vg model without image spec")?.clone();
-    let size = img.width as u32;
+    let img = nav.model.image().cloned();
     let (arch, weights) = model_info(&nav.model);
-    let episodes = split_episodes(sail, &heldout, Split::Test)?;
-    let frames = Frames::render(map, size);
-    let mut live = vec![0u8; 4 * frames.n];
+    let bytes = setup.frames.as_ref().map_or(0, |f| 4 * f.n);
+    let mut live = vec![0u8; bytes];
     let total_steps = opts.warmup + opts.steps;
 
     let mut samples: [Vec<Duration>; 7] = Default::default();
@@ -268,6 +338,7 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     let counted = crate::probe::allocs() != (0, 0);
 
     if opts.backbone_only {
+        let frames = setup.frames.as_ref().context("a language-only model has no frames")?;
         let f4 = 4 * nav.model.feature_width();
         let mut out = vec![0.0f32; f4];
         // Distinct poses in a cycle: every call sees new frames.
@@ -290,20 +361,26 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
             }
         }
     } else {
-        let mut atlas = if beam > 1 { Some(Atlas::build(&mut nav.model, map)?) } else { None };
+        // Each engine imagines other poses through its own backbone, as it would on the robot.
+        let mut atlas = if beam > 1 && setup.frames.is_some() { Some(Atlas::build(&mut nav.model, map)?) } else { None };
         let world = World::Known(map);
         let mut done = 0usize;
-        'episodes: for ep in episodes.iter().cycle() {
+        'episodes: for ep in setup.episodes.iter().cycle() {
             nav.begin(&ep.text, ep.start).with_context(|| format!("episode {} ({})", ep.id, ep.map))?;
             let mut taken: Vec<&'static str> = Vec::with_capacity(32);
             while !nav.stopped() {
                 let pose = nav.pose();
                 let a0 = crate::probe::allocs();
                 let t0 = Instant::now();
-                frames.receive(pose, &mut live)?;
-                let t_recv = t0.elapsed();
-                let mut robot = LiveWithAtlas { pose, frames: &live, atlas: atlas.as_mut() };
-                let action = nav.step(world, &mut robot)?;
+                let (action, t_recv) = match &setup.frames {
+                    Some(frames) => {
+                        frames.receive(pose, &mut live)?;
+                        let t_recv = t0.elapsed();
+                        let mut robot = LiveWithAtlas { pose, frames: &live, atlas: atlas.as_mut() };
+                        (nav.step(world, &mut robot)?, t_recv)
+                    }
+                    None => (nav.step(world, &mut Blind)?, Duration::ZERO),
+                };
                 let wall = t0.elapsed();
                 let a1 = crate::probe::allocs();
                 taken.push(action.name());
@@ -344,16 +421,18 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     };
     Ok(BenchReport {
         schema: SCHEMA,
-        engine: format!("tract {} (sailnav runtime)", env!("TRACT_VERSION")),
+        engine: engine.name(),
         threads: opts.threads,
         model: nav.model.manifest.name.clone(),
         model_dir: dir.display().to_string(),
         backbone: arch,
         backbone_weights: weights,
-        image: [img.height, img.width],
+        image: img.as_ref().map_or([0, 0], |i| [i.height, i.width]),
         mode: if opts.backbone_only { "backbone-only" } else { "step" }.to_string(),
         observation: if opts.backbone_only {
             "4 live frames per call".to_string()
+        } else if setup.frames.is_none() {
+            format!("no frames (language only), receding-horizon beam {beam} over the known map")
         } else if beam > 1 {
             format!("live frames at the robot's pose, atlas elsewhere (receding-horizon beam {beam})")
         } else {
@@ -377,6 +456,7 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
         peak_rss_mib: peak_rss_mib(),
         machine: machine(),
         actions,
+        native: None,
     })
 }
 
@@ -409,8 +489,43 @@ impl std::fmt::Display for BenchReport {
         } else {
             writeln!(f, "heap allocations: not counted (no counting allocator installed)")?;
         }
-        writeln!(f, "peak RSS {:.1} MiB; {} ({} cores)", r.peak_rss_mib, r.machine.cpu, r.machine.cores)
+        writeln!(f, "peak RSS {:.1} MiB; {} ({} cores)", r.peak_rss_mib, r.machine.cpu, r.machine.cores)?;
+        if let Some(p) = &r.native {
+            side_by_side(f, r, p)?;
+        }
+        Ok(())
     }
+}
+
+/// The runtime beside its native peer, stage by stage, p50 / p99 (the columns of
+/// `export.bench --compare`).
+fn side_by_side(f: &mut std::fmt::Formatter<'_>, rt: &BenchReport, peer: &Peer) -> std::fmt::Result {
+    let ort = &peer.report;
+    writeln!(f, "native peer, same process, run after the runtime: {}", ort.engine)?;
+    writeln!(f, "{:<14} {:>20} {:>20} {:>11}", "stage", "tract p50/p99 ms", "ort p50/p99 ms", "tract/ort")?;
+    let (a, b) = (&rt.stages, &ort.stages);
+    let pairs = [
+        (&a.frame_receive, &b.frame_receive),
+        (&a.preprocess, &b.preprocess),
+        (&a.backbone, &b.backbone),
+        (&a.head, &b.head),
+        (&a.decoder, &b.decoder),
+        (&a.decoder_beam, &b.decoder_beam),
+        (&a.total, &b.total),
+    ];
+    let ratio = |x: f64, y: f64| if y > 0.0 { format!("{:.2}", x / y) } else { "-".to_string() };
+    for (name, (x, y)) in STAGES.iter().zip(pairs) {
+        writeln!(f, "{name:<14} {:>9.3}/{:<10.3} {:>9.3}/{:<10.3} {:>11}", x.p50_ms, x.p99_ms, y.p50_ms, y.p99_ms, ratio(x.p50_ms, y.p50_ms))?;
+    }
+    writeln!(f, "{:<14} {:>20.1} {:>20.1} {:>11}", "steps/s", rt.steps_per_s, ort.steps_per_s, ratio(rt.steps_per_s, ort.steps_per_s))?;
+    writeln!(
+        f,
+        "{:<14} {:>20.2} {:>20.2}   (per step; head {:.1} / {:.1} rows, decoder {:.1} / {:.1} rows)",
+        "backbone runs", rt.backbone_runs_per_step, ort.backbone_runs_per_step, rt.head_rows_per_step, ort.head_rows_per_step, rt.decoder_rows_per_step, ort.decoder_rows_per_step
+    )?;
+    let d = &peer.episodes_differ;
+    writeln!(f, "episodes with the runtime's actions on onnxruntime: {} of {} ({} differ{})", peer.episodes_compared - d.len(), peer.episodes_compared, d.len(), if d.is_empty() { String::new() } else { format!(": {d:?}") })?;
+    writeln!(f, "(peak RSS is the process's, both engines loaded: {:.1} MiB)", ort.peak_rss_mib)
 }
 
 /// `bench --latency --ipc`: the robot's loop across processes, as `runtime drive` runs it: `sim`

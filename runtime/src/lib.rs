@@ -10,6 +10,8 @@ pub mod world;
 pub mod dataset;
 pub mod tokenizer;
 pub mod model;
+#[cfg(feature = "ort")]
+pub mod native;
 pub mod beam;
 pub mod observe;
 pub(crate) mod math;

@@ -181,30 +181,68 @@ pub fn sha256_file(path: &Path) -> Result<String> {
     Ok(digest.iter().map(|b| format!("{b:02x}")).collect())
 }
 
-/// One tract plan with its input tensors allocated once. Inputs are shared with tract as
-/// `Arc`s so a step clones a pointer, never a buffer; they become writable again once the
-/// previous turn's values are released.
+/// What runs one graph: tract's plan in the runtime (`TractPlan`); with the `ort` feature, an
+/// onnxruntime session for the bench's native peer (`native::OrtPlan`). Inputs and outputs are
+/// buffers the plan allocates once and the caller writes and reads in place, so the navigator's
+/// step loop is the same on either engine.
+pub trait Plan: Send {
+    /// The writable buffer of input `ix`.
+    fn input_f32(&mut self, ix: usize) -> Result<&mut [f32]>;
+    fn input_i64(&mut self, ix: usize) -> Result<&mut [i64]>;
+    /// Runs the graph on the current inputs. Outputs stay readable until an input is written.
+    fn run(&mut self) -> Result<()>;
+    fn output_f32(&self, ix: usize) -> Result<&[f32]>;
+}
+
+/// Which engine runs a model's graphs.
+#[derive(Clone)]
+pub enum Engine {
+    /// The runtime's: tract, every graph planned with concrete shapes.
+    Tract,
+    /// onnxruntime through its C API (`bench --latency --ort`).
+    #[cfg(feature = "ort")]
+    Ort(crate::native::Ort),
+}
+
+impl Engine {
+    /// The engine as a report names it.
+    pub fn name(&self) -> String {
+        match self {
+            Engine::Tract => format!("tract {} (sailnav runtime)", env!("TRACT_VERSION")),
+            #[cfg(feature = "ort")]
+            Engine::Ort(o) => o.name(),
+        }
+    }
+}
+
+/// One graph of a model: its names and shapes as the manifest says, and the plan that runs it.
 pub struct Graph {
     pub name: String,
     pub file: PathBuf,
-    state: TypedSimpleState,
-    inputs: Vec<Arc<Tensor>>,
+    plan: Box<dyn Plan>,
     input_names: Vec<String>,
+    input_shapes: Vec<Vec<usize>>,
     output_names: Vec<String>,
-    ran: bool,
+}
+
+/// A graph input or output as the manifest declares it, with B resolved to the plan's rows.
+pub struct Io {
+    pub name: String,
+    pub dtype: DatumType,
+    pub shape: Vec<usize>,
 }
 
 impl Graph {
     /// Loads `spec.file`, checks its inputs and outputs (names, order, dtypes, shapes with B =
-    /// `batch`) against the manifest, and plans it.
-    fn load(dir: &Path, manifest_path: &Path, name: &str, spec: &GraphSpec, batch: usize) -> Result<Graph> {
+    /// `batch`) against the manifest with tract, and plans it on `engine`.
+    fn load(dir: &Path, manifest_path: &Path, name: &str, spec: &GraphSpec, batch: usize, engine: &Engine) -> Result<Graph> {
         let file = dir.join(&spec.file);
         let field = |rest: &str| format!("graphs.{name}.{rest}");
-        let parse_specs = |which: &str, map: &serde_json::Map<String, serde_json::Value>| -> Result<Vec<(String, DatumType, Vec<usize>)>> {
+        let parse_specs = |which: &str, map: &serde_json::Map<String, serde_json::Value>| -> Result<Vec<Io>> {
             map.iter()
                 .map(|(k, v)| {
                     let t: TensorSpec = serde_json::from_value(v.clone()).map_err(|e| bad(manifest_path, &field(&format!("{which}.{k}")), e))?;
-                    let dt = match t.dtype.as_str() {
+                    let dtype = match t.dtype.as_str() {
                         "float32" => f32::datum_type(),
                         "int64" => i64::datum_type(),
                         other => return Err(bad(manifest_path, &field(&format!("{which}.{k}.dtype")), format!("{other:?} is not float32 or int64"))),
@@ -218,7 +256,7 @@ impl Graph {
                             Dim::Symbol(s) => Err(bad(manifest_path, &field(&format!("{which}.{k}.shape")), format!("unknown axis {s:?} (only \"B\")"))),
                         })
                         .collect::<Result<Vec<_>>>()?;
-                    Ok((k.clone(), dt, shape))
+                    Ok(Io { name: k.clone(), dtype, shape })
                 })
                 .collect()
         };
@@ -229,50 +267,46 @@ impl Graph {
             .model_for_path(&file)
             .map_err(|e| anyhow::anyhow!("cannot load {} as ONNX: {e}", file.display()))?;
         let names: Vec<String> = model.input_outlets()?.iter().map(|o| model.node(o.node).name.clone()).collect();
-        let want: Vec<&String> = ins.iter().map(|i| &i.0).collect();
+        let want: Vec<&String> = ins.iter().map(|i| &i.name).collect();
         if names.iter().collect::<Vec<_>>() != want {
             return Err(bad(manifest_path, &field("inputs"), format!("{want:?}, but {} has inputs {names:?}", file.display())));
         }
         let out_names: Vec<String> =
             model.output_outlets()?.iter().map(|o| model.outlet_label(*o).map(str::to_string).unwrap_or_else(|| model.node(o.node).name.clone())).collect();
-        let want: Vec<&String> = outs.iter().map(|o| &o.0).collect();
+        let want: Vec<&String> = outs.iter().map(|o| &o.name).collect();
         if out_names.iter().collect::<Vec<_>>() != want {
             return Err(bad(manifest_path, &field("outputs"), format!("{want:?}, but {} has outputs {out_names:?}", file.display())));
         }
-        for (i, (_, dt, shape)) in ins.iter().enumerate() {
-            model.set_input_fact(i, InferenceFact::dt_shape(*dt, shape.as_slice()))?;
+        for (i, io) in ins.iter().enumerate() {
+            model.set_input_fact(i, InferenceFact::dt_shape(io.dtype, io.shape.as_slice()))?;
         }
         let typed = model
             .into_optimized()
             .map_err(|e| anyhow::anyhow!("{}: tract cannot plan it with the manifest's input shapes ({}): {e}", file.display(), field("inputs")))?;
-        for (i, (oname, dt, shape)) in outs.iter().enumerate() {
+        for (i, io) in outs.iter().enumerate() {
             let fact = typed.output_fact(i)?;
             let got = fact.shape.as_concrete().map(|s| s.to_vec());
-            if fact.datum_type != *dt || got.as_deref() != Some(shape.as_slice()) {
+            if fact.datum_type != io.dtype || got.as_deref() != Some(io.shape.as_slice()) {
                 return Err(bad(
                     manifest_path,
-                    &field(&format!("outputs.{oname}")),
-                    format!("{dt:?} {shape:?}, but {} computes {:?} {:?}", file.display(), fact.datum_type, fact.shape),
+                    &field(&format!("outputs.{}", io.name)),
+                    format!("{:?} {:?}, but {} computes {:?} {:?}", io.dtype, io.shape, file.display(), fact.datum_type, fact.shape),
                 ));
             }
         }
-        let plan = typed.into_runnable()?;
-        let state = TypedSimpleState::new(&plan)?;
-        let inputs = ins
-            .iter()
-            .map(|(_, dt, shape)| {
-                let t = if *dt == i64::datum_type() { Tensor::zero::<i64>(shape)? } else { Tensor::zero::<f32>(shape)? };
-                Ok(Arc::new(t))
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let plan: Box<dyn Plan> = match engine {
+            Engine::Tract => Box::new(TractPlan::new(typed, &file, &ins)?),
+            // The graph was checked above; onnxruntime plans it from the file on its own.
+            #[cfg(feature = "ort")]
+            Engine::Ort(o) => Box::new(o.plan(&file, &ins, &outs, batch)?),
+        };
         Ok(Graph {
             name: name.to_string(),
             file,
-            state,
-            inputs,
-            input_names: ins.into_iter().map(|i| i.0).collect(),
-            output_names: outs.into_iter().map(|o| o.0).collect(),
-            ran: false,
+            plan,
+            input_names: ins.iter().map(|i| i.name.clone()).collect(),
+            input_shapes: ins.into_iter().map(|i| i.shape).collect(),
+            output_names: outs.into_iter().map(|o| o.name).collect(),
         })
     }
 
@@ -284,6 +318,49 @@ impl Graph {
         self.output_names.iter().position(|n| n == name).with_context(|| format!("{}: no output {name:?}", self.file.display()))
     }
 
+    /// The writable buffer of input `ix`.
+    pub fn input_f32(&mut self, ix: usize) -> Result<&mut [f32]> {
+        self.plan.input_f32(ix)
+    }
+
+    pub fn input_i64(&mut self, ix: usize) -> Result<&mut [i64]> {
+        self.plan.input_i64(ix)
+    }
+
+    /// Runs the plan on the current inputs. Outputs stay readable until an input is written.
+    pub fn run(&mut self) -> Result<()> {
+        self.plan.run()
+    }
+
+    pub fn output_f32(&self, ix: usize) -> Result<&[f32]> {
+        self.plan.output_f32(ix)
+    }
+}
+
+/// One tract plan with its input tensors allocated once. Inputs are shared with tract as
+/// `Arc`s so a step clones a pointer, never a buffer; they become writable again once the
+/// previous turn's values are released.
+struct TractPlan {
+    file: PathBuf,
+    state: TypedSimpleState,
+    inputs: Vec<Arc<Tensor>>,
+    ran: bool,
+}
+
+impl TractPlan {
+    fn new(typed: TypedModel, file: &Path, ins: &[Io]) -> Result<TractPlan> {
+        let plan = typed.into_runnable()?;
+        let state = TypedSimpleState::new(&plan)?;
+        let inputs = ins
+            .iter()
+            .map(|io| {
+                let t = if io.dtype == i64::datum_type() { Tensor::zero::<i64>(&io.shape)? } else { Tensor::zero::<f32>(&io.shape)? };
+                Ok(Arc::new(t))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(TractPlan { file: file.to_path_buf(), state, inputs, ran: false })
+    }
+
     fn release(&mut self) {
         if self.ran {
             // Drops tract's references to the last turn's values, inputs included.
@@ -291,22 +368,22 @@ impl Graph {
             self.ran = false;
         }
     }
+}
 
-    /// The writable buffer of input `ix`.
-    pub fn input_f32(&mut self, ix: usize) -> Result<&mut [f32]> {
+impl Plan for TractPlan {
+    fn input_f32(&mut self, ix: usize) -> Result<&mut [f32]> {
         self.release();
         let t = Arc::get_mut(&mut self.inputs[ix]).context("graph input still shared with tract")?;
         t.to_plain_array_view_mut::<f32>()?.into_slice().context("graph input is not contiguous")
     }
 
-    pub fn input_i64(&mut self, ix: usize) -> Result<&mut [i64]> {
+    fn input_i64(&mut self, ix: usize) -> Result<&mut [i64]> {
         self.release();
         let t = Arc::get_mut(&mut self.inputs[ix]).context("graph input still shared with tract")?;
         t.to_plain_array_view_mut::<i64>()?.into_slice().context("graph input is not contiguous")
     }
 
-    /// Runs the plan on the current inputs. Outputs stay readable until an input is written.
-    pub fn run(&mut self) -> Result<()> {
+    fn run(&mut self) -> Result<()> {
         self.release();
         for (ix, t) in self.inputs.iter().enumerate() {
             self.state.set_input(ix, TValue::from_const(t.clone()))?;
@@ -315,7 +392,7 @@ impl Graph {
         self.state.exec().with_context(|| format!("running {}", self.file.display()))
     }
 
-    pub fn output_f32(&self, ix: usize) -> Result<&[f32]> {
+    fn output_f32(&self, ix: usize) -> Result<&[f32]> {
         ensure!(self.ran, "{}: output read before run", self.file.display());
         Ok(self.state.output(ix)?.try_as_plain_ram()?.as_slice::<f32>()?)
     }
@@ -369,6 +446,11 @@ impl Model {
 
     /// `load` with the manifest the caller already read (and resolved the run's beam from).
     pub fn load_with(dir: &Path, manifest: Manifest, beam: usize) -> Result<Model> {
+        Model::load_on(dir, manifest, beam, &Engine::Tract)
+    }
+
+    /// `load_with` on another engine than tract (the bench's native peer).
+    pub fn load_on(dir: &Path, manifest: Manifest, beam: usize, engine: &Engine) -> Result<Model> {
         ensure!(beam >= 1 && beam <= crate::beam::MAX_BEAM, "beam width {beam} is outside 1..={}", crate::beam::MAX_BEAM);
         let mpath = dir.join("manifest.json");
         for (file, want) in &manifest.files {
@@ -383,7 +465,7 @@ impl Model {
         }
         let graph = |name: &str, rows: usize| -> Result<Option<Graph>> {
             match manifest.graphs.get(name) {
-                Some(spec) => Ok(Some(Graph::load(dir, &mpath, name, spec, rows)?)),
+                Some(spec) => Ok(Some(Graph::load(dir, &mpath, name, spec, rows, engine)?)),
                 None => Ok(None),
             }
         };
@@ -419,12 +501,12 @@ impl Model {
             need(&self.heads[0], &["u", "v"])?;
         }
         need(&self.decoders[0], &dec)?;
-        let tokens = self.encoder.inputs[0].shape();
+        let tokens = self.encoder.input_shapes[0].as_slice();
         if tokens != [1, m.max_tokens] {
             bail!(bad(mpath, "graphs.encoder.inputs.tokens", format!("shape {tokens:?}, expected [1, max_tokens = {}]", m.max_tokens)));
         }
         if let (Some(bb), Some(img)) = (&self.backbone, &m.image) {
-            let s = bb.inputs[0].shape();
+            let s = bb.input_shapes[0].as_slice();
             if s != [4, 3, img.height, img.width] {
                 bail!(bad(mpath, "graphs.backbone.inputs.images", format!("shape {s:?}, but image is {}x{} (expected [4, 3, H, W])", img.height, img.width)));
             }

@@ -244,7 +244,8 @@ pub enum Job {
         #[arg(long, default_value = sailnav::ipc::DEFAULT_ROBOT)]
         robot: String,
     },
-    /// Per-step latency by stage, allocations and peak RSS on real episodes, as on the robot.
+    /// Per-step latency by stage, allocations and peak RSS on real episodes, as on the robot
+    /// (with --ort, beside onnxruntime).
     Bench {
         /// The robot's step loop (live frames + atlas with a beam): the default mode, named.
         #[arg(long, conflicts_with = "backbone_only")]
@@ -274,6 +275,14 @@ pub enum Job {
         /// Measure through the daemon with the simulated camera in another process.
         #[arg(long)]
         ipc: bool,
+        /// Also run the same loop on onnxruntime's C API (the native peer, side by side); needs
+        /// a build with `--features ort`.
+        #[arg(long, conflicts_with = "ipc")]
+        ort: bool,
+        /// The libonnxruntime.so of --ort (default: $ORT_DYLIB_PATH, else the pinned wheel's in
+        /// .venv/lib/python3.11/site-packages/onnxruntime/capi/).
+        #[arg(long, requires = "ort")]
+        ort_lib: Option<PathBuf>,
         #[arg(long)]
         json: Option<PathBuf>,
     },

@@ -57,11 +57,11 @@ fn run(cli: Cli) -> Result<()> {
     let split = |s: &str| Split::parse(s).with_context(|| format!("unknown split {s:?}: use train, dev or test"));
     let perturbation = |p: Option<String>, seed| p.map(|p| Perturbation::from_arg(&p).map(|k| Perturb::new(k, seed))).transpose();
     match cli.job {
-        Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, ipc, json } => {
+        Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, ipc, ort, ort_lib, json } => {
             let mut o = bench::BenchOptions::new();
             (o.model, o.beam, o.steps, o.warmup, o.heldout) = (model, beam, steps, warmup, heldout);
             o.threads = threads.unwrap_or(o.threads);
-            (o.view_reuse, o.backbone_only) = (!no_view_reuse, backbone_only);
+            (o.view_reuse, o.backbone_only, o.ort, o.ort_lib) = (!no_view_reuse, backbone_only, ort, ort_lib);
             match ipc {
                 true => report(&bench::bench_ipc(&dir, &o)?, json.as_deref())?,
                 false => report(&bench::bench_latency(&Sail::load(&dir)?, &o)?, json.as_deref())?,
