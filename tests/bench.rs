@@ -24,8 +24,11 @@ fn first_vg_model() -> PathBuf {
 }
 
 fn bench(args: &[&str]) -> Value {
-    let out = std::env::temp_dir().join(format!("sailnav-bench-{}-{}.json", std::process::id(), args.len()));
-    let model = first_vg_model();
+    bench_model(&first_vg_model(), args)
+}
+
+fn bench_model(model: &Path, args: &[&str]) -> Value {
+    let out = std::env::temp_dir().join(format!("sailnav-bench-{}-{}-{}.json", std::process::id(), args.len(), model.file_name().unwrap().to_string_lossy()));
     let st = Command::new(env!("CARGO_BIN_EXE_runtime"))
         .current_dir(root())
         .args(["bench", "--model", model.to_str().unwrap(), "--steps", "30", "--warmup", "3", "--json", out.to_str().unwrap()])
@@ -98,6 +101,17 @@ fn bench_latency_json_has_every_field_and_sane_numbers() {
     assert_eq!(num(&v, "allocations.own_per_step_max"), 0.0, "the runtime's own code allocated in the step loop");
     let acts = v["actions"].as_array().unwrap();
     assert_eq!(acts.iter().map(|a| a.as_array().unwrap().len()).sum::<usize>(), 33, "warm-up + measured steps");
+}
+
+#[test]
+fn bench_latency_runs_a_language_only_model() {
+    // No frames: the beam over the known map, decoder only.
+    let v = bench_model(&root().join("models/lo-jelly"), &["--latency"]);
+    check_common(&v, &["decoder", "decoder_beam", "total"]);
+    assert_eq!(num(&v, "backbone_runs_per_step"), 0.0);
+    assert_eq!(num(&v, "head_rows_per_step"), 0.0);
+    assert!(num(&v, "decoder_rows_per_step") >= num(&v, "rounds_per_step"));
+    assert_eq!(num(&v, "allocations.own_per_step_max"), 0.0, "the runtime's own code allocated in the step loop");
 }
 
 #[test]

@@ -464,10 +464,14 @@ impl std::fmt::Display for BenchReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let r = self;
         let random = if r.backbone_weights.starts_with("random") { ", random weights" } else { "" };
+        let perception = match r.image {
+            [0, 0] => String::new(),
+            [h, w] => format!(" ({} backbone{random}, {h}x{w})", r.backbone),
+        };
         writeln!(
             f,
-            "bench {} ({} backbone{random}, {}x{}), {} on {} {} ({} episodes), {} steps after {} warm-up, {} thread(s), {}",
-            r.model, r.backbone, r.image[0], r.image[1], r.observation, r.heldout, r.split, r.episodes, r.steps, r.warmup_steps, r.threads, r.engine
+            "bench {}{perception}, {} on {} {} ({} episodes), {} steps after {} warm-up, {} thread(s), {}",
+            r.model, r.observation, r.heldout, r.split, r.episodes, r.steps, r.warmup_steps, r.threads, r.engine
         )?;
         writeln!(f, "{:<14} {:>9} {:>9} {:>9} {:>9} {:>9}", "stage (ms)", "p50", "p90", "p99", "max", "mean")?;
         let st = &r.stages;
