@@ -2,7 +2,7 @@
 //! by `python -m export.fixtures` from the committed models). Per-step log-probs within 1e-4,
 //! identical greedy and beam action sequences, backbone features within 1e-4.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use sailnav::atlas::Atlas;
 use sailnav::beam::World;
@@ -11,43 +11,12 @@ use sailnav::model::{Kind, Model};
 use sailnav::navigator::Navigator;
 use sailnav::observe::{read_png, Observer};
 use sailnav::sail::{sail_dir, Sail, MAP_NAMES};
-use sailnav::pose::Pose;
-use sailnav::world::Action;
 use serde::Deserialize;
 
+mod common;
+use common::{root, Episodes};
+
 const TOL: f32 = 1e-4;
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-#[derive(Deserialize)]
-struct Decode {
-    actions: Vec<Action>,
-    #[serde(rename = "final")]
-    final_pose: Pose,
-    score: f64,
-}
-
-#[derive(Deserialize)]
-struct Episode {
-    id: String,
-    map: String,
-    text: String,
-    tokens: Vec<i64>,
-    start: Pose,
-    gold: Vec<Action>,
-    teacher_log_probs: Vec<[f32; 4]>,
-    greedy: Decode,
-    beam: Decode,
-}
-
-#[derive(Deserialize)]
-struct Episodes {
-    model: String,
-    beam_width: usize,
-    episodes: Vec<Episode>,
-}
 
 #[derive(Deserialize)]
 struct Frame {

@@ -4,7 +4,7 @@
 //! `cargo test --release --features ort --test native`; skipped, saying why, when the
 //! onnxruntime library is not there.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use sailnav::atlas::Atlas;
 use sailnav::beam::World;
@@ -12,39 +12,12 @@ use sailnav::model::{Engine, Kind, Manifest, Model};
 use sailnav::native::{lib_path, Ort};
 use sailnav::navigator::Navigator;
 use sailnav::observe::{Blind, Observer};
-use sailnav::pose::Pose;
 use sailnav::sail::{sail_dir, Sail, MAP_NAMES};
-use sailnav::world::Action;
-use serde::Deserialize;
+
+mod common;
+use common::{root, Episodes};
 
 const TOL: f32 = 1e-4;
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-#[derive(Deserialize)]
-struct Decode {
-    actions: Vec<Action>,
-}
-
-#[derive(Deserialize)]
-struct Episode {
-    id: String,
-    map: String,
-    text: String,
-    start: Pose,
-    gold: Vec<Action>,
-    teacher_log_probs: Vec<[f32; 4]>,
-    greedy: Decode,
-    beam: Decode,
-}
-
-#[derive(Deserialize)]
-struct Episodes {
-    beam_width: usize,
-    episodes: Vec<Episode>,
-}
 
 /// A navigator for `dir` on `engine` with beam `width`, and its engine's atlas of every map.
 fn navigator(dir: &Path, width: usize, engine: &Engine, sail: &Sail) -> (Navigator, Vec<Option<Atlas>>) {
