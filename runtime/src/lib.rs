@@ -9,9 +9,10 @@ pub mod sail;
 pub mod world;
 pub mod dataset;
 pub mod tokenizer;
-pub mod model;
+pub mod plan;
 #[cfg(feature = "ort")]
 pub mod native;
+pub mod model;
 pub mod beam;
 pub mod observe;
 pub(crate) mod math;

@@ -3,13 +3,13 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use anyhow::{bail, ensure, Context, Result};
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use tract_onnx::prelude::*;
 
+use crate::plan::{Io, Plan, TractPlan};
 use crate::tokenizer::Vocab;
 
 pub const FORMAT: &str = "sailnav-model/1";
@@ -181,19 +181,6 @@ pub fn sha256_file(path: &Path) -> Result<String> {
     Ok(digest.iter().map(|b| format!("{b:02x}")).collect())
 }
 
-/// What runs one graph: tract's plan in the runtime (`TractPlan`); with the `ort` feature, an
-/// onnxruntime session for the bench's native peer (`native::OrtPlan`). Inputs and outputs are
-/// buffers the plan allocates once and the caller writes and reads in place, so the navigator's
-/// step loop is the same on either engine.
-pub trait Plan: Send {
-    /// The writable buffer of input `ix`.
-    fn input_f32(&mut self, ix: usize) -> Result<&mut [f32]>;
-    fn input_i64(&mut self, ix: usize) -> Result<&mut [i64]>;
-    /// Runs the graph on the current inputs. Outputs stay readable until an input is written.
-    fn run(&mut self) -> Result<()>;
-    fn output_f32(&self, ix: usize) -> Result<&[f32]>;
-}
-
 /// Which engine runs a model's graphs.
 #[derive(Clone)]
 pub enum Engine {
@@ -223,13 +210,6 @@ pub struct Graph {
     input_names: Vec<String>,
     input_shapes: Vec<Vec<usize>>,
     output_names: Vec<String>,
-}
-
-/// A graph input or output as the manifest declares it, with B resolved to the plan's rows.
-pub struct Io {
-    pub name: String,
-    pub dtype: DatumType,
-    pub shape: Vec<usize>,
 }
 
 impl Graph {
@@ -334,67 +314,6 @@ impl Graph {
 
     pub fn output_f32(&self, ix: usize) -> Result<&[f32]> {
         self.plan.output_f32(ix)
-    }
-}
-
-/// One tract plan with its input tensors allocated once. Inputs are shared with tract as
-/// `Arc`s so a step clones a pointer, never a buffer; they become writable again once the
-/// previous turn's values are released.
-struct TractPlan {
-    file: PathBuf,
-    state: TypedSimpleState,
-    inputs: Vec<Arc<Tensor>>,
-    ran: bool,
-}
-
-impl TractPlan {
-    fn new(typed: TypedModel, file: &Path, ins: &[Io]) -> Result<TractPlan> {
-        let plan = typed.into_runnable()?;
-        let state = TypedSimpleState::new(&plan)?;
-        let inputs = ins
-            .iter()
-            .map(|io| {
-                let t = if io.dtype == i64::datum_type() { Tensor::zero::<i64>(&io.shape)? } else { Tensor::zero::<f32>(&io.shape)? };
-                Ok(Arc::new(t))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Ok(TractPlan { file: file.to_path_buf(), state, inputs, ran: false })
-    }
-
-    fn release(&mut self) {
-        if self.ran {
-            // Drops tract's references to the last turn's values, inputs included.
-            let _ = self.state.reset_turn();
-            self.ran = false;
-        }
-    }
-}
-
-impl Plan for TractPlan {
-    fn input_f32(&mut self, ix: usize) -> Result<&mut [f32]> {
-        self.release();
-        let t = Arc::get_mut(&mut self.inputs[ix]).context("graph input still shared with tract")?;
-        t.to_plain_array_view_mut::<f32>()?.into_slice().context("graph input is not contiguous")
-    }
-
-    fn input_i64(&mut self, ix: usize) -> Result<&mut [i64]> {
-        self.release();
-        let t = Arc::get_mut(&mut self.inputs[ix]).context("graph input still shared with tract")?;
-        t.to_plain_array_view_mut::<i64>()?.into_slice().context("graph input is not contiguous")
-    }
-
-    fn run(&mut self) -> Result<()> {
-        self.release();
-        for (ix, t) in self.inputs.iter().enumerate() {
-            self.state.set_input(ix, TValue::from_const(t.clone()))?;
-        }
-        self.ran = true;
-        self.state.exec().with_context(|| format!("running {}", self.file.display()))
-    }
-
-    fn output_f32(&self, ix: usize) -> Result<&[f32]> {
-        ensure!(self.ran, "{}: output read before run", self.file.display());
-        Ok(self.state.output(ix)?.try_as_plain_ram()?.as_slice::<f32>()?)
     }
 }
 

@@ -15,7 +15,7 @@ use ort::session::{IoBinding, Session};
 use ort::value::Tensor;
 use tract_onnx::prelude::{DatumType, Datum};
 
-use crate::model::{Io, Plan};
+use crate::plan::{Io, Plan};
 
 /// Where the pinned wheel puts the library, from the project root (`.venv` is made by .ci/run).
 pub const DEFAULT_LIB: &str = ".venv/lib/python3.11/site-packages/onnxruntime/capi/libonnxruntime.so.1.32.0";
