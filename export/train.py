@@ -56,8 +56,8 @@ def encode_batch(vocab, eps, word_dropout=0.0, rng=None):
     return tok, (tok != 0).float()
 
 
-def step_batch(eps, worlds, feats, kind, blind=()):
-    """blind: indices of sequences whose features are zeroed (modality dropout)."""
+def step_batch(eps, worlds, feats, kind):
+    """Teacher-forcing tensors of a batch: features u, heading, previous action, gold action (-100 past the end)."""
     L = max(len(e["gold"]) for e in eps)
     B = len(eps)
     pa = np.zeros((B, L, 4), np.float32)
@@ -71,7 +71,7 @@ def step_batch(eps, worlds, feats, kind, blind=()):
             if t > 0:
                 pa[b, t, e["gold"][t - 1]] = 1
             hd[b, t, p[2] // 90] = 1
-            if u is not None and b not in blind:
+            if u is not None:
                 u[b, t] = feats.obs(e["map"], p)
     return (torch.from_numpy(u) if u is not None else None), torch.from_numpy(hd), torch.from_numpy(pa), \
         torch.from_numpy(tgt)
