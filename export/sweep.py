@@ -3,7 +3,8 @@
 python -m export.sweep run oracle-swap-md oracle-nohead      # runs what is missing, resumes what was cut off
 python -m export.sweep table                                  # mean and spread per configuration from runs.jsonl
 python -m export.sweep ship px-swap-md-nohead --as vg         # best-on-dev seed per fold -> models/vg-<fold>
-python -m export.sweep ensemble px-patch-swap-md-nohead       # the seeds deciding together (mean probabilities)
+python -m export.sweep ensemble px-patch-swap-md-nohead       # the seeds deciding together (mean probabilities);
+                                                              # several configurations: all their seeds together
 
 Each run trains into build/runs/<config>-<fold>-s<seed>/ (train.log, last.pt, best.pt, results.json); a finished
 run appends one line to export/runs.jsonl (committed: the record of every run tried, winners and losers).
@@ -56,6 +57,11 @@ CONFIGS = {
     "px-patch-swap-md-nohead-kd": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
                                    "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
                                    "--distill-from", "px-patch-swap-md-nohead", "--distill", "0.5"],
+    # a second generation: distilled from all six models of the two above (their ensemble: dev 74.81 over folds)
+    "px-patch-swap-md-nohead-kd2": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
+                                    "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
+                                    "--distill-from", "px-patch-swap-md-nohead", "px-patch-swap-md-nohead-kd",
+                                    "--distill", "0.5"],
     # the paper's recipe done honestly: frozen ImageNet EfficientNet-Lite0 features (no named columns: no swap)
     "lite0-md-nohead": ["--kind", "vg", "--features", "lite0", *SHIPPED, "--feat-dropout", "0.3",
                         "--modality-dropout", "0.3", "--no-heading"],
@@ -172,37 +178,39 @@ def ship(config, prefix, models=data.ROOT / "models"):
         print(f"{out}: seed {best['seed']} (dev beam {best['dev_beam']:.4f}), parity {diffs}", flush=True)
 
 
-def ensemble(config, folds=data.MAPS, K=10):
-    """Dev and test success of all recorded seeds of `config` deciding together (agent.Ensemble), per fold: what
-    distillation from them could reach at best."""
+def ensemble(configs, folds=data.MAPS, K=10):
+    """Dev and test success of all trained seeds of `configs` deciding together (agent.Ensemble), per fold: what
+    distillation from them (train.py --distill-from, the same seeds) could reach at best."""
     import torch
     from .agent import Agent, Ensemble, evaluate
     from .model import load_navigator
-    from .train import load_features
+    from .train import load_features, trained_seeds
     torch.set_num_threads(1)
-    worlds, episodes, done = data.load_worlds(), data.load_episodes(), recorded()
+    features = {feature_of(c) for c in configs}
+    if len(features) > 1:
+        raise SystemExit(f"ensemble: {', '.join(configs)} read different features {sorted(features)}; "
+                         "name configurations that share one")
+    worlds, episodes = data.load_worlds(), data.load_episodes()
     out = {}
     for fold in folds:
-        seeds = sorted(s for (c, f, s) in done if c == config and f == fold)
-        if not seeds:
-            raise SystemExit(f"no recorded run of {config} on {fold}: run it first")
-        args = CONFIGS[config]
-        feature = args[args.index("--features") + 1] if "--features" in args else "cnn"
-        cnn = args[args.index("--cnn") + 1] if "--cnn" in args else "compact"
-        feats = load_features(fold, worlds, feature, cnn) if args[args.index("--kind") + 1] == "vg" else None
-        agents = []
-        for s in seeds:
-            path = run_dir(config, fold, s) / "final.pt"
-            if not path.exists():
-                raise SystemExit(f"{path} is missing (oracle runs keep no model)")
-            ck = torch.load(path, map_location="cpu", weights_only=False)
-            agents.append(Agent(load_navigator(ck), data.Vocab(ck["vocab"]), worlds, feats))
+        kind, feature, cnn = next(iter(features))
+        feats = load_features(fold, worlds, feature, cnn) if kind == "vg" else None
+        members = trained_seeds(configs, fold, RUNS)
+        agents = [Agent(load_navigator(ck), data.Vocab(ck["vocab"]), worlds, feats) for _, ck in members]
         _, dev, test = data.splits(episodes, fold)
-        out[fold] = {"seeds": seeds, **{h: evaluate(Ensemble(agents), eps, K)["success"]
-                                        for h, eps in (("dev", dev), ("test", test))}}
-        print(f"{config} {fold} seeds {seeds}: dev {100 * out[fold]['dev']:.2f} test {100 * out[fold]['test']:.2f} "
-              f"(beam {K})", flush=True)
+        out[fold] = {"members": [str(p.relative_to(RUNS)) for p, _ in members],
+                     **{h: evaluate(Ensemble(agents), eps, K)["success"] for h, eps in (("dev", dev), ("test", test))}}
+        print(f"{' + '.join(configs)} {fold} ({len(agents)} models): dev {100 * out[fold]['dev']:.2f} "
+              f"test {100 * out[fold]['test']:.2f} (beam {K})", flush=True)
     return out
+
+
+def feature_of(config):
+    """(kind, features, cnn) that a configuration's runs read."""
+    args = CONFIGS[config]
+    def arg(flag, default):
+        return args[args.index(flag) + 1] if flag in args else default
+    return arg("--kind", "vg"), arg("--features", "cnn"), arg("--cnn", "compact")
 
 
 def main():
@@ -218,8 +226,7 @@ def main():
         for c in a.configs:
             ship(c, a.prefix)
     elif a.what == "ensemble":
-        for c in a.configs:
-            ensemble(c, a.folds)
+        ensemble(a.configs, a.folds)
     elif a.what == "run":
         run(a.configs, a.folds, a.seeds, a.parallel)
     else:

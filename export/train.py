@@ -147,21 +147,30 @@ def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=
     return (1 - distill) * nll + distill * soft
 
 
-def load_teachers(config, heldout, vocab, runs=None):
-    """The seeds of sweep configuration `config` trained on this fold (build/runs/<config>-<fold>-s<seed>/final.pt),
-    frozen, for ensemble distillation. Their vocabulary must be this run's (the same training half)."""
+def trained_seeds(configs, heldout, runs=None):
+    """(path, checkpoint) of every trained seed of the sweep configurations `configs` on this fold
+    (build/runs/<config>-<fold>-s<seed>/final.pt): the teachers of distillation, the members of sweep's ensemble."""
     runs = Path(runs or data.ROOT / "build" / "runs")
-    paths = sorted(runs.glob(f"{config}-{heldout}-s*/final.pt"))
-    if not paths:
-        raise SystemExit(f"--distill {config}: no trained seed in {runs}/{config}-{heldout}-s*/final.pt; "
-                         f"train them first (python -m export.sweep run {config} --folds {heldout})")
     out = []
-    for p in paths:
-        ck = torch.load(p, map_location="cpu", weights_only=False)
+    for config in configs:
+        paths = sorted(runs.glob(f"{config}-{heldout}-s*/final.pt"))
+        if not paths:
+            raise SystemExit(f"{config}: no trained seed in {runs}/{config}-{heldout}-s*/final.pt; "
+                             f"train them first (python -m export.sweep run {config} --folds {heldout})")
+        out += [(p, torch.load(p, map_location="cpu", weights_only=False)) for p in paths]
+    return out
+
+
+def load_teachers(configs, heldout, vocab, runs=None):
+    """The trained seeds of `configs` on this fold, frozen, for ensemble distillation. Their vocabulary must be
+    this run's (the same training half)."""
+    models, paths = [], []
+    for p, ck in trained_seeds(configs, heldout, runs):
         if ck["vocab"] != vocab.words:
-            raise SystemExit(f"--distill: {p} was trained with another vocabulary than this run's")
-        out.append(load_navigator(ck).requires_grad_(False))
-    return out, [str(p.relative_to(data.ROOT)) if p.is_relative_to(data.ROOT) else str(p) for p in paths]
+            raise SystemExit(f"--distill-from: {p} was trained with another vocabulary than this run's")
+        models.append(load_navigator(ck).requires_grad_(False))
+        paths.append(str(p.relative_to(data.ROOT)) if p.is_relative_to(data.ROOT) else str(p))
+    return models, paths
 
 
 def perception_files(cnn):
@@ -300,7 +309,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     """ema > 0: dev selection, best.pt and the exported model use an exponential moving average of the weights
     (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
     that best-of-epochs selection on a small dev half otherwise picks up.
-    distill_from: a sweep configuration whose seeds on this fold are the teachers (nav_loss), weight `distill`."""
+    distill_from: sweep configurations whose seeds on this fold are the teachers (nav_loss), weight `distill`."""
     set_seed(seed)
     name = name or f"{kind}-{heldout}"
     out = Path(out_dir) / name
@@ -651,8 +660,8 @@ def main():
     ap.add_argument("--templates", type=int, default=0,
                     help="templated episodes on the training maps added to the training half (export/templates.py)")
     ap.add_argument("--ema", type=float, default=0.0, help="select and keep a moving average of the weights (decay per batch)")
-    ap.add_argument("--distill-from", metavar="CONFIG",
-                    help="ensemble distillation: the seeds of this sweep configuration on the fold are the teachers")
+    ap.add_argument("--distill-from", metavar="CONFIG", nargs="+",
+                    help="ensemble distillation: the seeds of these sweep configurations on the fold are the teachers")
     ap.add_argument("--distill", type=float, default=0.5, help="weight of the teachers' distribution in the loss")
     ap.add_argument("--name")
     ap.add_argument("--out-dir", type=Path, default=TRAIN_DIR)

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 import numpy as np
 import torch
@@ -140,13 +142,26 @@ def test_distillation_pulls_the_student_to_the_teachers_mean_and_weight_zero_is_
 def test_load_teachers_names_what_is_missing_or_mismatched(tmp_path, episodes):
     vocab = data.Vocab.build(e["text"] for e in episodes["grid"][:16])
     with pytest.raises(SystemExit, match=r"no trained seed .*cfg-grid-s\*/final\.pt.*export\.sweep run cfg"):
-        train.load_teachers("cfg", "grid", vocab, runs=tmp_path)
+        train.load_teachers(["cfg"], "grid", vocab, runs=tmp_path)
     other = data.Vocab.build(e["text"] for e in episodes["jelly"][:16])
     (tmp_path / "cfg-grid-s1").mkdir()
     torch.save({"vocab": other.words, "kind": "lo", "feat_dim": 0, "model": Navigator("lo", len(other)).state_dict()},
                tmp_path / "cfg-grid-s1" / "final.pt")
     with pytest.raises(SystemExit, match=r"cfg-grid-s1/final\.pt was trained with another vocabulary"):
-        train.load_teachers("cfg", "grid", vocab, runs=tmp_path)
+        train.load_teachers(["cfg"], "grid", vocab, runs=tmp_path)
+
+
+def test_teachers_pool_the_seeds_of_every_named_configuration(tmp_path, episodes):
+    vocab = data.Vocab.build(e["text"] for e in episodes["grid"][:16])
+    for run in ("a-grid-s1", "a-grid-s2", "b-grid-s1", "a-jelly-s1"):
+        (tmp_path / run).mkdir()
+        torch.save({"vocab": vocab.words, "kind": "lo", "feat_dim": 0,
+                    "model": Navigator("lo", len(vocab)).state_dict()}, tmp_path / run / "final.pt")
+    models, paths = train.load_teachers(["a", "b"], "grid", vocab, runs=tmp_path)
+    assert [Path(p).parent.name for p in paths] == ["a-grid-s1", "a-grid-s2", "b-grid-s1"]
+    assert len(models) == 3 and not any(p.requires_grad for m in models for p in m.parameters())
+    with pytest.raises(SystemExit, match=r"^c: no trained seed"):
+        train.load_teachers(["a", "c"], "grid", vocab, runs=tmp_path)
 
 
 def test_an_ensemble_decides_by_the_mean_of_its_agents_probabilities(episodes):
