@@ -590,13 +590,43 @@ pub struct HandoffReport {
     pub frames: usize,
     pub size: u32,
     pub bytes: usize,
+    /// Capture stamp → the receiver has the sample: the sum of the three parts below.
+    pub handoff: Quantiles,
+    /// Capture stamp → the frames written into the loaned sample and sent (the publisher's side).
+    pub publish: Quantiles,
+    /// Sent → the frames-ready listener notified (the publisher's side).
+    pub notify: Quantiles,
+    /// Notified → the receiver's listener returns (the kernel's wake-up of a sleeping process).
+    pub wake: Quantiles,
+    /// The listener returned → the sample is in hand (the daemon's `node.wait` and `receive`).
+    pub take: Quantiles,
+}
+
+/// p50, p99 and max of a set of durations, µs.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Quantiles {
     pub p50_us: f64,
     pub p99_us: f64,
     pub max_us: f64,
 }
 
+impl Quantiles {
+    fn of_ns(mut ns: Vec<u64>) -> Quantiles {
+        ns.sort_unstable();
+        let us = |q: f64| percentile(&ns, q) as f64 / 1e3;
+        Quantiles { p50_us: us(0.5), p99_us: us(0.99), max_us: us(1.0) }
+    }
+}
+
+impl std::fmt::Display for Quantiles {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "p50 {:.1} us, p99 {:.1} us, max {:.1} us", self.p50_us, self.p99_us, self.max_us)
+    }
+}
+
 /// The receiver side: takes frame sets like the daemon (same services, same wait) and answers
-/// each with an `ActionMsg` whose `handoff_ns` is capture → received.
+/// each with an `ActionMsg` whose `handoff_ns` is capture → received and whose `latency_ns` is
+/// the part after the listener returned.
 pub fn handoff_sink(robot: &str) -> Result<()> {
     use crate::ipc::*;
     let names = Names::new(robot)?;
@@ -606,13 +636,15 @@ pub fn handoff_sink(robot: &str) -> Result<()> {
     let actions = ctx(actions_service(&node, &names)?.publisher_builder().create(), "actions publisher")?;
     loop {
         let _ = ready.timed_wait(|_| {}, FRAMES_FALLBACK);
+        let woke = now_ns();
         if node.wait(Duration::ZERO).is_err() {
             return Ok(());
         }
         while let Some(s) = ctx(frames.receive(), "frames receive")? {
             let recv = now_ns();
             let h = *s.user_header();
-            let a = ActionMsg { frame_sequence: h.sequence, handoff_ns: recv.saturating_sub(h.timestamp_ns), ..Default::default() };
+            let (handoff_ns, latency_ns) = (recv.saturating_sub(h.timestamp_ns), recv.saturating_sub(woke));
+            let a = ActionMsg { frame_sequence: h.sequence, handoff_ns, latency_ns, ..Default::default() };
             let _ = actions.send_copy(a);
         }
     }
@@ -635,18 +667,24 @@ pub fn bench_handoff(n: usize, size: u32) -> Result<HandoffReport> {
     }
     let bytes = 4 * size as usize * size as usize * 3;
     let frames: Vec<u8> = (0..bytes).map(|i| (i % 251) as u8).collect();
-    let mut lat = Vec::with_capacity(n);
+    let mut parts: [Vec<u64>; 5] = std::array::from_fn(|_| Vec::with_capacity(n));
     let mut acts = Vec::new();
     for seq in 1..=(n as u64 + 20) {
-        publish_frames(&publisher, seq, 0, size, size, &frames)?;
+        let h = publish_frames(&publisher, seq, 0, size, size, &frames)?;
+        let sent = now_ns().saturating_sub(h.timestamp_ns);
         let _ = ready.notify();
+        let notified = now_ns().saturating_sub(h.timestamp_ns);
         let t = Instant::now();
         loop {
             acts.clear();
             op.drain_actions(&mut acts)?;
             if let Some(a) = acts.iter().find(|a| a.frame_sequence == seq) {
                 if seq > 20 {
-                    lat.push(a.handoff_ns);
+                    // Clocks of one machine (CLOCK_MONOTONIC): what is neither side's is the wake-up.
+                    let wake = a.handoff_ns.saturating_sub(notified + a.latency_ns);
+                    for (v, x) in parts.iter_mut().zip([a.handoff_ns, sent, notified - sent, wake, a.latency_ns]) {
+                        v.push(x);
+                    }
                 }
                 break;
             }
@@ -659,17 +697,21 @@ pub fn bench_handoff(n: usize, size: u32) -> Result<HandoffReport> {
         std::thread::sleep(Duration::from_millis(2));
     }
     let _ = sink.terminate(Duration::from_secs(5));
-    lat.sort_unstable();
-    let us = |q: f64| percentile(&lat, q) as f64 / 1e3;
-    Ok(HandoffReport { frames: lat.len(), size, bytes, p50_us: us(0.5), p99_us: us(0.99), max_us: us(1.0) })
+    let frames = parts[0].len();
+    let [handoff, publish, notify, wake, take] = parts.map(Quantiles::of_ns);
+    Ok(HandoffReport { frames, size, bytes, handoff, publish, notify, wake, take })
 }
 
 impl std::fmt::Display for HandoffReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
-            "bench-ipc: {} frame sets of 4 x {}x{}x3 = {} bytes, publish + notify -> the receiver, asleep in its listener like the running daemon, has it: p50 {:.1} us, p99 {:.1} us, max {:.1} us",
-            self.frames, self.size, self.size, self.bytes, self.p50_us, self.p99_us, self.max_us
-        )
+            "bench-ipc: {} frame sets of 4 x {}x{}x3 = {} bytes, publish + notify -> the receiver, asleep in its listener like the running daemon, has it: {}",
+            self.frames, self.size, self.size, self.bytes, self.handoff
+        )?;
+        writeln!(f, "  publish (stamp -> written and sent): {}", self.publish)?;
+        writeln!(f, "  notify (sent -> the listener notified): {}", self.notify)?;
+        writeln!(f, "  wake-up (notified -> the listener returns): {}", self.wake)?;
+        writeln!(f, "  take (the listener returned -> the sample in hand): {}", self.take)
     }
 }

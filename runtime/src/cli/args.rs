@@ -243,6 +243,8 @@ pub enum Job {
         sink: bool,
         #[arg(long, default_value = sailnav::ipc::DEFAULT_ROBOT)]
         robot: String,
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// Per-step latency by stage, allocations and peak RSS on real episodes, as on the robot
     /// (with --ort, beside onnxruntime).

@@ -170,7 +170,7 @@ fn run(cli: Cli) -> Result<()> {
             write_json(&r, json.as_deref())?;
         }
         Job::BenchIpc { sink: true, robot, .. } => bench::handoff_sink(&robot)?,
-        Job::BenchIpc { frames, size, .. } => report(&bench::bench_handoff(frames, size)?, None)?,
+        Job::BenchIpc { frames, size, json, .. } => report(&bench::bench_handoff(frames, size)?, json.as_deref())?,
         Job::BenchRender { size } => {
             let maps = sailnav::sail::MAP_NAMES.iter().map(|m| sailnav::sail::load_map(&dir, m)).collect::<Result<Vec<_>, _>>()?;
             report(&sailnav::render::bench_render(&maps, size), None)?;
