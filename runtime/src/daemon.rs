@@ -622,7 +622,7 @@ impl Serving<'_> {
         if opts.log_steps {
             let st = self.nav.stats();
             log(&msg!(
-                "instruction {} step {} frame {}: {} -> {} ({}); step {:.2} ms (backbone {:.2}, decoder {:.2}, {} backbone runs), handoff {:.3} ms",
+                "instruction {} step {} frame {}: {} -> {} ({}); step {:.2} ms (navigator {:.2}: backbone {:.2}, head {:.2}, decoder {:.2}, {} backbone runs), handoff {:.3} ms",
                 run.id,
                 run.steps,
                 h.sequence,
@@ -630,7 +630,9 @@ impl Serving<'_> {
                 action.name(),
                 after,
                 latency_ns as f64 / 1e6,
+                st.total.as_secs_f64() * 1e3,
                 st.backbone.as_secs_f64() * 1e3,
+                st.head.as_secs_f64() * 1e3,
                 st.decoder.as_secs_f64() * 1e3,
                 st.backbone_runs,
                 handoff_ns as f64 / 1e6
