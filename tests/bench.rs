@@ -139,27 +139,41 @@ fn ipc_bench_reports_sane_latencies_through_separate_processes() {
 
 #[test]
 fn handoff_bench_splits_the_handoff_into_publish_notify_wake_up_and_take() {
-    let out = std::env::temp_dir().join(format!("sailnav-bench-ipc-{}.json", std::process::id()));
+    // The receiver busy-waits after each frame set (the daemon's default) or sleeps at once (--spin-us 0).
+    for spin in ["5000", "0"] {
+        let v = handoff_bench(spin);
+        assert_eq!(num(&v, "spin_us").to_string(), spin);
+        check_handoff(&v);
+    }
+}
+
+fn handoff_bench(spin: &str) -> Value {
+    let out = std::env::temp_dir().join(format!("sailnav-bench-ipc-{}-{spin}.json", std::process::id()));
     let st = Command::new(env!("CARGO_BIN_EXE_runtime"))
         .current_dir(root())
-        .args(["bench-ipc", "--frames", "200", "--json", out.to_str().unwrap()])
+        .args(["bench-ipc", "--frames", "200", "--spin-us", spin, "--json", out.to_str().unwrap()])
         .output()
         .unwrap();
-    assert!(st.status.success(), "bench-ipc failed: {}", String::from_utf8_lossy(&st.stderr));
+    assert!(st.status.success(), "bench-ipc --spin-us {spin} failed: {}", String::from_utf8_lossy(&st.stderr));
     let v: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
     let _ = std::fs::remove_file(out);
-    assert_eq!(num(&v, "frames"), 200.0);
-    assert_eq!(num(&v, "bytes"), 4.0 * 64.0 * 64.0 * 3.0);
+    v
+}
+
+fn check_handoff(v: &Value) {
+    assert_eq!(num(v, "frames"), 200.0);
+    assert_eq!(num(v, "bytes"), 4.0 * 64.0 * 64.0 * 3.0);
     for part in ["handoff", "publish", "notify", "wake", "take"] {
-        let (p50, p99, max) = (num(&v, &format!("{part}.p50_us")), num(&v, &format!("{part}.p99_us")), num(&v, &format!("{part}.max_us")));
+        let (p50, p99, max) = (num(v, &format!("{part}.p50_us")), num(v, &format!("{part}.p99_us")), num(v, &format!("{part}.max_us")));
         assert!(p50 <= p99 && p99 <= max, "{part}: p50 {p50} p99 {p99} max {max}");
     }
-    // Writing 48 KiB takes time, and so do a notification and waking a process: none can be 0.
-    for part in ["publish", "notify", "wake"] {
-        assert!(num(&v, &format!("{part}.p50_us")) > 0.0, "{part}");
+    // Writing 48 KiB takes time, and so does a notification: neither can be 0 (a busy receiver
+    // can see the sample before the notification is out, so the wake-up can be).
+    for part in ["publish", "notify"] {
+        assert!(num(v, &format!("{part}.p50_us")) > 0.0, "{part}");
     }
     // Each frame set's parts add up to its handoff, so no part's median exceeds the handoff's maximum.
     for part in ["publish", "notify", "wake", "take"] {
-        assert!(num(&v, &format!("{part}.p50_us")) <= num(&v, "handoff.max_us"), "{part}");
+        assert!(num(v, &format!("{part}.p50_us")) <= num(v, "handoff.max_us"), "{part}");
     }
 }

@@ -55,6 +55,8 @@ pub struct BenchOptions {
     pub ort: bool,
     /// The onnxruntime library (default: `$ORT_DYLIB_PATH`, else the pinned wheel in `.venv`).
     pub ort_lib: Option<PathBuf>,
+    /// `--ipc`: the daemon's busy-wait for the next frame set (`daemon --spin-us`).
+    pub spin: Duration,
 }
 
 impl BenchOptions {
@@ -65,6 +67,7 @@ impl BenchOptions {
             beam: None,
             steps: 300,
             warmup: 20,
+            spin: crate::ipc::FRAMES_SPIN,
             heldout: None,
             // One thread: on an idle machine the compact model's products are too small to
             // gain from a second core (2.98 vs 3.99 ms per step); ResNet-sized backbones do gain.
@@ -565,6 +568,7 @@ pub fn bench_ipc(sail_dir: &Path, opts: &BenchOptions) -> Result<IpcBenchReport>
         logs: PathBuf::from("build/bench-ipc"),
         progress: true,
         paragraphs: false,
+        spin: opts.spin,
     };
     let drive = crate::drive::drive(&d)?;
     let steps = drive.episodes.iter().map(|e| e.actions.len()).sum();
@@ -590,6 +594,8 @@ pub struct HandoffReport {
     pub frames: usize,
     pub size: u32,
     pub bytes: usize,
+    /// The receiver's busy-wait after each frame set (`--spin-us`), as the daemon's.
+    pub spin_us: u64,
     /// Capture stamp → the receiver has the sample: the sum of the three parts below.
     pub handoff: Quantiles,
     /// Capture stamp → the frames written into the loaned sample and sent (the publisher's side).
@@ -627,15 +633,16 @@ impl std::fmt::Display for Quantiles {
 /// The receiver side: takes frame sets like the daemon (same services, same wait) and answers
 /// each with an `ActionMsg` whose `handoff_ns` is capture → received and whose `latency_ns` is
 /// the part after the listener returned.
-pub fn handoff_sink(robot: &str) -> Result<()> {
+pub fn handoff_sink(robot: &str, spin: Duration) -> Result<()> {
     use crate::ipc::*;
     let names = Names::new(robot)?;
     let node = node(&format!("sailnav-bench-sink-{}", std::process::id()))?;
     let frames = ctx(frames_service(&node, &names)?.subscriber_builder().create(), "frames subscriber")?;
     let ready = ctx(wakeup_service(&node, &names)?.listener_builder().create(), "frames-ready listener")?;
     let actions = ctx(actions_service(&node, &names)?.publisher_builder().create(), "actions publisher")?;
+    let mut spin_until = Instant::now();
     loop {
-        let _ = ready.timed_wait(|_| {}, FRAMES_FALLBACK);
+        wait_for_frames(&frames, &ready, spin_until);
         let woke = now_ns();
         if node.wait(Duration::ZERO).is_err() {
             return Ok(());
@@ -646,18 +653,20 @@ pub fn handoff_sink(robot: &str) -> Result<()> {
             let (handoff_ns, latency_ns) = (recv.saturating_sub(h.timestamp_ns), recv.saturating_sub(woke));
             let a = ActionMsg { frame_sequence: h.sequence, handoff_ns, latency_ns, ..Default::default() };
             let _ = actions.send_copy(a);
+            spin_until = Instant::now() + spin;
         }
     }
 }
 
-pub fn bench_handoff(n: usize, size: u32) -> Result<HandoffReport> {
+pub fn bench_handoff(n: usize, size: u32, spin: Duration) -> Result<HandoffReport> {
     use crate::ipc::*;
     use iceoryx2::service::port_factory::PortFactory as _;
     let robot = format!("sailnav-bench-{}", std::process::id());
     let op = Operator::new(&robot, &format!("sailnav-bench-{}", std::process::id()))?;
     let publisher = frames_publisher(&op.frames, size, size)?;
     let ready = ctx(wakeup_service(&op.node, &op.names)?.notifier_builder().create(), "frames-ready notifier")?;
-    let mut sink = crate::drive::Proc::spawn("bench sink", &["bench-ipc".into(), "--sink".into(), "--robot".into(), robot.clone()], None)?;
+    let args = ["bench-ipc".into(), "--sink".into(), "--robot".into(), robot.clone(), "--spin-us".into(), spin.as_micros().to_string()];
+    let mut sink = crate::drive::Proc::spawn("bench sink", &args, None)?;
     let t0 = Instant::now();
     while op.frames.dynamic_config().number_of_subscribers() == 0 {
         if t0.elapsed() > Duration::from_secs(60) || !sink.alive() {
@@ -699,19 +708,19 @@ pub fn bench_handoff(n: usize, size: u32) -> Result<HandoffReport> {
     let _ = sink.terminate(Duration::from_secs(5));
     let frames = parts[0].len();
     let [handoff, publish, notify, wake, take] = parts.map(Quantiles::of_ns);
-    Ok(HandoffReport { frames, size, bytes, handoff, publish, notify, wake, take })
+    Ok(HandoffReport { frames, size, bytes, spin_us: spin.as_micros() as u64, handoff, publish, notify, wake, take })
 }
 
 impl std::fmt::Display for HandoffReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
-            "bench-ipc: {} frame sets of 4 x {}x{}x3 = {} bytes, publish + notify -> the receiver, asleep in its listener like the running daemon, has it: {}",
-            self.frames, self.size, self.size, self.bytes, self.handoff
+            "bench-ipc: {} frame sets of 4 x {}x{}x3 = {} bytes, publish + notify -> the receiver, waiting like the running daemon (busy for {} us after each frame set, then asleep in its listener), has it: {}",
+            self.frames, self.size, self.size, self.bytes, self.spin_us, self.handoff
         )?;
         writeln!(f, "  publish (stamp -> written and sent): {}", self.publish)?;
         writeln!(f, "  notify (sent -> the listener notified): {}", self.notify)?;
-        writeln!(f, "  wake-up (notified -> the listener returns): {}", self.wake)?;
-        writeln!(f, "  take (the listener returned -> the sample in hand): {}", self.take)
+        writeln!(f, "  wake-up (notified -> the receiver sees it: listener or busy-wait): {}", self.wake)?;
+        writeln!(f, "  take (the wait returned -> the sample in hand): {}", self.take)
     }
 }

@@ -66,6 +66,8 @@ pub struct DaemonOptions {
     pub frame_timeout: Duration,
     /// Log every step to stderr.
     pub log_steps: bool,
+    /// Busy-wait this long for the next frame set after each action (`ipc::FRAMES_SPIN`; zero: sleep at once).
+    pub spin: Duration,
 }
 
 impl DaemonOptions {
@@ -80,6 +82,7 @@ impl DaemonOptions {
             max_frame_age: Duration::from_secs(2),
             frame_timeout: Duration::from_secs(30),
             log_steps: true,
+            spin: FRAMES_SPIN,
         }
     }
 }
@@ -337,24 +340,26 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, c: Counters) -> Result<
         c,
         scratch,
         watch: crate::heap::LoopWatch::new(30),
+        spin_until: Instant::now(),
         status: &status,
         actions: &actions,
     };
     s.send_status(StatusMsg::new(StatusKind::Ready, mode as u32, 0, 0, s.c, s.mode_text.as_str()));
 
     let mut housekeeping = Instant::now();
-    // While an instruction runs the daemon sleeps in the frames-ready listener: a notifying camera
-    // wakes it at once; one that does not is drained every FRAMES_FALLBACK. Idle, it polls every 1 ms.
-    let wait = |busy: bool| {
+    // While an instruction runs the daemon busy-waits for the next frame set until `spin_until` (set
+    // after each action), then sleeps in the frames-ready listener: a notifying camera wakes it at
+    // once; one that does not is drained every FRAMES_FALLBACK. Idle, it polls every 1 ms.
+    let wait = |busy: bool, spin_until: Instant| {
         if busy {
-            let _ = ready.timed_wait(|_| {}, FRAMES_FALLBACK);
+            wait_for_frames(&frames, &ready, spin_until);
             stop_signal(node.wait(Duration::ZERO))
         } else {
             stop_signal(node.wait(Duration::from_millis(1)))
         }
     };
     let sig = loop {
-        if let Some(sig) = wait(s.running.is_some()) {
+        if let Some(sig) = wait(s.running.is_some(), s.spin_until) {
             break sig;
         }
         while let Some(req) = ctx(server.receive(), "instruction receive")? {
@@ -398,6 +403,8 @@ struct Serving<'a> {
     scratch: Vec<i64>,
     /// The heap's check of this loop (heap.rs), logged at shutdown; warm-up: one instruction's worth.
     watch: crate::heap::LoopWatch,
+    /// The loop busy-waits for frames until then (`DaemonOptions::spin` after an action or a START).
+    spin_until: Instant,
     status: &'a StatusPublisher,
     actions: &'a ActionsPublisher,
 }
@@ -519,6 +526,7 @@ impl Serving<'_> {
         self.send_status(accepted);
         send_sentence(self.status, &run, 0, self.c);
         self.running = Some(run);
+        self.spin_until = Instant::now() + self.opts.spin;
         InstructionResponse::new(id, true, Reject::None, "accepted")
     }
 
@@ -618,6 +626,7 @@ impl Serving<'_> {
             Ok(_) => self.c.actions += 1,
             Err(e) => log(&msg!("could not publish the action: {e:?}")),
         }
+        self.spin_until = Instant::now() + opts.spin;
         self.watch.end();
         if opts.log_steps {
             let st = self.nav.stats();

@@ -95,6 +95,8 @@ pub struct DriveOptions {
     /// Paragraphs of the split instead of single sentences: each paragraph's whole text is one
     /// instruction, which the daemon splits (the splitter segmentation of `eval --paragraphs`).
     pub paragraphs: bool,
+    /// The daemon's busy-wait for the next frame set (`daemon --spin-us`).
+    pub spin: Duration,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -158,6 +160,7 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
     if let Some(a) = &opts.atlas {
         dargs.extend(["--atlas".into(), a.display().to_string()]);
     }
+    dargs.extend(["--spin-us".into(), opts.spin.as_micros().to_string()]);
     let sargs = vec!["--sail".into(), sail_arg, "sim".into(), "--map".into(), map.name.into(), "--robot".into(), robot.clone(), "--size".into(), size.to_string()];
     let op = Operator::new(&robot, &format!("sailnav-drive-{}", std::process::id()))?;
     let sim_client = {

@@ -636,6 +636,28 @@ pub fn wakeup_service(node: &Node, names: &Names) -> Result<WakeupService> {
 /// How long the daemon sleeps at most while an instruction runs when no camera notifies.
 pub const FRAMES_FALLBACK: std::time::Duration = std::time::Duration::from_millis(1);
 
+/// How long the daemon busy-waits for the next frame set after each action (and after accepting an
+/// instruction) before it sleeps in the listener (`daemon --spin-us`). A process that sleeps wakes
+/// late (a listener wake-up is 60–270 µs p50–p99 on an idle 2-core VM) and then steps on cold caches
+/// (an in-process step after a 3 ms sleep costs 1.4× one after none, after a 3 ms spin 1.13×), and a
+/// lockstep camera answers an action within this window. The cost: up to this much of one core per
+/// step while an instruction runs.
+pub const FRAMES_SPIN: std::time::Duration = std::time::Duration::from_millis(5);
+
+/// Waits for the next frame set while an instruction runs: busy until `spin_until` (the subscriber
+/// is checked, nothing sleeps), then asleep in the frames-ready listener for up to `FRAMES_FALLBACK`.
+/// Returns as soon as a frame set is there or a notification comes.
+pub fn wait_for_frames(frames: &FramesSubscriber, ready: &WakeupListener, spin_until: std::time::Instant) {
+    while std::time::Instant::now() < spin_until {
+        if frames.has_samples().unwrap_or(true) {
+            // The camera's notification for it is consumed, so the next sleep is not cut short.
+            let _ = ready.try_wait(|_| {});
+            return;
+        }
+    }
+    let _ = ready.timed_wait(|_| {}, FRAMES_FALLBACK);
+}
+
 pub fn actions_service(node: &Node, names: &Names) -> Result<ActionsService> {
     node.service_builder(&names.service("actions")?)
         .publish_subscribe::<ActionMsg>()

@@ -171,6 +171,10 @@ pub enum Job {
         /// Drop an instruction after this long without a valid frame set.
         #[arg(long, default_value_t = 30000)]
         frame_timeout_ms: u64,
+        /// Busy-wait this long for the next frame set after each action before sleeping (0: sleep at
+        /// once, freeing the core; wake-ups are then slower and the next step runs on cold caches).
+        #[arg(long, default_value_t = sailnav::ipc::FRAMES_SPIN.as_micros() as u64)]
+        spin_us: u64,
         /// No per-step log lines.
         #[arg(long)]
         quiet: bool,
@@ -241,6 +245,9 @@ pub enum Job {
         /// Internal: run as the receiving process.
         #[arg(long, hide = true)]
         sink: bool,
+        /// The receiver's busy-wait after each frame set before it sleeps in the listener, µs (as `daemon --spin-us`).
+        #[arg(long, default_value_t = sailnav::ipc::FRAMES_SPIN.as_micros() as u64)]
+        spin_us: u64,
         #[arg(long, default_value = sailnav::ipc::DEFAULT_ROBOT)]
         robot: String,
         #[arg(long)]
@@ -277,6 +284,9 @@ pub enum Job {
         /// Measure through the daemon with the simulated camera in another process.
         #[arg(long)]
         ipc: bool,
+        /// --ipc: the daemon's busy-wait for the next frame set, µs (default: the daemon's, `daemon --spin-us`).
+        #[arg(long, requires = "ipc")]
+        spin_us: Option<u64>,
         /// Also run the same loop on onnxruntime's C API (the native peer, side by side); needs
         /// a build with `--features ort`.
         #[arg(long, conflicts_with = "ipc")]

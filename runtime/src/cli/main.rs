@@ -57,11 +57,12 @@ fn run(cli: Cli) -> Result<()> {
     let split = |s: &str| Split::parse(s).with_context(|| format!("unknown split {s:?}: use train, dev or test"));
     let perturbation = |p: Option<String>, seed| p.map(|p| Perturbation::from_arg(&p).map(|k| Perturb::new(k, seed))).transpose();
     match cli.job {
-        Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, ipc, ort, ort_lib, json } => {
+        Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, ipc, spin_us, ort, ort_lib, json } => {
             let mut o = bench::BenchOptions::new();
             (o.model, o.beam, o.steps, o.warmup, o.heldout) = (model, beam, steps, warmup, heldout);
             o.threads = threads.unwrap_or(o.threads);
             (o.view_reuse, o.backbone_only, o.ort, o.ort_lib) = (!no_view_reuse, backbone_only, ort, ort_lib);
+            o.spin = spin_us.map_or(o.spin, std::time::Duration::from_micros);
             match ipc {
                 true => report(&bench::bench_ipc(&dir, &o)?, json.as_deref())?,
                 false => report(&bench::bench_latency(&Sail::load(&dir)?, &o)?, json.as_deref())?,
@@ -134,12 +135,13 @@ fn run(cli: Cli) -> Result<()> {
             sailnav::draw::map_job(&map, path, &out)?;
             println!("wrote {}", out.display());
         }
-        Job::Daemon { model, map, atlas, robot, beam, size, max_frame_age_ms, frame_timeout_ms, quiet } => {
+        Job::Daemon { model, map, atlas, robot, beam, size, max_frame_age_ms, frame_timeout_ms, spin_us, quiet } => {
             let mut o = daemon::DaemonOptions::new(model);
             o.map = map.map(|m| daemon::load_map(&dir, &m)).transpose()?;
             (o.atlas, o.robot, o.beam, o.frame_size, o.log_steps) = (atlas, robot, beam, size, !quiet);
             o.max_frame_age = std::time::Duration::from_millis(max_frame_age_ms);
             o.frame_timeout = std::time::Duration::from_millis(frame_timeout_ms);
+            o.spin = std::time::Duration::from_micros(spin_us);
             daemon::run_daemon(&o)?;
         }
         Job::Sim { map, robot, size, start, period_ms, max_frames } => {
@@ -161,7 +163,7 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Job::Drive { model, map, split: s, beam, atlas, heldout, limit, robot, compare, json, logs, paragraphs } => {
-            let o = drive::DriveOptions { sail: dir.clone(), model, map, split: split(&s)?, beam, atlas, heldout, limit, robot, logs, progress: true, paragraphs };
+            let o = drive::DriveOptions { sail: dir.clone(), model, map, split: split(&s)?, beam, atlas, heldout, limit, robot, logs, progress: true, paragraphs, spin: sailnav::ipc::FRAMES_SPIN };
             let r = drive::drive(&o)?;
             print!("{r}");
             if compare {
@@ -169,8 +171,8 @@ fn run(cli: Cli) -> Result<()> {
             }
             write_json(&r, json.as_deref())?;
         }
-        Job::BenchIpc { sink: true, robot, .. } => bench::handoff_sink(&robot)?,
-        Job::BenchIpc { frames, size, json, .. } => report(&bench::bench_handoff(frames, size)?, json.as_deref())?,
+        Job::BenchIpc { sink: true, robot, spin_us, .. } => bench::handoff_sink(&robot, std::time::Duration::from_micros(spin_us))?,
+        Job::BenchIpc { frames, size, spin_us, json, .. } => report(&bench::bench_handoff(frames, size, std::time::Duration::from_micros(spin_us))?, json.as_deref())?,
         Job::BenchRender { size } => {
             let maps = sailnav::sail::MAP_NAMES.iter().map(|m| sailnav::sail::load_map(&dir, m)).collect::<Result<Vec<_>, _>>()?;
             report(&sailnav::render::bench_render(&maps, size), None)?;
