@@ -25,7 +25,7 @@ use crate::beam::World;
 use crate::dataset::split_episodes;
 use crate::drive::DriveReport;
 use crate::model::{Engine, Kind, Model};
-use crate::observe::Blind;
+use crate::observe::{Blind, MapFrameSet, MapFrames};
 use crate::navigator::Navigator;
 use crate::pose::{Heading, Pose};
 use crate::probe::percentile;
@@ -215,32 +215,6 @@ pub fn machine() -> Machine {
     Machine { cpu, cores: available_cores() }
 }
 
-/// Every node × absolute direction of a map, rendered once: the camera runs ahead of the
-/// navigator, so a step's frame receive is the copy of its four views.
-struct Frames {
-    n: usize,
-    views: std::collections::HashMap<(i32, i32, u16), Vec<u8>>,
-}
-
-impl Frames {
-    fn render(map: &crate::sail::Map, size: u32) -> Frames {
-        use rayon::prelude::*;
-        let jobs: Vec<(i32, i32, u16)> = map.nodes.iter().flat_map(|n| Heading::ALL.map(|d| (n.x, n.y, d.degrees()))).collect();
-        let views = jobs.par_iter().map(|&(x, y, d)| ((x, y, d), crate::render::render_node_direction(map, x, y, d, size))).collect();
-        Frames { n: (size * size * 3) as usize, views }
-    }
-
-    /// The four views of `pose` into `buf` (FRONT, LEFT, BACK, RIGHT).
-    fn receive(&self, pose: Pose, buf: &mut [u8]) -> Result<()> {
-        let n = self.n;
-        for (v, d) in pose.heading.views().into_iter().enumerate() {
-            let src = self.views.get(&(pose.x, pose.y, d.degrees())).with_context(|| format!("pose {pose} is not a node"))?;
-            buf[v * n..(v + 1) * n].copy_from_slice(src);
-        }
-        Ok(())
-    }
-}
-
 fn model_info(model: &Model) -> (String, String) {
     let b = model.manifest.backbone.as_ref();
     let s = |k: &str| b.and_then(|b| b.get(k)).and_then(|v| v.as_str()).unwrap_or("").to_string();
@@ -269,8 +243,10 @@ struct Setup<'a> {
     heldout: &'static str,
     map: &'a crate::sail::Map,
     episodes: Vec<crate::world::Episode>,
-    /// None for a language-only model, which never looks.
-    frames: Option<Frames>,
+    /// Every node × absolute direction of the map, rendered once: the camera runs ahead of the
+    /// navigator, so a step's frame receive is the copy of its four views. None for a
+    /// language-only model, which never looks.
+    frames: Option<MapFrameSet<'a>>,
 }
 
 /// The native peer's run beside the runtime's: its report and whether it took the same actions.
@@ -305,7 +281,7 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     let heldout = if manifest.heldout.is_none() && opts.heldout.is_none() { "jelly" } else { manifest.fold(opts.heldout.as_deref())? };
     let map = sail.map(heldout)?;
     let episodes = split_episodes(sail, heldout, Split::Test)?;
-    let frames = manifest.image.as_ref().filter(|_| manifest.kind == Kind::Vg).map(|img| Frames::render(map, img.width as u32));
+    let frames = manifest.image.as_ref().filter(|_| manifest.kind == Kind::Vg).map(|img| MapFrames::rendered(map, img.width).read()).transpose()?;
     let setup = Setup { dir, manifest, beam, heldout, map, episodes, frames };
     let mut report = measure(&setup, &Engine::Tract, opts)?;
     if let Some(engine) = native {
@@ -326,7 +302,7 @@ fn measure(setup: &Setup, engine: &Engine, opts: &BenchOptions) -> Result<BenchR
     nav.set_view_reuse(opts.view_reuse && !opts.backbone_only);
     let img = nav.model.image().cloned();
     let (arch, weights) = model_info(&nav.model);
-    let bytes = setup.frames.as_ref().map_or(0, |f| 4 * f.n);
+    let bytes = setup.frames.as_ref().map_or(0, |f| 4 * f.size * f.size * 3);
     let mut live = vec![0u8; bytes];
     let total_steps = opts.warmup + opts.steps;
 
@@ -348,7 +324,7 @@ fn measure(setup: &Setup, engine: &Engine, opts: &BenchOptions) -> Result<BenchR
         let poses: Vec<Pose> = map.nodes.iter().flat_map(|n| Heading::ALL.map(|h| Pose::new(n.x, n.y, h))).collect();
         for i in 0..total_steps {
             let t0 = Instant::now();
-            frames.receive(poses[i % poses.len()], &mut live)?;
+            frames.pose_into(poses[i % poses.len()], &mut live)?;
             let t_recv = t0.elapsed();
             let a0 = crate::probe::allocs();
             let call = nav.model.backbone_features(&live, &mut out)?;
@@ -377,7 +353,7 @@ fn measure(setup: &Setup, engine: &Engine, opts: &BenchOptions) -> Result<BenchR
                 let t0 = Instant::now();
                 let (action, t_recv) = match &setup.frames {
                     Some(frames) => {
-                        frames.receive(pose, &mut live)?;
+                        frames.pose_into(pose, &mut live)?;
                         let t_recv = t0.elapsed();
                         let mut robot = LiveWithAtlas { pose, frames: &live, atlas: atlas.as_mut() };
                         (nav.step(world, &mut robot)?, t_recv)

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 
 use crate::perturb::Perturb;
 use crate::pose::{Heading, Pose};
@@ -193,10 +193,19 @@ impl MapFrameSet<'_> {
 
     /// The four views of a pose in observation order (FRONT, LEFT, BACK, RIGHT), concatenated.
     pub fn pose(&self, pose: Pose) -> Result<Vec<u8>> {
-        let mut out = Vec::with_capacity(4 * self.size * self.size * 3);
-        for dir in pose.heading.views() {
-            out.extend_from_slice(self.view(pose.x, pose.y, dir).with_context(|| format!("pose {pose} is not a node of map {}", self.map.name))?);
-        }
+        let mut out = vec![0u8; 4 * self.size * self.size * 3];
+        self.pose_into(pose, &mut out)?;
         Ok(out)
+    }
+
+    /// `pose` into a caller's buffer of 4 × size × size × 3 bytes (a camera's frame set; no allocation).
+    pub fn pose_into(&self, pose: Pose, buf: &mut [u8]) -> Result<()> {
+        let n = self.size * self.size * 3;
+        ensure!(buf.len() == 4 * n, "a frame set of {}x{} views is {} bytes, not {}", self.size, self.size, 4 * n, buf.len());
+        for (v, dir) in pose.heading.views().into_iter().enumerate() {
+            let view = self.view(pose.x, pose.y, dir).with_context(|| format!("pose {pose} is not a node of map {}", self.map.name))?;
+            buf[v * n..(v + 1) * n].copy_from_slice(view);
+        }
+        Ok(())
     }
 }

@@ -1,5 +1,5 @@
-//! `runtime sim`: a simulated robot (camera + base in one process). For its pose it renders the
-//! four views with the renderer, publishes them on `P/frames` with a sequence number, applies
+//! `runtime sim`: a simulated robot (camera + base in one process). It renders every node's views
+//! once at start; for its pose it publishes the four views on `P/frames` with a sequence number, applies
 //! every action it receives on `P/actions`, and answers where it is on `P/sim` (which also
 //! teleports it, for `drive`).
 //!
@@ -7,12 +7,12 @@
 //! camera rate (`--period-ms`); when one is accepted it makes sure a frame set captured after the
 //! acceptance exists, then publishes exactly one new frame set after each action it applied.
 
-use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
 
 use crate::ipc::{self, *};
+use crate::observe::MapFrames;
 use crate::pose::{Heading, Pose};
 use crate::sail::Map;
 use crate::world;
@@ -47,16 +47,13 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
     if map.node_at(pose.x, pose.y).is_none() {
         bail!("start {pose} is not a node of map {}", map.name);
     }
-    let mut cache: HashMap<Pose, Vec<u8>> = HashMap::new();
-    let mut render = |p: Pose| -> Vec<u8> {
-        cache
-            .entry(p)
-            .or_insert_with(|| {
-                let views = crate::render::render_pose(map, p, opts.size);
-                views.concat()
-            })
-            .clone()
-    };
+    // Every node's four directions rendered once, before serving: a step's frame set is then a copy,
+    // as a camera's would be. Rendering on demand (20 ms a new pose at 64x64) kept a core busy
+    // and the caches full of textures while the daemon stepped.
+    let t = Instant::now();
+    let frames = MapFrames::rendered(map, opts.size as usize).read()?;
+    eprintln!("sim: rendered {} views of map {} in {:.1} s", frames.frames.len(), map.name, t.elapsed().as_secs_f64());
+    let mut buf = vec![0u8; 4 * (opts.size * opts.size * 3) as usize];
     let mut seq = 0u64;
     let mut last_pub_ns = 0u64;
     let mut last_pub = Instant::now() - Duration::from_secs(3600);
@@ -117,9 +114,9 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
         }
         if publish_now {
             publish_now = false;
-            let frames = render(pose);
+            frames.pose_into(pose, &mut buf)?;
             seq += 1;
-            let h = publish_frames(&publisher, seq, pose.heading.degrees().into(), opts.size, opts.size, &frames)?;
+            let h = publish_frames(&publisher, seq, pose.heading.degrees().into(), opts.size, opts.size, &buf)?;
             let _ = ready.notify();
             last_pub_ns = h.timestamp_ns;
             last_pub = Instant::now();
