@@ -190,10 +190,10 @@ def ensemble(configs, folds=data.MAPS, K=10):
     if len(features) > 1:
         raise SystemExit(f"ensemble: {', '.join(configs)} read different features {sorted(features)}; "
                          "name configurations that share one")
+    (kind, feature, cnn), = features
     worlds, episodes = data.load_worlds(), data.load_episodes()
     out = {}
     for fold in folds:
-        kind, feature, cnn = next(iter(features))
         feats = load_features(fold, worlds, feature, cnn) if kind == "vg" else None
         members = trained_seeds(configs, fold, RUNS)
         agents = [Agent(load_navigator(ck), data.Vocab(ck["vocab"]), worlds, feats) for _, ck in members]

@@ -572,15 +572,16 @@ pub struct HandoffReport {
     pub bytes: usize,
     /// The receiver's busy-wait after each frame set (`--spin-us`), as the daemon's.
     pub spin_us: u64,
-    /// Capture stamp → the receiver has the sample: the sum of the three parts below.
+    /// Capture stamp → the receiver has the sample: the sum of the four parts below.
     pub handoff: Quantiles,
     /// Capture stamp → the frames written into the loaned sample and sent (the publisher's side).
     pub publish: Quantiles,
     /// Sent → the frames-ready listener notified (the publisher's side).
     pub notify: Quantiles,
-    /// Notified → the receiver's listener returns (the kernel's wake-up of a sleeping process).
+    /// Notified → the receiver's wait returns (the kernel's wake-up of a sleeping receiver; about 0
+    /// for a busy one, which can see the sample before the notification is out).
     pub wake: Quantiles,
-    /// The listener returned → the sample is in hand (the daemon's `node.wait` and `receive`).
+    /// The wait returned → the sample is in hand (the daemon's `node.wait` and `receive`).
     pub take: Quantiles,
 }
 

@@ -638,10 +638,10 @@ pub const FRAMES_FALLBACK: std::time::Duration = std::time::Duration::from_milli
 
 /// How long the daemon busy-waits for the next frame set after each action (and after accepting an
 /// instruction) before it sleeps in the listener (`daemon --spin-us`). A process that sleeps wakes
-/// late (a listener wake-up is 60–270 µs p50–p99 on an idle 2-core VM) and then steps on cold caches
-/// (an in-process step after a 3 ms sleep costs 1.4× one after none, after a 3 ms spin 1.13×), and a
-/// lockstep camera answers an action within this window. The cost: up to this much of one core per
-/// step while an instruction runs.
+/// late: on the idle 2-core VM of the README a listener's wake-up is 57 µs at p50 and 230–270 µs at
+/// p99, where a busy receiver has the frame set 10 / 26 µs after capture. A lockstep camera answers
+/// an action within this window. The cost: up to this much of one core per step while an
+/// instruction runs.
 pub const FRAMES_SPIN: std::time::Duration = std::time::Duration::from_millis(5);
 
 /// Waits for the next frame set while an instruction runs: busy until `spin_until` (the subscriber
