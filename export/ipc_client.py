@@ -196,12 +196,15 @@ class Robot:
         frames = limits(self.node.service_builder(name("frames")).publish_subscribe(iox2.Slice[ctypes.c_uint8]).user_header(FrameHeader),
                         FRAMES_BUFFER).open_or_create()
         self.frames = frames.publisher_builder().initial_max_slice_len(4 * width * height * 3).create()
-        # Wakes the daemon after each frame set (the `frames-ready` event; without it the daemon
-        # still finds the frames within its 1 ms fallback).
-        self.ready = (
-            self.node.service_builder(name("frames-ready")).event().max_listeners(MAX_LISTENERS).max_notifiers(MAX_NOTIFIERS)
-            .max_nodes(EVENT_MAX_NODES).event_id_max_value(EVENT_ID_MAX).open_or_create().notifier_builder().create()
-        )
+
+        def event(what):
+            return (self.node.service_builder(name(what)).event().max_listeners(MAX_LISTENERS).max_notifiers(MAX_NOTIFIERS)
+                    .max_nodes(EVENT_MAX_NODES).event_id_max_value(EVENT_ID_MAX).open_or_create())
+
+        # Wakes the daemon after each frame set (without it the daemon still finds the frames
+        # within its 1 ms fallback); the daemon wakes this client after each action and status event.
+        self.ready = event("frames-ready").notifier_builder().create()
+        self.daemon_out = event("actions-ready").listener_builder().create()
         actions = limits(self.node.service_builder(name("actions")).publish_subscribe(ActionMsg), ACTIONS_BUFFER).open_or_create()
         self.actions = actions.subscriber_builder().create()
         status = limits(self.node.service_builder(name("status")).publish_subscribe(StatusMsg), STATUS_BUFFER).open_or_create()
@@ -305,7 +308,7 @@ class Robot:
             for a in self.drain_actions():
                 if a["frame_sequence"] == sequence:
                     return a
-            time.sleep(0.0002)
+            self.daemon_out.timed_wait(iox2.Duration.from_millis(1))  # until the daemon publishes (1 ms at most)
         raise TimeoutError(f"no action for frame set {sequence}")
 
     def drain_status(self) -> list[dict]:

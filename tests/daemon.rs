@@ -925,3 +925,34 @@ fn sequence_gaps_count_only_numbers_never_received() {
     publish_frames_with(&camera2, header(500), &good).unwrap();
     assert_eq!(wait_rejection(&rig.op, &mut rig.seen, 500, Refusal::Sequence).counters.sequence_gaps, 92);
 }
+
+#[test]
+fn the_daemon_wakes_a_sleeping_base_after_each_status_event_and_action() {
+    // The sim and operators sleep in the actions-ready listener instead of polling: the daemon
+    // notifies after it publishes, so what woke them is there to read at once.
+    let mut rig = Rig::new("wakebase", "models/lo-grid", "grid", &["--quiet", "--beam", "1"]);
+    let camera = rig.camera();
+    let (text, start) = long_grid_episode(4);
+    let quiet = |op: &Operator| op.ready.try_wait(|_| {}).unwrap();
+    let woken = |op: &Operator| {
+        let mut n = 0;
+        op.ready.timed_wait(|_| n += 1, T).unwrap();
+        n
+    };
+    rig.op.drain_status(&mut rig.seen).unwrap();
+    quiet(&rig.op);
+    let id = rig.start(&text, start);
+    assert!(woken(&rig.op) > 0, "no actions-ready notification within {T:?} after START");
+    let from = rig.seen.len();
+    rig.op.drain_status(&mut rig.seen).unwrap();
+    assert!(rig.seen[from..].iter().any(|s| s.instruction_id == id && s.kind() == Some(StatusKind::Accepted)), "woken before ACCEPTED was published");
+    let good = frames(100);
+    for seq in 1..=3 {
+        quiet(&rig.op);
+        publish_frames_with(&camera, header(seq), &good).unwrap();
+        assert!(woken(&rig.op) > 0, "no actions-ready notification within {T:?} after frame set {seq}");
+        let mut acts = Vec::new();
+        rig.op.drain_actions(&mut acts).unwrap();
+        assert!(acts.iter().any(|a| a.instruction_id == id && a.frame_sequence == seq), "woken before the action for frame set {seq} was published: {acts:?}");
+    }
+}

@@ -148,8 +148,7 @@ struct Ports {
     node: Node,
     frames_svc: FramesService,
     frames: FramesSubscriber,
-    actions: ActionsPublisher,
-    status: StatusPublisher,
+    out: Outbox,
     server: InstructionServer,
     ready: WakeupListener,
     status_svc: StatusService,
@@ -160,16 +159,36 @@ impl Ports {
         let node = ipc::node(&format!("sailnav-daemon-{}", std::process::id()))?;
         let frames_svc = frames_service(&node, names)?;
         let frames = ctx(frames_svc.subscriber_builder().create(), "frames subscriber")?;
-        let actions = ctx(actions_service(&node, names)?.publisher_builder().create(), "actions publisher")?;
         let status_svc = status_service(&node, names)?;
-        let status = ctx(status_svc.publisher_builder().create(), "status publisher")?;
+        let out = Outbox {
+            actions: ctx(actions_service(&node, names)?.publisher_builder().create(), "actions publisher")?,
+            status: ctx(status_svc.publisher_builder().create(), "status publisher")?,
+            notifier: ctx(actions_ready_service(&node, names)?.notifier_builder().create(), "actions-ready notifier")?,
+        };
         let server = ctx(instruction_service(&node, names)?.server_builder().create(), "instruction server")?;
         let ready = ctx(wakeup_service(&node, names)?.listener_builder().create(), "frames-ready listener")?;
-        Ok(Ports { node, frames_svc, frames, actions, status, server, ready, status_svc })
+        Ok(Ports { node, frames_svc, frames, out, server, ready, status_svc })
+    }
+}
+
+/// What the daemon publishes: every action and status event is followed by an actions-ready
+/// notification, so that the base and operators sleep until there is something to read.
+struct Outbox {
+    actions: ActionsPublisher,
+    status: StatusPublisher,
+    notifier: WakeupNotifier,
+}
+
+impl Outbox {
+    fn status(&self, s: StatusMsg) {
+        let _ = self.status.send_copy(s);
+        let _ = self.notifier.notify();
     }
 
-    fn send_status(&self, s: StatusMsg) {
-        let _ = self.status.send_copy(s);
+    fn action(&self, a: ActionMsg) -> Result<()> {
+        let sent = ctx(self.actions.send_copy(a), "actions publish");
+        let _ = self.notifier.notify();
+        sent.map(|_| ())
     }
 }
 
@@ -207,7 +226,7 @@ pub fn run_daemon(opts: &DaemonOptions) -> Result<()> {
     let p = Ports::new(&names)?;
     let m = msg!("pid {}, robot {:?}: starting (loading the model {}); STATE is answered, START waits for READY", std::process::id(), opts.robot, opts.model.display());
     log(&m);
-    p.send_status(StatusMsg::new(StatusKind::Starting, 0, 0, 0, c, m.as_str()));
+    p.out.status(StatusMsg::new(StatusKind::Starting, 0, 0, 0, c, m.as_str()));
     let startup = Arc::new(Startup::default());
     let loader = {
         let (o, s) = (opts.clone(), startup.clone());
@@ -226,7 +245,7 @@ pub fn run_daemon(opts: &DaemonOptions) -> Result<()> {
             startup.cancel.store(true, SeqCst);
             let m = msg!("shutting down ({sig}) during start-up, while {}; no instruction ran", startup.describe(opts).as_str());
             log(&m);
-            p.send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::Signal as u32, 0, 0, c, m.as_str()));
+            p.out.status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::Signal as u32, 0, 0, c, m.as_str()));
             linger(&p.status_svc);
             // The loader is not waited for: it may be inside tract or a read that cannot be cut
             // short; the process ends with it.
@@ -243,7 +262,7 @@ pub fn run_daemon(opts: &DaemonOptions) -> Result<()> {
                         _ => (Reject::NotReady, msg!("the daemon is starting ({}): nothing is queued; send it again after READY (STATE tells)", what.as_str())),
                     };
                     c.instructions_rejected += 1;
-                    p.send_status(StatusMsg::new(StatusKind::InstructionRejected, why as u32, 0, 0, c, m.as_str()));
+                    p.out.status(StatusMsg::new(StatusKind::InstructionRejected, why as u32, 0, 0, c, m.as_str()));
                     log(&msg!("instruction request rejected ({why:?}): {}", m.as_str()));
                     InstructionResponse::new(0, false, why, m.as_str())
                 }
@@ -261,13 +280,13 @@ pub fn run_daemon(opts: &DaemonOptions) -> Result<()> {
     let loaded = match joined {
         Ok(Ok(l)) => l,
         Ok(Err(e)) => {
-            p.send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::StartFailed as u32, 0, 0, c, msg!("start-up failed: {e:#}").as_str()));
+            p.out.status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::StartFailed as u32, 0, 0, c, msg!("start-up failed: {e:#}").as_str()));
             linger(&p.status_svc);
             return Err(e);
         }
         Err(_) => {
             let m = "start-up failed: the loader thread panicked";
-            p.send_status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::StartFailed as u32, 0, 0, c, m));
+            p.out.status(StatusMsg::new(StatusKind::Shutdown, ShutdownCode::StartFailed as u32, 0, 0, c, m));
             linger(&p.status_svc);
             bail!("{m}");
         }
@@ -315,7 +334,7 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, c: Counters) -> Result<
     let vg = model.kind() == Kind::Vg;
     let name = model.manifest.name.clone();
     let nav = Navigator::new(model)?;
-    let Ports { node, frames_svc, frames, actions, status, server, ready, status_svc } = p;
+    let Ports { node, frames_svc, frames, out, server, ready, status_svc } = p;
 
     let mode = if width > 1 { Mode::RecedingHorizon } else { Mode::Greedy };
     let mode_text = match (mode, opts.map.as_ref(), vg) {
@@ -341,8 +360,7 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, c: Counters) -> Result<
         scratch,
         watch: crate::heap::LoopWatch::new(30),
         spin_until: Instant::now(),
-        status: &status,
-        actions: &actions,
+        out: &out,
     };
     s.send_status(StatusMsg::new(StatusKind::Ready, mode as u32, 0, 0, s.c, s.mode_text.as_str()));
 
@@ -405,13 +423,12 @@ struct Serving<'a> {
     watch: crate::heap::LoopWatch,
     /// The loop busy-waits for frames until then (`DaemonOptions::spin` after an action or a START).
     spin_until: Instant,
-    status: &'a StatusPublisher,
-    actions: &'a ActionsPublisher,
+    out: &'a Outbox,
 }
 
 impl Serving<'_> {
     fn send_status(&self, s: StatusMsg) {
-        let _ = self.status.send_copy(s);
+        self.out.status(s);
     }
 
     /// Ends the running instruction with a DROPPED event (and says why in the log).
@@ -524,7 +541,7 @@ impl Serving<'_> {
         buf[..text.len()].copy_from_slice(text.as_bytes());
         let run = Running { id, text: buf, text_len: text.len(), sentence: 0, sentences: n, not_before_ns: accepted.timestamp_ns, last_valid: Instant::now(), steps: 0 };
         self.send_status(accepted);
-        send_sentence(self.status, &run, 0, self.c);
+        send_sentence(self.out, &run, 0, self.c);
         self.running = Some(run);
         self.spin_until = Instant::now() + self.opts.spin;
         InstructionResponse::new(id, true, Reject::None, "accepted")
@@ -622,9 +639,9 @@ impl Serving<'_> {
             last: last as u32,
         };
         run.not_before_ns = pub_ns;
-        match self.actions.send_copy(a) {
-            Ok(_) => self.c.actions += 1,
-            Err(e) => log(&msg!("could not publish the action: {e:?}")),
+        match self.out.action(a) {
+            Ok(()) => self.c.actions += 1,
+            Err(e) => log(&msg!("could not publish the action: {e:#}")),
         }
         self.spin_until = Instant::now() + opts.spin;
         self.watch.end();
@@ -648,7 +665,7 @@ impl Serving<'_> {
             ));
         }
         if next_sentence {
-            send_sentence(self.status, run, h.sequence, self.c);
+            send_sentence(self.out, run, h.sequence, self.c);
         }
         if last {
             let code = if action == Action::Stop {
@@ -714,9 +731,9 @@ fn sentence_of(run: &Running, k: usize) -> Option<&str> {
 
 /// The SENTENCE event of the running sentence; `frame_sequence` = the frame set whose action
 /// ended the one before (0 for the first).
-fn send_sentence(status: &StatusPublisher, run: &Running, frame_sequence: u64, c: Counters) {
+fn send_sentence(out: &Outbox, run: &Running, frame_sequence: u64, c: Counters) {
     let m = msg!("sentence {} of {}: {}", run.sentence + 1, run.sentences, sentence_of(run, run.sentence).unwrap_or(""));
-    let _ = status.send_copy(StatusMsg::new(StatusKind::Sentence, run.sentence as u32 + 1, run.id, frame_sequence, c, m.as_str()));
+    out.status(StatusMsg::new(StatusKind::Sentence, run.sentence as u32 + 1, run.id, frame_sequence, c, m.as_str()));
 }
 
 fn text_prefix(r: &InstructionRequest) -> &str {

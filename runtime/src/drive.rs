@@ -224,7 +224,7 @@ pub fn drive(opts: &DriveOptions) -> Result<DriveReport> {
             if t_end.elapsed() > Duration::from_secs(600) {
                 bail!("episode {ep_id}: no FINISHED or DROPPED within 600 s");
             }
-            op.node.wait(Duration::from_micros(500)).ok();
+            op.wait_for_daemon_output(Duration::from_millis(1)).ok();
         };
         counters = end.counters;
         // The final pose: once the sim has applied every action of this instruction.

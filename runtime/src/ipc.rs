@@ -11,6 +11,11 @@
 //! | `P/instruction`    | request-response  | `InstructionRequest` → `InstructionResponse` | operator ↔ daemon |
 //! | `P/status`         | publish-subscribe | `StatusMsg`                          | daemon → anyone      |
 //! | `P/sim`            | request-response  | `SimRequest` → `SimResponse`         | driver ↔ simulated robot |
+//! | `P/frames-ready`   | event             | —                                    | camera → daemon      |
+//! | `P/actions-ready`  | event             | —                                    | daemon → base, operators |
+//!
+//! The two events let every process sleep until there is something to read: nothing in the loop
+//! polls (a waiter's wake-ups on the other core slowed the daemon's step).
 //!
 //! Timestamps are CLOCK_MONOTONIC nanoseconds (Python: `time.clock_gettime_ns(time.CLOCK_MONOTONIC)`),
 //! comparable between processes of one machine.
@@ -69,7 +74,7 @@ pub const MAX_CLIENTS: usize = 8;
 pub const MAX_ACTIVE_REQUESTS: usize = 4;
 /// Responses buffered per request.
 pub const RESPONSE_BUFFER: usize = 2;
-/// `P/frames-ready`: listeners and notifiers at most, and the largest event id.
+/// Event services (`P/frames-ready`, `P/actions-ready`): listeners and notifiers at most, and the largest event id.
 pub const MAX_LISTENERS: usize = 16;
 pub const MAX_NOTIFIERS: usize = 16;
 pub const EVENT_MAX_NODES: usize = 36;
@@ -564,6 +569,7 @@ pub type ActionsPublisher = iceoryx2::port::publisher::Publisher<ipc::Service, A
 pub type StatusPublisher = iceoryx2::port::publisher::Publisher<ipc::Service, StatusMsg, ()>;
 pub type InstructionServer = iceoryx2::port::server::Server<ipc::Service, InstructionRequest, (), InstructionResponse, ()>;
 pub type WakeupListener = iceoryx2::port::listener::Listener<ipc::Service>;
+pub type WakeupNotifier = iceoryx2::port::notifier::Notifier<ipc::Service>;
 
 /// The names of one robot's services.
 #[derive(Clone, Debug)]
@@ -623,14 +629,29 @@ pub fn frames_service(node: &Node, names: &Names) -> Result<FramesService> {
 /// sleeps in its listener instead of polling. A camera that does not notify is still served: the
 /// daemon also wakes every `FRAMES_FALLBACK` and drains the frames service.
 pub fn wakeup_service(node: &Node, names: &Names) -> Result<WakeupService> {
-    node.service_builder(&names.service("frames-ready")?)
+    event_service(node, names, "frames-ready")
+}
+
+/// `P/actions-ready`: an event the daemon notifies after publishing each action and each status
+/// event, so that the base (the sim) and operators sleep in a listener until there is something
+/// to read. Requests on `P/sim` come without an event: the sim also wakes every `BASE_FALLBACK`.
+pub fn actions_ready_service(node: &Node, names: &Names) -> Result<WakeupService> {
+    event_service(node, names, "actions-ready")
+}
+
+/// How long the sim and `Operator::wait_for_daemon_output` sleep at most in the actions-ready
+/// listener: what bounds a `P/sim` request's answer, and the wait on a daemon that does not notify.
+pub const BASE_FALLBACK: Duration = Duration::from_millis(1);
+
+fn event_service(node: &Node, names: &Names, what: &str) -> Result<WakeupService> {
+    node.service_builder(&names.service(what)?)
         .event()
         .max_listeners(MAX_LISTENERS)
         .max_notifiers(MAX_NOTIFIERS)
         .max_nodes(EVENT_MAX_NODES)
         .event_id_max_value(EVENT_ID_MAX)
         .open_or_create()
-        .map_err(err("frames-ready event service"))
+        .map_err(|e| anyhow!("{what} event service: {e:?}"))
 }
 
 /// How long the daemon sleeps at most while an instruction runs when no camera notifies.
@@ -781,6 +802,8 @@ pub struct Operator {
     pub status: iceoryx2::port::subscriber::Subscriber<ipc::Service, StatusMsg, ()>,
     pub actions: iceoryx2::port::subscriber::Subscriber<ipc::Service, ActionMsg, ()>,
     pub frames: FramesService,
+    /// Woken by the daemon after each action and status event (`P/actions-ready`).
+    pub ready: WakeupListener,
 }
 
 impl Operator {
@@ -792,7 +815,15 @@ impl Operator {
         let status = status_service(&node, &names)?.subscriber_builder().create().map_err(err("status subscriber"))?;
         let actions = actions_service(&node, &names)?.subscriber_builder().create().map_err(err("actions subscriber"))?;
         let frames = frames_service(&node, &names)?;
-        Ok(Operator { node, names, instruction, client, status, actions, frames })
+        let ready = actions_ready_service(&node, &names)?.listener_builder().create().map_err(err("actions-ready listener"))?;
+        Ok(Operator { node, names, instruction, client, status, actions, frames, ready })
+    }
+
+    /// Sleeps until the daemon publishes an action or a status event (its actions-ready
+    /// notification), for `timeout` and `BASE_FALLBACK` at most; an error on SIGINT/SIGTERM.
+    pub fn wait_for_daemon_output(&self, timeout: Duration) -> Result<()> {
+        self.ready.timed_wait(|_| {}, timeout.min(BASE_FALLBACK)).map_err(err("actions-ready listener"))?;
+        self.node.wait(Duration::ZERO).map_err(err("interrupted"))
     }
 
     /// Waits until the daemon serves and is ready (STATE answers Idle or Running): a server
@@ -870,7 +901,7 @@ impl Operator {
                 }
                 bail!("no matching status event within {timeout:?}; last events:{m}");
             }
-            self.node.wait(Duration::from_micros(500)).map_err(err("interrupted"))?;
+            self.wait_for_daemon_output(timeout)?;
         }
     }
 }

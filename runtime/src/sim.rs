@@ -37,6 +37,8 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
     let actions = ctx(actions_service(&node, &names)?.subscriber_builder().create(), "actions subscriber")?;
     let status = ctx(status_service(&node, &names)?.subscriber_builder().create(), "status subscriber")?;
     let server = ctx(sim_service(&node, &names)?.server_builder().create(), "sim server")?;
+    // Woken by the daemon's actions and status events; `P/sim` requests wait for BASE_FALLBACK.
+    let daemon_out = ctx(actions_ready_service(&node, &names)?.listener_builder().create(), "actions-ready listener")?;
     let mut pose = match opts.start {
         Some(p) => p,
         None => {
@@ -61,7 +63,7 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
     let mut publish_now = true;
     let (mut published, mut applied, mut blocked) = (0u64, 0u64, 0u64);
     eprintln!("sim: robot {:?}, map {}, {}x{} frames, at {pose}", opts.robot, map.name, opts.size, opts.size);
-    while node.wait(Duration::from_micros(100)).is_ok() {
+    while node.wait(Duration::ZERO).is_ok() {
         while let Some(req) = ctx(server.receive(), "sim receive")? {
             let r = *req.payload();
             let mut ok = 1;
@@ -122,6 +124,9 @@ pub fn run_sim(map: &Map, opts: &SimOptions) -> Result<()> {
             last_pub = Instant::now();
             published += 1;
         }
+        // Everything that came is handled: sleep until the daemon publishes again. A notification
+        // that came while the loop ran is still pending, so the sleep ends at once.
+        let _ = daemon_out.timed_wait(|_| {}, BASE_FALLBACK);
     }
     eprintln!("sim: shutting down; {published} frame sets published, {applied} actions applied ({blocked} blocked moves)");
     Ok(())
