@@ -26,7 +26,8 @@ ALLOWED_OPS = {"MatMul", "Gemm", "Add", "Sub", "Mul", "Div", "Tanh", "Sigmoid", 
                "Softmax", "LogSoftmax", "Gather", "Concat", "Split", "Slice", "Squeeze", "Unsqueeze", "Cast",
                "Equal", "Not", "ReduceSum", "Sqrt", "Constant", "Transpose", "Reshape", "Shape", "MaxPool",
                "GlobalAveragePool", "Flatten", "Identity",
-               "Clip"}  # ReLU6 of EfficientNet-Lite0 (min/max as inputs, opset 11+; tract-onnx reads it)
+               "Clip",  # ReLU6 of EfficientNet-Lite0 (min/max as inputs, opset 11+; tract-onnx reads it)
+               "Exp", "Max"}  # model.softmax, the perception head's, spelt out (tract's goes row by row on x86)
 
 
 def sha256(path):

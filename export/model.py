@@ -33,6 +33,24 @@ def lstm_gates(gates, c):
     return h_new, c_new
 
 
+def last_axis_max(z):
+    """z.amax(-1, keepdim=True), as elementwise maxima of halves (exact): what tract runs as a few vector ops."""
+    while z.shape[-1] > 1:
+        h = z.shape[-1] // 2
+        m = torch.maximum(z[..., :h], z[..., h:2 * h])
+        z = torch.cat([m, z[..., 2 * h:]], dim=-1) if z.shape[-1] % 2 else m
+    return z
+
+
+def softmax(z):
+    """Softmax over the last axis, spelt out, for the perception head: tract's Softmax op (and its ReduceMax) on x86
+    goes row by row, ~0.8 us a row, which was 84 % of the head's time at 10 rows of 40 x 10 labels; these are
+    whole-tensor vector ops. Not for the decoder: there tract pushes the halving's slices into the attention's matrix
+    products (194 nodes instead of 53, 25 % slower), and its two softmaxes are 5 % of its time."""
+    e = (z - last_axis_max(z)).exp()
+    return e / e.sum(dim=-1, keepdim=True)
+
+
 class Encoder(nn.Module):
     def __init__(self, vocab_size, hidden=ENC_HIDDEN):
         super().__init__()
@@ -129,7 +147,7 @@ class PerceptionHead(nn.Module):
         self.head = Head(sum(classes))
 
     def forward(self, u):
-        # One product and one softmax for all labels (not one pair per label: five ops in the graph, not thirty):
+        # One product and one softmax for all labels (not one pair per label):
         # every label's classes padded to the widest label with logit -1e4 (exp gives exactly 0), softmax per row
         # of [4B * labels, widest], the real classes gathered back. The exporter folds the weight padding.
         f = u.reshape(-1, self.feat_dim)                                   # [4B, F]: one row per view
@@ -139,7 +157,7 @@ class PerceptionHead(nn.Module):
         bias = torch.cat([t for c, n in zip(self.classifiers, self.classes) for t in (c.bias, torch.full((w - n,), -1e4))])
         z = F.linear(f, weight, bias).reshape(-1, len(self.classes), w)
         real = [k * w + i for k, n in enumerate(self.classes) for i in range(n)]
-        p = torch.softmax(z, dim=-1).reshape(-1, len(self.classes) * w)[:, real]
+        p = softmax(z).reshape(-1, len(self.classes) * w)[:, real]
         return self.head(p.reshape(-1, 4 * len(real)))
 
 
