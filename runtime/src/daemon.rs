@@ -648,7 +648,7 @@ impl Serving<'_> {
         if opts.log_steps {
             let st = self.nav.stats();
             log(&msg!(
-                "instruction {} step {} frame {}: {} -> {} ({}); step {:.2} ms (navigator {:.2}: backbone {:.2}, head {:.2}, decoder {:.2}, {} backbone runs), handoff {:.3} ms",
+                "instruction {} step {} frame {}: {} -> {} ({}); step {:.2} ms (navigator {:.2}: backbone {:.2}, head {:.2}, decoder {:.2}, {} backbone runs, {} head rows, {} decoder rows), handoff {:.3} ms",
                 run.id,
                 run.steps,
                 h.sequence,
@@ -661,6 +661,8 @@ impl Serving<'_> {
                 st.head.as_secs_f64() * 1e3,
                 st.decoder.as_secs_f64() * 1e3,
                 st.backbone_runs,
+                st.head_rows,
+                st.decoder_rows,
                 handoff_ns as f64 / 1e6
             ));
         }

@@ -6,7 +6,7 @@
 //! - a static bootstrap pool (`BOOTSTRAP`, in .bss) that serves what Rust's runtime, argument
 //!   parsing and the manifest read allocate before the region exists;
 //! - the region, one anonymous mapping reserved by [`reserve`] at start, every page faulted in
-//!   (`MAP_POPULATE`), optionally locked (`mlockall`).
+//!   in 2 MiB pages where the kernel has them (`MADV_HUGEPAGE`), optionally locked (`mlockall`).
 //!
 //! Nothing falls back to the system allocator: when both pools are exhausted the allocator writes
 //! a message naming `--heap-mib` / `SAILNAV_HEAP_MIB` to stderr and returns null, and Rust aborts.
@@ -225,15 +225,25 @@ unsafe impl GlobalAlloc for FixedHeap {
 /// heap; with `lock`, `mlockall` keeps all of the process's pages (and future ones) resident.
 /// Call once, early in `main`, before other threads start. Also faults in the bootstrap pool's
 /// pages, so that no heap page is touched for the first time later.
+const HUGE_PAGE: usize = 2 << 20;
+
 pub fn reserve(heap: &FixedHeap, bytes: usize, lock: bool) -> Result<(), String> {
     if REGION.1.load(Relaxed) != 0 {
         return Err("the heap region is already reserved".into());
     }
-    let bytes = bytes.next_multiple_of(4096);
+    // 2 MiB pages where the kernel has them (transparent huge pages, asked for with madvise): the
+    // graphs' weights and buffers then take a few TLB entries instead of hundreds, which a step's
+    // matrix products feel (bench --latency vg-jelly, four runs each, idle: total p50 2.29 -> 2.17
+    // ms, p99 6.2 -> 5.5). The region is aligned to 2 MiB within a mapping one huge page larger,
+    // and faulted in below, after the advice; where THP is off the advice does nothing.
+    let bytes = bytes.next_multiple_of(HUGE_PAGE);
     // Safety: a fresh private anonymous mapping; checked below.
-    let p = unsafe {
-        libc::mmap(null_mut(), bytes, libc::PROT_READ | libc::PROT_WRITE, libc::MAP_PRIVATE | libc::MAP_ANONYMOUS | libc::MAP_POPULATE, -1, 0)
-    };
+    let m = unsafe { libc::mmap(null_mut(), bytes + HUGE_PAGE, libc::PROT_READ | libc::PROT_WRITE, libc::MAP_PRIVATE | libc::MAP_ANONYMOUS, -1, 0) };
+    let p = if m == libc::MAP_FAILED { m } else { (m as usize).next_multiple_of(HUGE_PAGE) as *mut libc::c_void };
+    if p != libc::MAP_FAILED {
+        // Safety: advice on pages of the fresh mapping; a failure (no THP) leaves 4 KiB pages.
+        unsafe { libc::madvise(p, bytes, libc::MADV_HUGEPAGE) };
+    }
     if p == libc::MAP_FAILED {
         return Err(format!(
             "cannot reserve a {} MiB heap region: {}; lower --heap-mib (or SAILNAV_HEAP_MIB)",
@@ -241,8 +251,8 @@ pub fn reserve(heap: &FixedHeap, bytes: usize, lock: bool) -> Result<(), String>
             std::io::Error::last_os_error()
         ));
     }
-    // MAP_POPULATE is best effort; writing one byte per page makes sure every page is present and
-    // private (not the shared zero page) before the Tlsf writes its headers.
+    // Writing one byte per page makes every page present and private (not the shared zero page)
+    // before the Tlsf writes its headers.
     for off in (0..bytes).step_by(4096) {
         // Safety: inside the fresh mapping.
         unsafe { std::ptr::write_volatile((p as *mut u8).add(off), 0) };
