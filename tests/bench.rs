@@ -177,3 +177,44 @@ fn check_handoff(v: &Value) {
         assert!(num(v, &format!("{part}.p50_us")) <= num(v, "handoff.max_us"), "{part}");
     }
 }
+
+fn profile(model: &str, args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_runtime")).current_dir(root()).args(["profile", "--model", model, "--runs", "20"]).args(args).output().unwrap()
+}
+
+#[test]
+fn profile_times_every_node_of_each_graph_and_the_head_has_no_softmax_op() {
+    let out = std::env::temp_dir().join(format!("sailnav-profile-{}.json", std::process::id()));
+    let st = profile("models/vg-jelly", &["--rows", "4", "--json", out.to_str().unwrap()]);
+    assert!(st.status.success(), "profile failed: {}", String::from_utf8_lossy(&st.stderr));
+    let v: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    let _ = std::fs::remove_file(out);
+    let graphs = v["graphs"].as_array().unwrap();
+    let names: Vec<&str> = graphs.iter().map(|g| g["graph"].as_str().unwrap()).collect();
+    assert_eq!(names, ["encoder", "backbone", "head", "decoder"]);
+    for g in graphs {
+        let nodes = g["nodes"].as_array().unwrap();
+        assert!(!nodes.is_empty(), "{}", g["graph"]);
+        let mut ids: Vec<u64> = nodes.iter().map(|n| n["id"].as_u64().unwrap()).collect();
+        ids.dedup();
+        assert_eq!(ids.len(), nodes.len(), "a node is listed twice in {}", g["graph"]);
+        assert!(nodes.iter().all(|n| n["seconds"].as_f64().unwrap() >= 0.0));
+        let sum: f64 = nodes.iter().map(|n| n["seconds"].as_f64().unwrap()).sum();
+        assert!((sum - g["seconds"].as_f64().unwrap()).abs() < 1e-9 && sum > 0.0);
+        assert!(nodes.iter().any(|n| n["op"].as_str().unwrap().contains("MatMul")), "{}: no matrix product", g["graph"]);
+    }
+    assert_eq!(graphs[2]["rows"], 4);
+    // The shipped head spells its softmax out: tract's Softmax op runs row by row on x86.
+    let head_ops: Vec<&str> = graphs[2]["nodes"].as_array().unwrap().iter().map(|n| n["op"].as_str().unwrap()).collect();
+    assert!(!head_ops.iter().any(|op| op.contains("Softmax")), "{head_ops:?}");
+}
+
+#[test]
+fn profile_refuses_unknown_graphs_and_graphs_the_model_lacks_by_name() {
+    let st = profile("models/vg-jelly", &["--graph", "nope"]);
+    assert!(!st.status.success());
+    assert!(String::from_utf8_lossy(&st.stderr).contains("unknown graph \"nope\": use one of encoder, backbone, head, decoder"));
+    let st = profile("models/lo-jelly", &["--graph", "head"]);
+    assert!(!st.status.success());
+    assert!(String::from_utf8_lossy(&st.stderr).contains("a language-only model has no head graph"));
+}

@@ -701,3 +701,92 @@ impl std::fmt::Display for HandoffReport {
         writeln!(f, "  take (the wait returned -> the sample in hand): {}", self.take)
     }
 }
+
+/// `runtime profile`: where tract spends one run of each graph, node by node.
+#[derive(Debug, Serialize)]
+pub struct ProfileReport {
+    pub model: String,
+    pub runs: usize,
+    pub graphs: Vec<GraphProfile>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct GraphProfile {
+    pub graph: String,
+    /// Rows of the plan profiled (the head's and decoder's ladder rung that holds `--rows`).
+    pub rows: usize,
+    /// Sum of the nodes' mean times, seconds per run.
+    pub seconds: f64,
+    pub nodes: Vec<crate::plan::NodeTime>,
+}
+
+impl GraphProfile {
+    /// (op, seconds per run, nodes), slowest first.
+    pub fn by_op(&self) -> Vec<(String, f64, usize)> {
+        let mut ops: Vec<(String, f64, usize)> = Vec::new();
+        for n in &self.nodes {
+            match ops.iter_mut().find(|o| o.0 == n.op) {
+                Some(o) => {
+                    o.1 += n.seconds;
+                    o.2 += 1;
+                }
+                None => ops.push((n.op.clone(), n.seconds, 1)),
+            }
+        }
+        ops.sort_by(|a, b| b.1.total_cmp(&a.1));
+        ops
+    }
+}
+
+pub const GRAPHS: [&str; 4] = ["encoder", "backbone", "head", "decoder"];
+
+/// Profiles `graph` (every graph of the model when None) of the model in `dir`, `rows` rows for the
+/// head and decoder, over `runs` runs after `runs / 10` warm-up runs, on zero inputs (the graphs
+/// have no data-dependent branches, so their cost does not depend on the values).
+pub fn profile(dir: &Path, graph: Option<&str>, rows: usize, runs: usize) -> Result<ProfileReport> {
+    if rows == 0 || runs == 0 {
+        bail!("--rows and --runs must be at least 1");
+    }
+    if let Some(g) = graph.filter(|g| !GRAPHS.contains(g)) {
+        bail!("unknown graph {g:?}: use one of {}", GRAPHS.join(", "));
+    }
+    let mut model = Model::load(dir, rows)?;
+    let rung = model.rung(rows);
+    let mut graphs = Vec::new();
+    for name in GRAPHS.iter().filter(|g| graph.is_none_or(|want| want == **g)) {
+        let (g, plan_rows) = match *name {
+            "encoder" => (Some(&mut model.encoder), 1),
+            "backbone" => (model.backbone.as_mut(), 4),
+            "head" => (model.heads.get_mut(rung), rows),
+            _ => (model.decoders.get_mut(rung), rows),
+        };
+        let Some(g) = g else {
+            if graph.is_some() {
+                bail!("{}: a language-only model has no {name} graph", dir.display());
+            }
+            continue;
+        };
+        g.profile(runs / 10)?;
+        let nodes = g.profile(runs)?;
+        graphs.push(GraphProfile { graph: name.to_string(), rows: plan_rows, seconds: nodes.iter().map(|n| n.seconds).sum(), nodes });
+    }
+    Ok(ProfileReport { model: dir.display().to_string(), runs, graphs })
+}
+
+impl std::fmt::Display for ProfileReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "profile of {} ({} runs per graph, tract {}, zero inputs; the backbone's rows are its four views)", self.model, self.runs, env!("TRACT_VERSION"))?;
+        for g in &self.graphs {
+            writeln!(f, "{} at {} rows: {:.1} us per run over {} nodes", g.graph, g.rows, g.seconds * 1e6, g.nodes.len())?;
+            for (op, s, n) in g.by_op().iter().take(8) {
+                writeln!(f, "  {op:<28} {:8.1} us {:5.1} %  ({n} nodes)", s * 1e6, 100.0 * s / g.seconds.max(1e-12))?;
+            }
+            let mut slow: Vec<&crate::plan::NodeTime> = g.nodes.iter().collect();
+            slow.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
+            for n in slow.iter().take(5) {
+                writeln!(f, "    #{:<3} {:<24} {:8.1} us  {}", n.id, n.op, n.seconds * 1e6, n.name)?;
+            }
+        }
+        Ok(())
+    }
+}

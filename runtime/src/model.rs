@@ -312,6 +312,11 @@ impl Graph {
         self.plan.run()
     }
 
+    /// Each node's mean time over `runs` runs on the current inputs (tract only).
+    pub fn profile(&mut self, runs: usize) -> Result<Vec<crate::plan::NodeTime>> {
+        self.plan.profile(runs)
+    }
+
     pub fn output_f32(&self, ix: usize) -> Result<&[f32]> {
         self.plan.output_f32(ix)
     }

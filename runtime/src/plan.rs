@@ -18,6 +18,19 @@ pub trait Plan: Send {
     /// Runs the graph on the current inputs. Outputs stay readable until an input is written.
     fn run(&mut self) -> Result<()>;
     fn output_f32(&self, ix: usize) -> Result<&[f32]>;
+    /// Runs the graph `runs` times on the current inputs, timing each node (`runtime profile`).
+    fn profile(&mut self, _runs: usize) -> Result<Vec<NodeTime>> {
+        anyhow::bail!("per-node profiles are tract's: this engine has none")
+    }
+}
+
+/// One node's share of a graph run (`Plan::profile`): mean seconds per run.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct NodeTime {
+    pub id: usize,
+    pub name: String,
+    pub op: String,
+    pub seconds: f64,
 }
 
 /// A graph input or output as the manifest declares it, with B resolved to the plan's rows.
@@ -85,5 +98,33 @@ impl Plan for TractPlan {
     fn output_f32(&self, ix: usize) -> Result<&[f32]> {
         ensure!(self.ran, "{}: output read before run", self.file.display());
         Ok(self.state.output(ix)?.try_as_plain_ram()?.as_slice::<f32>()?)
+    }
+
+    fn profile(&mut self, runs: usize) -> Result<Vec<NodeTime>> {
+        let mut total: Vec<Option<(String, String, f64)>> = Vec::new();
+        for _ in 0..runs {
+            self.release();
+            for (ix, t) in self.inputs.iter().enumerate() {
+                self.state.set_input(ix, TValue::from_const(t.clone()))?;
+            }
+            self.ran = true;
+            self.state
+                .exec_plan_with_eval(|session, op_state, node, inputs| {
+                    let t = std::time::Instant::now();
+                    let out = tract_onnx::tract_core::plan::eval(session, op_state, node, inputs);
+                    if total.len() <= node.id {
+                        total.resize(node.id + 1, None);
+                    }
+                    let e = total[node.id].get_or_insert_with(|| (node.name.clone(), node.op.name().to_string(), 0.0));
+                    e.2 += t.elapsed().as_secs_f64();
+                    out
+                })
+                .with_context(|| format!("profiling {}", self.file.display()))?;
+        }
+        Ok(total
+            .into_iter()
+            .enumerate()
+            .filter_map(|(id, n)| n.map(|(name, op, s)| NodeTime { id, name, op, seconds: s / runs.max(1) as f64 }))
+            .collect())
     }
 }

@@ -298,6 +298,21 @@ pub enum Job {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Where tract spends a graph run, node by node and per op kind (one thread).
+    Profile {
+        #[arg(long, default_value = "models/vg-jelly")]
+        model: PathBuf,
+        /// encoder, backbone, head or decoder (default: every graph of the model).
+        #[arg(long)]
+        graph: Option<String>,
+        /// Rows of the head and decoder plans (a beam round's hypotheses).
+        #[arg(long, default_value_t = 10)]
+        rows: usize,
+        #[arg(long, default_value_t = 1000)]
+        runs: usize,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Benchmark: render all node x direction frames of the three maps, multithreaded.
     BenchRender {
         #[arg(long, default_value_t = 224)]

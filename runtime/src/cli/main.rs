@@ -43,7 +43,7 @@ fn job_model(job: &Job) -> sailnav::heap::Sizing {
     use sailnav::heap::Sizing;
     match job {
         Job::Eval { all: true, models, .. } | Job::Robustness { models, .. } => Sizing::Models(models.clone()),
-        Job::Eval { model, .. } | Job::Atlas { model, .. } | Job::Daemon { model, .. } | Job::Drive { model, .. } => Sizing::Model(model.clone()),
+        Job::Eval { model, .. } | Job::Atlas { model, .. } | Job::Daemon { model, .. } | Job::Drive { model, .. } | Job::Profile { model, .. } => Sizing::Model(model.clone()),
         Job::Bench { model, .. } => Sizing::Model(model.clone().or_else(|| sailnav::bench::default_model(std::path::Path::new("models")).ok()).unwrap_or_default()),
         Job::Check | Job::Map { .. } | Job::Sim { .. } | Job::BenchIpc { .. } => Sizing::Small,
         // render, worlds, dataset, bench-render, and any job added later: the roomy default.
@@ -173,6 +173,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Job::BenchIpc { sink: true, robot, spin_us, .. } => bench::handoff_sink(&robot, std::time::Duration::from_micros(spin_us))?,
         Job::BenchIpc { frames, size, spin_us, json, .. } => report(&bench::bench_handoff(frames, size, std::time::Duration::from_micros(spin_us))?, json.as_deref())?,
+        Job::Profile { model, graph, rows, runs, json } => report(&bench::profile(&model, graph.as_deref(), rows, runs)?, json.as_deref())?,
         Job::BenchRender { size } => {
             let maps = sailnav::sail::MAP_NAMES.iter().map(|m| sailnav::sail::load_map(&dir, m)).collect::<Result<Vec<_>, _>>()?;
             report(&sailnav::render::bench_render(&maps, size), None)?;
