@@ -62,6 +62,9 @@ CONFIGS = {
                                     "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
                                     "--distill-from", "px-patch-swap-md-nohead", "px-patch-swap-md-nohead-kd",
                                     "--distill", "0.5"],
+    # the shipped recipe on a perception backbone trained on 800 generated worlds (held-out item in view 92-96 %)
+    "px-patch800-swap-md-nohead": ["--kind", "vg", "--features", "perception", "--cnn", "patch", "--perception-worlds",
+                                   "800", *SHIPPED, "--swap", "1", "--modality-dropout", "0.3", "--no-heading"],
     # the paper's recipe done honestly: frozen ImageNet EfficientNet-Lite0 features (no named columns: no swap)
     "lite0-md-nohead": ["--kind", "vg", "--features", "lite0", *SHIPPED, "--feat-dropout", "0.3",
                         "--modality-dropout", "0.3", "--no-heading"],
@@ -190,11 +193,11 @@ def ensemble(configs, folds=data.MAPS, K=10):
     if len(features) > 1:
         raise SystemExit(f"ensemble: {', '.join(configs)} read different features {sorted(features)}; "
                          "name configurations that share one")
-    (kind, feature, cnn), = features
+    (kind, feature, cnn, pw), = features
     worlds, episodes = data.load_worlds(), data.load_episodes()
     out = {}
     for fold in folds:
-        feats = load_features(fold, worlds, feature, cnn) if kind == "vg" else None
+        feats = load_features(fold, worlds, feature, cnn, pw) if kind == "vg" else None
         members = trained_seeds(configs, fold, RUNS)
         agents = [Agent(load_navigator(ck), data.Vocab(ck["vocab"]), worlds, feats) for _, ck in members]
         _, dev, test = data.splits(episodes, fold)
@@ -206,11 +209,11 @@ def ensemble(configs, folds=data.MAPS, K=10):
 
 
 def feature_of(config):
-    """(kind, features, cnn) that a configuration's runs read."""
+    """(kind, features, cnn, perception worlds) that a configuration's runs read."""
     args = CONFIGS[config]
     def arg(flag, default):
         return args[args.index(flag) + 1] if flag in args else default
-    return arg("--kind", "vg"), arg("--features", "cnn"), arg("--cnn", "compact")
+    return arg("--kind", "vg"), arg("--features", "cnn"), arg("--cnn", "compact"), int(arg("--perception-worlds", 400))
 
 
 def main():

@@ -173,13 +173,15 @@ def load_teachers(configs, heldout, vocab, runs=None):
     return models, paths
 
 
-def perception_files(cnn):
-    """The perception backbone of CNN kind `cnn` (model.CNN_KERNEL): its checkpoint and its SAIL feature tables."""
+def perception_files(cnn, perception_worlds=400):
+    """The perception backbone of CNN kind `cnn` (model.CNN_KERNEL) trained on `perception_worlds` generated worlds:
+    its checkpoint and its SAIL feature tables."""
     stem = "perception" if cnn == "compact" else f"perception-{cnn}"
+    stem += "" if perception_worlds == 400 else f"-n{perception_worlds}"
     return TRAIN_DIR / f"{stem}.pt", TRAIN_DIR / f"{stem}-features.npz"
 
 
-def load_features(heldout, worlds, features="cnn", cnn="compact"):
+def load_features(heldout, worlds, features="cnn", cnn="compact", perception_worlds=400):
     """cnn: the fold's frozen backbone features (train backbone); oracle: the renderer's ground-truth labels, one-hot
     per head and view (an upper bound for training experiments, never shipped); oracle-visible: the same with the
     perception backbone's heads (item_visible, what each view shows, instead of item_here)."""
@@ -194,9 +196,10 @@ def load_features(heldout, worlds, features="cnn", cnn="compact"):
         z = np.load(p)
         return Features({m: z[m] for m in data.MAPS}, worlds, columns=None)
     if features == "perception":  # one backbone for every fold, trained on generated worlds only
-        p = perception_files(cnn)[1]
+        p = perception_files(cnn, perception_worlds)[1]
         if not p.exists():
-            raise SystemExit(f"{p} is missing: run `python -m export.train perception --cnn {cnn}` first")
+            raise SystemExit(f"{p} is missing: run `python -m export.train perception --cnn {cnn} "
+                             f"--perception-worlds {perception_worlds}` first")
         z = np.load(p)
         return Features({m: z[m] for m in data.MAPS}, worlds, columns=label_columns(PERCEPTION_HEADS))
     p = TRAIN_DIR / f"features-{heldout}.npz"
@@ -305,7 +308,7 @@ class EntitySwap:
 def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=0.0, word_dropout=0.0,
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
               features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0,
-              ema=0.0, distill_from=None, distill=0.5):
+              ema=0.0, distill_from=None, distill=0.5, perception_worlds=400):
     """ema > 0: dev selection, best.pt and the exported model use an exponential moving average of the weights
     (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
     that best-of-epochs selection on a small dev half otherwise picks up.
@@ -326,7 +329,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
                                   np.random.default_rng(10_000 + seed))
     for e in train + dev + test:
         vocab.encode(e["text"])  # asserts 1..64 tokens
-    feats = load_features(heldout, worlds, features, cnn) if kind == "vg" else None
+    feats = load_features(heldout, worlds, features, cnn, perception_worlds) if kind == "vg" else None
     feat_dim = feats.table[data.MAPS[0]].shape[-1] if feats else 0
     model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout, heading=heading,
                       late=late)
@@ -354,6 +357,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
                    templates=templates)
     if kind == "vg" and features == "perception":
         cfg.update(cnn=cnn)
+        if perception_worlds != 400:  # the runs before this option read the 400-world backbone and say nothing
+            cfg.update(perception_worlds=perception_worlds)
     if ema > 0:
         cfg.update(ema=ema)
     if teachers:
@@ -425,7 +430,8 @@ def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, b
           "feat_dim": model.feat_dim, "model": model.state_dict(), "training": training,
           "heading": model.use_heading, "late": model.decoder.late is not None}
     if kind == "vg" and cfg.get("features") == "perception":
-        bb = torch.load(perception_files(cfg.get("cnn", "compact"))[0], weights_only=False)
+        bb = torch.load(perception_files(cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400))[0],
+                        weights_only=False)
         ck.update(arch="perception", cnn=bb.get("cnn", "compact"), backbone=bb["model"], image=bb["image"],
                   backbone_weights=bb["weights"], head_sizes=bb["head_sizes"])
         training["backbone"] = bb["record"]
@@ -602,7 +608,7 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     g = torch.Generator().manual_seed(seed)
-    ck_path, table_path = perception_files(cnn)
+    ck_path, table_path = perception_files(cnn, count)
     log = ck_path.with_suffix(".log")
     n = len(Xn)
     for ep in range(epochs):
@@ -663,6 +669,8 @@ def main():
     ap.add_argument("--distill-from", metavar="CONFIG", nargs="+",
                     help="ensemble distillation: the seeds of these sweep configurations on the fold are the teachers")
     ap.add_argument("--distill", type=float, default=0.5, help="weight of the teachers' distribution in the loss")
+    ap.add_argument("--perception-worlds", type=int, default=400,
+                    help="generated worlds the perception backbone is trained on (perception), or was (nav)")
     ap.add_argument("--name")
     ap.add_argument("--out-dir", type=Path, default=TRAIN_DIR)
     ap.add_argument("--threads", type=int, default=1)
@@ -672,7 +680,7 @@ def main():
     torch.set_num_threads(a.threads)
     TRAIN_DIR.mkdir(parents=True, exist_ok=True)
     if a.what == "perception":
-        print(json.dumps(pretrain_perception(epochs=a.bb_epochs, cnn=a.cnn), indent=1))
+        print(json.dumps(pretrain_perception(count=a.perception_worlds, epochs=a.bb_epochs, cnn=a.cnn), indent=1))
         return
     if a.heldout is None:
         ap.error(f"{a.what} needs --heldout (one of {', '.join(data.MAPS)})")
@@ -682,7 +690,8 @@ def main():
     r = train_nav(a.kind, a.heldout, a.epochs, a.patience, a.batch, a.seed, a.dropout, a.word_dropout, a.name,
                   out_dir=a.out_dir, feat_dropout=a.feat_dropout, features=a.features, swap=a.swap,
                   modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn,
-                  templates=a.templates, ema=a.ema, distill_from=a.distill_from, distill=a.distill)
+                  templates=a.templates, ema=a.ema, distill_from=a.distill_from, distill=a.distill,
+                  perception_worlds=a.perception_worlds)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 

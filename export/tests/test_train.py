@@ -181,3 +181,14 @@ def test_an_ensemble_decides_by_the_mean_of_its_agents_probabilities(episodes):
     ta, tb = a.teacher(dict(ep, gold=hy.actions)), b.teacher(dict(ep, gold=hy.actions))
     expect = sum(np.log((np.exp(x[act]) + np.exp(y[act])) / 2) for x, y, act in zip(ta, tb, hy.actions))
     assert abs(float(hy.score) - expect) < 1e-4
+
+
+def test_a_perception_backbone_is_named_by_its_cnn_and_worlds_and_ensembles_do_not_mix_them():
+    from export import sweep
+    assert train.perception_files("patch")[0].name == "perception-patch.pt"  # the shipped one keeps its name
+    assert train.perception_files("patch", 800)[1].name == "perception-patch-n800-features.npz"
+    assert train.perception_files("compact", 800)[0].name == "perception-n800.pt"
+    assert sweep.feature_of("px-patch800-swap-md-nohead") == ("vg", "perception", "patch", 800)
+    assert sweep.feature_of("px-patch-swap-md-nohead") == ("vg", "perception", "patch", 400)
+    with pytest.raises(SystemExit, match="read different features"):
+        sweep.ensemble(["px-patch-swap-md-nohead", "px-patch800-swap-md-nohead"])
