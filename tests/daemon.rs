@@ -956,3 +956,24 @@ fn the_daemon_wakes_a_sleeping_base_after_each_status_event_and_action() {
         assert!(acts.iter().any(|a| a.instruction_id == id && a.frame_sequence == seq), "woken before the action for frame set {seq} was published: {acts:?}");
     }
 }
+
+#[test]
+fn state_cancel_and_sigterm_are_handled_while_the_daemon_busy_waits_for_frames() {
+    // A 60 s busy-wait after START and a camera that publishes nothing: a request or a signal must
+    // end the wait at once, not when it runs out (each wait below gives up after 10 s).
+    let mut rig = Rig::new("spinreq", "models/lo-grid", "grid", &["--quiet", "--beam", "1", "--spin-us", "60000000"]);
+    let _camera = rig.camera();
+    let (text, start) = long_grid_episode(4);
+    let id = rig.start(&text, start);
+    let wait = Duration::from_secs(10);
+    let st = rig.op.state(wait).expect("STATE during the busy-wait");
+    assert_eq!((st.state(), st.instruction_id), (Some(DaemonState::Running), id), "{}", st.message());
+    let c = rig.op.request(InstructionRequest::cancel(), wait).expect("CANCEL during the busy-wait");
+    assert_eq!(c.accepted, 1, "{}", c.message());
+    rig.op.wait_status(&mut rig.seen, wait, |s| s.instruction_id == id && s.kind() == Some(StatusKind::Dropped)).unwrap();
+    rig.start(&text, start);
+    let t0 = Instant::now();
+    let exit = rig.d.proc.terminate(Duration::from_secs(30));
+    assert!(exit.is_some_and(|s| s.success()), "the daemon did not exit cleanly on SIGTERM");
+    assert!(t0.elapsed() < wait, "SIGTERM took {:?}: it waited for the busy-wait", t0.elapsed());
+}

@@ -619,7 +619,7 @@ pub fn handoff_sink(robot: &str, spin: Duration) -> Result<()> {
     let actions = ctx(actions_service(&node, &names)?.publisher_builder().create(), "actions publisher")?;
     let mut spin_until = Instant::now();
     loop {
-        wait_for_frames(&frames, &ready, spin_until);
+        wait_for_frames(&frames, &ready, spin_until, || false);
         let woke = now_ns();
         if node.wait(Duration::ZERO).is_err() {
             return Ok(());

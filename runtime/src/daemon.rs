@@ -370,7 +370,7 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, c: Counters) -> Result<
     // once; one that does not is drained every FRAMES_FALLBACK. Idle, it polls every 1 ms.
     let wait = |busy: bool, spin_until: Instant| {
         if busy {
-            wait_for_frames(&frames, &ready, spin_until);
+            wait_for_frames(&frames, &ready, spin_until, || server.has_requests().unwrap_or(true) || signal::requested().is_some());
             stop_signal(node.wait(Duration::ZERO))
         } else {
             stop_signal(node.wait(Duration::from_millis(1)))

@@ -667,9 +667,14 @@ pub const FRAMES_SPIN: std::time::Duration = std::time::Duration::from_millis(5)
 
 /// Waits for the next frame set while an instruction runs: busy until `spin_until` (the subscriber
 /// is checked, nothing sleeps), then asleep in the frames-ready listener for up to `FRAMES_FALLBACK`.
-/// Returns as soon as a frame set is there or a notification comes.
-pub fn wait_for_frames(frames: &FramesSubscriber, ready: &WakeupListener, spin_until: std::time::Instant) {
+/// Returns as soon as a frame set is there, a notification comes or (while busy) `other` says there
+/// is something else to do (the daemon: an instruction request or a signal), so a CANCEL, a STATE
+/// or a SIGTERM is handled at once, not after the busy-wait.
+pub fn wait_for_frames(frames: &FramesSubscriber, ready: &WakeupListener, spin_until: std::time::Instant, other: impl Fn() -> bool) {
     while std::time::Instant::now() < spin_until {
+        if other() {
+            return;
+        }
         if frames.has_samples().unwrap_or(true) {
             // The camera's notification for it is consumed, so the next sleep is not cut short.
             let _ = ready.try_wait(|_| {});
