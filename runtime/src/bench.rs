@@ -713,7 +713,7 @@ pub struct ProfileReport {
 #[derive(Debug, Serialize)]
 pub struct GraphProfile {
     pub graph: String,
-    /// Rows of the plan profiled (the head's and decoder's ladder rung that holds `--rows`).
+    /// Rows of the plan profiled (`--rows` for the head and decoder, the four views for the backbone).
     pub rows: usize,
     /// Sum of the nodes' mean times, seconds per run.
     pub seconds: f64,
@@ -750,15 +750,15 @@ pub fn profile(dir: &Path, graph: Option<&str>, rows: usize, runs: usize) -> Res
     if let Some(g) = graph.filter(|g| !GRAPHS.contains(g)) {
         bail!("unknown graph {g:?}: use one of {}", GRAPHS.join(", "));
     }
+    // The widest rung of the head and decoder ladders is planned for exactly `rows`.
     let mut model = Model::load(dir, rows)?;
-    let rung = model.rung(rows);
     let mut graphs = Vec::new();
     for name in GRAPHS.iter().filter(|g| graph.is_none_or(|want| want == **g)) {
         let (g, plan_rows) = match *name {
             "encoder" => (Some(&mut model.encoder), 1),
             "backbone" => (model.backbone.as_mut(), 4),
-            "head" => (model.heads.get_mut(rung), rows),
-            _ => (model.decoders.get_mut(rung), rows),
+            "head" => (model.heads.last_mut(), rows),
+            _ => (model.decoders.last_mut(), rows),
         };
         let Some(g) = g else {
             if graph.is_some() {

@@ -14,8 +14,8 @@
 //! | `P/frames-ready`   | event             | —                                    | camera → daemon      |
 //! | `P/actions-ready`  | event             | —                                    | daemon → base, operators |
 //!
-//! The two events let every process sleep until there is something to read: nothing in the loop
-//! polls (a waiter's wake-ups on the other core slowed the daemon's step).
+//! The two events let every process sleep until there is something to read (with a 1 ms fallback
+//! for a peer that does not notify).
 //!
 //! Timestamps are CLOCK_MONOTONIC nanoseconds (Python: `time.clock_gettime_ns(time.CLOCK_MONOTONIC)`),
 //! comparable between processes of one machine.

@@ -71,6 +71,16 @@ impl TractPlan {
             self.ran = false;
         }
     }
+
+    /// Hands the current inputs to tract for one run (a pointer each, no copy).
+    fn feed(&mut self) -> Result<()> {
+        self.release();
+        for (ix, t) in self.inputs.iter().enumerate() {
+            self.state.set_input(ix, TValue::from_const(t.clone()))?;
+        }
+        self.ran = true;
+        Ok(())
+    }
 }
 
 impl Plan for TractPlan {
@@ -87,11 +97,7 @@ impl Plan for TractPlan {
     }
 
     fn run(&mut self) -> Result<()> {
-        self.release();
-        for (ix, t) in self.inputs.iter().enumerate() {
-            self.state.set_input(ix, TValue::from_const(t.clone()))?;
-        }
-        self.ran = true;
+        self.feed()?;
         self.state.exec().with_context(|| format!("running {}", self.file.display()))
     }
 
@@ -103,11 +109,7 @@ impl Plan for TractPlan {
     fn profile(&mut self, runs: usize) -> Result<Vec<NodeTime>> {
         let mut total: Vec<Option<(String, String, f64)>> = Vec::new();
         for _ in 0..runs {
-            self.release();
-            for (ix, t) in self.inputs.iter().enumerate() {
-                self.state.set_input(ix, TValue::from_const(t.clone()))?;
-            }
-            self.ran = true;
+            self.feed()?;
             self.state
                 .exec_plan_with_eval(|session, op_state, node, inputs| {
                     let t = std::time::Instant::now();
