@@ -218,3 +218,18 @@ fn profile_refuses_unknown_graphs_and_graphs_the_model_lacks_by_name() {
     assert!(!st.status.success());
     assert!(String::from_utf8_lossy(&st.stderr).contains("a language-only model has no head graph"));
 }
+
+#[test]
+fn bench_idle_ms_sleeps_before_each_instruction_outside_the_timed_steps() {
+    let t0 = std::time::Instant::now();
+    let v = bench_model(&root().join("models/lo-jelly"), &["--latency", "--idle-ms", "200"]);
+    let wall = t0.elapsed().as_secs_f64();
+    let episodes = v["actions"].as_array().unwrap().len();
+    assert!(episodes >= 2, "{episodes} episodes");
+    assert_eq!(num(&v, "idle_ms_before_instruction"), 200.0);
+    assert!(wall >= 0.2 * episodes as f64, "{episodes} episodes in {wall:.2} s: the 200 ms idle was not slept before each");
+    assert!(num(&v, "stages.total.max_ms") < 200.0, "a timed step holds the idle sleep: {}", v["stages"]["total"]);
+    let st = Command::new(env!("CARGO_BIN_EXE_runtime")).current_dir(root()).args(["bench", "--idle-ms=-1"]).output().unwrap();
+    assert!(!st.status.success());
+    assert!(String::from_utf8_lossy(&st.stderr).contains("--idle-ms -1: give 0 to 60000 ms"), "{}", String::from_utf8_lossy(&st.stderr));
+}

@@ -977,3 +977,40 @@ fn state_cancel_and_sigterm_are_handled_while_the_daemon_busy_waits_for_frames()
     assert!(exit.is_some_and(|s| s.success()), "the daemon did not exit cleanly on SIGTERM");
     assert!(t0.elapsed() < wait, "SIGTERM took {:?}: it waited for the busy-wait", t0.elapsed());
 }
+
+/// CPU seconds (user + system) process `pid` has used so far.
+fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // The fields after the command name, which is in parentheses and may hold spaces.
+    let rest: Vec<&str> = stat[stat.rfind(')').unwrap() + 2..].split(' ').collect();
+    let ticks: f64 = rest[11].parse::<f64>().unwrap() + rest[12].parse::<f64>().unwrap();
+    ticks / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64
+}
+
+/// After an instruction's last action the daemon stays awake for `--idle-spin-ms` (it uses the
+/// core, and answers a request at once), then sleeps; with 0 it sleeps at once.
+fn cpu_after_last_action(test: &str, idle_spin_ms: &str) -> (f64, Duration) {
+    let mut rig = Rig::new(test, "models/lo-grid", "grid", &["--quiet", "--beam", "1", "--idle-spin-ms", idle_spin_ms]);
+    let camera = rig.camera();
+    let (text, start) = grid_episode();
+    let id = rig.start(&text, start);
+    let (mut seq, mut acts) = (0, Vec::new());
+    lock_step(&rig.op, &camera, &mut seq, &mut acts, |a| a.last == 1);
+    rig.finished(id, T);
+    let pid = rig.d.proc.child.id();
+    let (c0, t0) = (cpu_seconds(pid), Instant::now());
+    let st = rig.op.state(T).unwrap();
+    let answered = t0.elapsed();
+    assert_eq!(st.state(), Some(DaemonState::Idle), "{}", st.message());
+    std::thread::sleep(Duration::from_millis(1500).saturating_sub(t0.elapsed()));
+    (cpu_seconds(pid) - c0, answered)
+}
+
+#[test]
+fn the_daemon_stays_awake_for_idle_spin_after_an_instruction_then_sleeps() {
+    let (awake, answered) = cpu_after_last_action("idlespin", "5000");
+    assert!(awake > 0.4, "with --idle-spin-ms 5000 the daemon used {awake:.2} s of CPU in the 1.5 s after FINISHED: it slept");
+    assert!(answered < Duration::from_millis(500), "STATE during the idle busy-wait took {answered:?}");
+    let (asleep, _) = cpu_after_last_action("idlesleep", "0");
+    assert!(asleep < 0.25, "with --idle-spin-ms 0 the daemon used {asleep:.2} s of CPU in the 1.5 s after FINISHED: it did not sleep");
+}

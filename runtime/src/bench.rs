@@ -57,6 +57,8 @@ pub struct BenchOptions {
     pub ort_lib: Option<PathBuf>,
     /// `--ipc`: the daemon's busy-wait for the next frame set (`daemon --spin-us`).
     pub spin: Duration,
+    /// Sleep this long before each instruction (not timed), as a robot idles between instructions.
+    pub idle: Duration,
 }
 
 impl BenchOptions {
@@ -68,6 +70,7 @@ impl BenchOptions {
             steps: 300,
             warmup: 20,
             spin: crate::ipc::FRAMES_SPIN,
+            idle: Duration::ZERO,
             heldout: None,
             // One thread: on an idle machine the compact model's products are too small to
             // gain from a second core (2.98 vs 3.99 ms per step); ResNet-sized backbones do gain.
@@ -164,6 +167,8 @@ pub struct BenchReport {
     pub episodes: usize,
     pub warmup_steps: usize,
     pub steps: usize,
+    /// The sleep before each instruction (`--idle-ms`), outside the timed steps.
+    pub idle_ms_before_instruction: f64,
     pub stages: Stages,
     pub steps_per_s: f64,
     pub rounds_per_step: f64,
@@ -345,6 +350,9 @@ fn measure(setup: &Setup, engine: &Engine, opts: &BenchOptions) -> Result<BenchR
         let world = World::Known(map);
         let mut done = 0usize;
         'episodes: for ep in setup.episodes.iter().cycle() {
+            if !opts.idle.is_zero() {
+                std::thread::sleep(opts.idle);
+            }
             nav.begin(&ep.text, ep.start).with_context(|| format!("episode {} ({})", ep.id, ep.map))?;
             let mut taken: Vec<&'static str> = Vec::with_capacity(32);
             while !nav.stopped() {
@@ -422,6 +430,7 @@ fn measure(setup: &Setup, engine: &Engine, opts: &BenchOptions) -> Result<BenchR
         split: "test".to_string(),
         episodes: actions.len(),
         warmup_steps: opts.warmup,
+        idle_ms_before_instruction: opts.idle.as_secs_f64() * 1e3,
         steps: opts.steps,
         stages: Stages { frame_receive, preprocess, backbone, head, decoder, decoder_beam, total },
         steps_per_s: n / measured_wall.as_secs_f64().max(1e-9),
@@ -452,6 +461,9 @@ impl std::fmt::Display for BenchReport {
             "bench {}{perception}, {} on {} {} ({} episodes), {} steps after {} warm-up, {} thread(s), {}",
             r.model, r.observation, r.heldout, r.split, r.episodes, r.steps, r.warmup_steps, r.threads, r.engine
         )?;
+        if r.idle_ms_before_instruction > 0.0 {
+            writeln!(f, "idle {:.1} ms before each instruction (not timed)", r.idle_ms_before_instruction)?;
+        }
         writeln!(f, "{:<14} {:>9} {:>9} {:>9} {:>9} {:>9}", "stage (ms)", "p50", "p90", "p99", "max", "mean")?;
         let st = &r.stages;
         for (name, x) in STAGES.iter().zip([&st.frame_receive, &st.preprocess, &st.backbone, &st.head, &st.decoder, &st.decoder_beam, &st.total]) {

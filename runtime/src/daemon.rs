@@ -68,6 +68,8 @@ pub struct DaemonOptions {
     pub log_steps: bool,
     /// Busy-wait this long for the next frame set after each action (`ipc::FRAMES_SPIN`; zero: sleep at once).
     pub spin: Duration,
+    /// Busy-wait this long for the next request after an instruction's last action (`ipc::IDLE_SPIN`).
+    pub idle_spin: Duration,
 }
 
 impl DaemonOptions {
@@ -83,6 +85,7 @@ impl DaemonOptions {
             frame_timeout: Duration::from_secs(30),
             log_steps: true,
             spin: FRAMES_SPIN,
+            idle_spin: IDLE_SPIN,
         }
     }
 }
@@ -367,9 +370,11 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, c: Counters) -> Result<
     let mut housekeeping = Instant::now();
     // While an instruction runs the daemon busy-waits for the next frame set until `spin_until` (set
     // after each action), then sleeps in the frames-ready listener: a notifying camera wakes it at
-    // once; one that does not is drained every FRAMES_FALLBACK. Idle, it polls every 1 ms.
-    let wait = |busy: bool, spin_until: Instant| {
-        if busy {
+    // once; one that does not is drained every FRAMES_FALLBACK. Idle, it polls every 1 ms, but only
+    // once the busy-wait after the last action (`idle_spin`) is over: an instruction that follows
+    // soon finds the core awake (ipc::IDLE_SPIN says why).
+    let wait = |running: bool, spin_until: Instant| {
+        if running || Instant::now() < spin_until {
             wait_for_frames(&frames, &ready, spin_until, || server.has_requests().unwrap_or(true) || signal::requested().is_some());
             stop_signal(node.wait(Duration::ZERO))
         } else {
@@ -643,7 +648,7 @@ impl Serving<'_> {
             Ok(()) => self.c.actions += 1,
             Err(e) => log(&msg!("could not publish the action: {e:#}")),
         }
-        self.spin_until = Instant::now() + opts.spin;
+        self.spin_until = Instant::now() + if last { opts.idle_spin } else { opts.spin };
         self.watch.end();
         if opts.log_steps {
             let st = self.nav.stats();

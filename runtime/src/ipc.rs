@@ -665,6 +665,12 @@ pub const FRAMES_FALLBACK: std::time::Duration = std::time::Duration::from_milli
 /// instruction runs.
 pub const FRAMES_SPIN: std::time::Duration = std::time::Duration::from_millis(5);
 
+/// How long the daemon stays awake (busy-waiting for a request or frames) after an instruction's
+/// last action (`daemon --idle-spin-ms`). On this VM a core that slept runs the next few steps
+/// 1.3-1.5x slower (README, "Seventh session"); a client that sends its next instruction within
+/// this window finds the daemon awake. The cost: up to this much of one core per instruction.
+pub const IDLE_SPIN: std::time::Duration = std::time::Duration::from_millis(50);
+
 /// Waits for the next frame set while an instruction runs: busy until `spin_until` (the subscriber
 /// is checked, nothing sleeps), then asleep in the frames-ready listener for up to `FRAMES_FALLBACK`.
 /// Returns as soon as a frame set is there, a notification comes or (while busy) `other` says there

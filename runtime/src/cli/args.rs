@@ -175,6 +175,10 @@ pub enum Job {
         /// once, freeing the core; wake-ups are then slower and the next step runs on cold caches).
         #[arg(long, default_value_t = sailnav::ipc::FRAMES_SPIN.as_micros() as u64)]
         spin_us: u64,
+        /// Stay awake this long after an instruction's last action, for the next request (0:
+        /// sleep at once; on this VM the steps after a sleep run slower).
+        #[arg(long, default_value_t = sailnav::ipc::IDLE_SPIN.as_millis() as u64)]
+        idle_spin_ms: u64,
         /// No per-step log lines.
         #[arg(long)]
         quiet: bool,
@@ -281,6 +285,10 @@ pub enum Job {
         /// Always run the backbone, even when the four views are the last run's.
         #[arg(long)]
         no_view_reuse: bool,
+        /// Sleep this long before each instruction, untimed, as a robot idles between
+        /// instructions (on this VM a core that slept runs the next steps slower).
+        #[arg(long, default_value_t = 0.0, conflicts_with_all = ["backbone_only", "ipc"])]
+        idle_ms: f64,
         /// Measure through the daemon with the simulated camera in another process.
         #[arg(long)]
         ipc: bool,

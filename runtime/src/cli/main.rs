@@ -57,12 +57,16 @@ fn run(cli: Cli) -> Result<()> {
     let split = |s: &str| Split::parse(s).with_context(|| format!("unknown split {s:?}: use train, dev or test"));
     let perturbation = |p: Option<String>, seed| p.map(|p| Perturbation::from_arg(&p).map(|k| Perturb::new(k, seed))).transpose();
     match cli.job {
-        Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, ipc, spin_us, ort, ort_lib, json } => {
+        Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, idle_ms, ipc, spin_us, ort, ort_lib, json } => {
             let mut o = bench::BenchOptions::new();
             (o.model, o.beam, o.steps, o.warmup, o.heldout) = (model, beam, steps, warmup, heldout);
             o.threads = threads.unwrap_or(o.threads);
             (o.view_reuse, o.backbone_only, o.ort, o.ort_lib) = (!no_view_reuse, backbone_only, ort, ort_lib);
             o.spin = spin_us.map_or(o.spin, std::time::Duration::from_micros);
+            if !(idle_ms >= 0.0 && idle_ms <= 60_000.0) {
+                anyhow::bail!("--idle-ms {idle_ms}: give 0 to 60000 ms");
+            }
+            o.idle = std::time::Duration::from_secs_f64(idle_ms / 1e3);
             match ipc {
                 true => report(&bench::bench_ipc(&dir, &o)?, json.as_deref())?,
                 false => report(&bench::bench_latency(&Sail::load(&dir)?, &o)?, json.as_deref())?,
@@ -135,13 +139,14 @@ fn run(cli: Cli) -> Result<()> {
             sailnav::draw::map_job(&map, path, &out)?;
             println!("wrote {}", out.display());
         }
-        Job::Daemon { model, map, atlas, robot, beam, size, max_frame_age_ms, frame_timeout_ms, spin_us, quiet } => {
+        Job::Daemon { model, map, atlas, robot, beam, size, max_frame_age_ms, frame_timeout_ms, spin_us, idle_spin_ms, quiet } => {
             let mut o = daemon::DaemonOptions::new(model);
             o.map = map.map(|m| daemon::load_map(&dir, &m)).transpose()?;
             (o.atlas, o.robot, o.beam, o.frame_size, o.log_steps) = (atlas, robot, beam, size, !quiet);
             o.max_frame_age = std::time::Duration::from_millis(max_frame_age_ms);
             o.frame_timeout = std::time::Duration::from_millis(frame_timeout_ms);
             o.spin = std::time::Duration::from_micros(spin_us);
+            o.idle_spin = std::time::Duration::from_millis(idle_spin_ms);
             daemon::run_daemon(&o)?;
         }
         Job::Sim { map, robot, size, start, period_ms, max_frames } => {
