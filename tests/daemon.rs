@@ -1014,3 +1014,27 @@ fn the_daemon_stays_awake_for_idle_spin_after_an_instruction_then_sleeps() {
     let (asleep, _) = cpu_after_last_action("idlesleep", "0");
     assert!(asleep < 0.25, "with --idle-spin-ms 0 the daemon used {asleep:.2} s of CPU in the 1.5 s after FINISHED: it did not sleep");
 }
+
+/// Voluntary context switches of process `pid`'s main thread so far.
+fn voluntary_switches(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    status.lines().find_map(|l| l.strip_prefix("voluntary_ctxt_switches:")).unwrap().trim().parse().unwrap()
+}
+
+#[test]
+fn the_daemon_never_sleeps_between_the_steps_of_an_instruction_while_it_busy_waits() {
+    // A busy-wait longer than the test: every wait for the camera is a spin. A sleep anywhere in
+    // the loop shows as a voluntary context switch of the daemon's main thread.
+    let mut rig = Rig::new("nosleep", "models/lo-grid", "grid", &["--quiet", "--beam", "1", "--spin-us", "60000000"]);
+    let camera = rig.camera();
+    let (text, start) = long_grid_episode(6);
+    let id = rig.start(&text, start);
+    let pid = rig.d.proc.child.id();
+    let before = voluntary_switches(pid);
+    let (mut seq, mut acts) = (0, Vec::new());
+    let mine = lock_step(&rig.op, &camera, &mut seq, &mut acts, |a| a.last == 1);
+    let slept = voluntary_switches(pid) - before;
+    rig.finished(id, T);
+    assert!(mine.len() >= 6, "{} steps", mine.len());
+    assert!(slept < mine.len() as u64 / 2, "the daemon slept {slept} times in {} steps", mine.len());
+}
