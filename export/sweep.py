@@ -67,10 +67,6 @@ CONFIGS = {
                                    "800", *SHIPPED, "--swap", "1", "--modality-dropout", "0.3", "--no-heading"],
     # the fair baseline for the two above: language only, distilled from its own three seeds the same way
     "lo-kd": ["--kind", "lo", *SHIPPED, "--distill-from", "lo", "--distill", "0.5"],
-    # the oracle distilled from its own three seeds: how far distillation carries perfect perception
-    "oracle-swap-md-nohead-kd": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
-                                 "--modality-dropout", "0.3", "--no-heading",
-                                 "--distill-from", "oracle-swap-md-nohead", "--distill", "0.5"],
     # the paper's recipe done honestly: frozen ImageNet EfficientNet-Lite0 features (no named columns: no swap)
     "lite0-md-nohead": ["--kind", "vg", "--features", "lite0", *SHIPPED, "--feat-dropout", "0.3",
                         "--modality-dropout", "0.3", "--no-heading"],
