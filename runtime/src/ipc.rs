@@ -671,7 +671,8 @@ pub const FRAMES_SPIN: std::time::Duration = std::time::Duration::from_millis(5)
 /// this window finds the daemon awake. The cost: up to this much of one core per instruction.
 pub const IDLE_SPIN: std::time::Duration = std::time::Duration::from_millis(50);
 
-/// Waits for the next frame set while an instruction runs: busy until `spin_until` (the subscriber
+/// Waits for the next frame set while an instruction runs (and, idle, through the busy-wait after
+/// its last action): busy until `spin_until` (the subscriber
 /// is checked, nothing sleeps), then asleep in the frames-ready listener for up to `FRAMES_FALLBACK`.
 /// Returns as soon as a frame set is there, a notification comes or (while busy) `other` says there
 /// is something else to do (the daemon: an instruction request or a signal), so a CANCEL, a STATE
