@@ -246,6 +246,18 @@ def perception_to_compact(ck):
                 feat_dim=cnn["features.8.weight"].shape[0])
 
 
+def compact_to_perception(ck):
+    """The inverse of perception_to_compact: a shipped perception model (models/<name>/reference.pt) as training
+    holds it, the backbone a model.Perception (CNN + label classifiers) and the navigator's head over posteriors."""
+    model = {k: v for k, v in ck["model"].items() if not k.startswith("head.")}
+    model.update({"head." + k[len("head.head."):]: v for k, v in ck["model"].items() if k.startswith("head.head.")})
+    bb = {"cnn." + k: v for k, v in ck["backbone"].items()}
+    bb.update({"heads." + k[len("head.classifiers."):]: v for k, v in ck["model"].items()
+               if k.startswith("head.classifiers.")})
+    return dict({k: v for k, v in ck.items() if k != "classes"}, model=model, backbone=bb, arch="perception",
+                cnn=ck["arch"], head_sizes=ck["classes"], feat_dim=sum(ck["classes"]))
+
+
 def export_checkpoint(ckpt_path, out):
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     vocab = data.Vocab(ck["vocab"])

@@ -4,7 +4,8 @@ python -m export.sweep run oracle-swap-md oracle-nohead      # runs what is miss
 python -m export.sweep table                                  # mean and spread per configuration from runs.jsonl
 python -m export.sweep ship px-swap-md-nohead --as vg         # best-on-dev seed per fold -> models/vg-<fold>
 python -m export.sweep ensemble px-patch-swap-md-nohead       # the seeds deciding together (mean probabilities);
-                                                              # several configurations: all their seeds together
+                                                              # several configurations: all their seeds together;
+python -m export.sweep ensemble models/vg models/lo           # models/<prefix>: the shipped model of each fold
 
 Each run trains into build/runs/<config>-<fold>-s<seed>/ (train.log, last.pt, best.pt, results.json); a finished
 run appends one line to export/runs.jsonl (committed: the record of every run tried, winners and losers).
@@ -65,6 +66,11 @@ CONFIGS = {
     # the shipped recipe on a perception backbone trained on 800 generated worlds (held-out item in view 92-96 %)
     "px-patch800-swap-md-nohead": ["--kind", "vg", "--features", "perception", "--cnn", "patch", "--perception-worlds",
                                    "800", *SHIPPED, "--swap", "1", "--modality-dropout", "0.3", "--no-heading"],
+    # the shipped recipe distilled from the two shipped models of the fold, grounded and language only (on grid the
+    # distilled language-only model beats the grounded one; the language-only teacher reads the words as written)
+    "px-patch-swap-md-nohead-kdvl": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
+                                     "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
+                                     "--distill-from", "models/vg", "models/lo", "--distill", "0.5"],
     # the fair baseline for the two above: language only, distilled from its own three seeds the same way
     "lo-kd": ["--kind", "lo", *SHIPPED, "--distill-from", "lo", "--distill", "0.5"],
     # the paper's recipe done honestly: frozen ImageNet EfficientNet-Lite0 features (no named columns: no swap)
@@ -191,17 +197,17 @@ def ensemble(configs, folds=data.MAPS, K=10):
     from .model import load_navigator
     from .train import load_features, trained_seeds
     torch.set_num_threads(1)
-    features = {feature_of(c) for c in configs}
+    features = {feature_of(c) for c in configs} - {("lo", None, None, None)}  # language only reads none
     if len(features) > 1:
         raise SystemExit(f"ensemble: {', '.join(configs)} read different features {sorted(features)}; "
                          "name configurations that share one")
-    (kind, feature, cnn, pw), = features
     worlds, episodes = data.load_worlds(), data.load_episodes()
     out = {}
     for fold in folds:
-        feats = load_features(fold, worlds, feature, cnn, pw) if kind == "vg" else None
+        feats = load_features(fold, worlds, *list(features)[0][1:]) if features else None
         members = trained_seeds(configs, fold, RUNS)
-        agents = [Agent(load_navigator(ck), data.Vocab(ck["vocab"]), worlds, feats) for _, ck in members]
+        agents = [Agent(load_navigator(ck), data.Vocab(ck["vocab"]), worlds, feats if ck["kind"] == "vg" else None)
+                  for _, ck in members]
         _, dev, test = data.splits(episodes, fold)
         out[fold] = {"members": [str(p.relative_to(RUNS)) for p, _ in members],
                      **{h: evaluate(Ensemble(agents), eps, K)["success"] for h, eps in (("dev", dev), ("test", test))}}
@@ -211,10 +217,23 @@ def ensemble(configs, folds=data.MAPS, K=10):
 
 
 def feature_of(config):
-    """(kind, features, cnn, perception worlds) that a configuration's runs read."""
-    args = CONFIGS[config]
+    """(kind, features, cnn, perception worlds) that a configuration's runs read (language only: none), or a
+    shipped model prefix's (models/vg: its training record's)."""
+    if config.startswith("models/"):
+        d = data.ROOT / f"{config}-{data.MAPS[0]}"
+        if not (d / "training.json").exists():
+            raise SystemExit(f"{d}/training.json is missing: name a shipped model prefix (models/vg, models/lo)")
+        cfg = json.loads((d / "training.json").read_text())["config"]
+        args = ["--kind", cfg["kind"], "--features", cfg.get("features", "cnn"), "--cnn", cfg.get("cnn", "compact"),
+                "--perception-worlds", str(cfg.get("perception_worlds", 400))]
+    elif config not in CONFIGS:
+        raise SystemExit(f"unknown configuration {config!r}; known: {', '.join(CONFIGS)}, or models/<prefix>")
+    else:
+        args = CONFIGS[config]
     def arg(flag, default):
         return args[args.index(flag) + 1] if flag in args else default
+    if arg("--kind", "vg") == "lo":
+        return "lo", None, None, None
     return arg("--kind", "vg"), arg("--features", "cnn"), arg("--cnn", "compact"), int(arg("--perception-worlds", 400))
 
 

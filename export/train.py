@@ -122,7 +122,9 @@ def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=
     sequences trained with the features zeroed, so the model also learns to follow the words alone.
     teachers: trained models whose mean action distribution the loss also matches, with weight `distill`
     (ensemble distillation: one model learns what several seeds agree on). They see the same episode, swapped
-    alike, but clean: every word and the features."""
+    alike, but clean: every word and the features; a language-only teacher reads the words as written (it knows
+    the training maps by their names: a swapped instruction would send it elsewhere)."""
+    as_written = eps
     if feats is not None and swap > 0 and rng.random() < swap:
         sw = EntitySwap(rng)
         feats = sw.features(feats)
@@ -140,7 +142,10 @@ def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=
         return nll
     with torch.no_grad():
         clean, cmask = encode_batch(vocab, eps)
-        lps = torch.stack([t.teacher_forcing(clean, cmask, u, hd, pa) for t in teachers])
+        if any(t.kind == "lo" for t in teachers):
+            plain, pmask = encode_batch(vocab, as_written)
+        lps = torch.stack([t.teacher_forcing(clean, cmask, u, hd, pa) if t.kind == "vg" else
+                           t.teacher_forcing(plain, pmask, None, hd, pa) for t in teachers])
         target = (torch.logsumexp(lps, 0) - math.log(len(teachers))).exp()  # the teachers' mean probabilities
     valid = (tgt != -100).float()
     soft = -((target * lp).sum(-1) * valid).sum() / valid.sum()  # cross-entropy to the mean: KL + a constant
@@ -149,10 +154,15 @@ def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=
 
 def trained_seeds(configs, heldout, runs=None):
     """(path, checkpoint) of every trained seed of the sweep configurations `configs` on this fold
-    (build/runs/<config>-<fold>-s<seed>/final.pt): the teachers of distillation, the members of sweep's ensemble."""
+    (build/runs/<config>-<fold>-s<seed>/final.pt), or of a shipped model (`models/<prefix>`: that prefix's model of
+    this fold): the teachers of distillation, the members of sweep's ensemble."""
     runs = Path(runs or data.ROOT / "build" / "runs")
     out = []
     for config in configs:
+        if config.startswith("models/"):  # a shipped model of this fold: models/vg -> models/vg-<fold>
+            d = data.ROOT / f"{config}-{heldout}"
+            out.append((d / "reference.pt", shipped(d)))
+            continue
         paths = sorted(runs.glob(f"{config}-{heldout}-s*/final.pt"))
         if not paths:
             raise SystemExit(f"{config}: no trained seed in {runs}/{config}-{heldout}-s*/final.pt; "
@@ -624,8 +634,21 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
         with open(log, "a") as fh:
             fh.write(f"epoch {ep + 1} loss {tot / n:.4f} ({time.time() - t0:.0f}s)\n")
         print(f"perception epoch {ep + 1}/{epochs} loss {tot / n:.4f} ({time.time() - t0:.0f}s)", flush=True)
+    sail = sail_tables(net, mean, std, table_path)
+    image = {"height": 64, "width": 64, "layout": "NCHW", "scale": 1.0 / 255.0, "mean": mean, "std": std}
+    record = {"arch": "perception", "cnn": cnn, "heads": PERCEPTION_HEADS, "head_sizes": sizes, "worlds": str(d.name),
+              "frames": int(n), "epochs": epochs, "seed": seed, "sail_node_frame_recognition": sail,
+              "wall_time_seconds": round(time.time() - t0, 1)}
+    weights = f"trained on {count} generated worlds ({n} frames), no SAIL map; frozen"
+    torch.save({"model": net.state_dict(), "image": image, "record": record, "weights": weights,
+                "head_sizes": sizes, "cnn": cnn}, ck_path)
+    return record
+
+
+def sail_tables(net, mean, std, table_path):
+    """A perception backbone's posteriors of every SAIL map's node frames, the features navigation trains on
+    (written to table_path), and its recognition of each map (every map is unseen by it)."""
     net.eval()
-    # recognition on the SAIL maps' node frames: every map is unseen by this backbone
     worlds = data.load_worlds()
     table, sail = {}, {}
     for m in data.MAPS:
@@ -634,13 +657,33 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
         with torch.no_grad():
             table[m] = node_table(worlds[m], lab, net(torch.from_numpy(normalise(x, mean, std))).numpy())
     np.savez(table_path, **table)
-    image = {"height": 64, "width": 64, "layout": "NCHW", "scale": 1.0 / 255.0, "mean": mean, "std": std}
-    record = {"arch": "perception", "cnn": cnn, "heads": PERCEPTION_HEADS, "head_sizes": sizes, "worlds": str(d.name),
-              "frames": int(n), "epochs": epochs, "seed": seed, "sail_node_frame_recognition": sail,
-              "wall_time_seconds": round(time.time() - t0, 1)}
-    weights = f"trained on {count} generated worlds ({n} frames), no SAIL map; frozen"
-    torch.save({"model": net.state_dict(), "image": image, "record": record, "weights": weights,
-                "head_sizes": sizes, "cnn": cnn}, ck_path)
+    return sail
+
+
+def shipped(model_dir):
+    """models/<name>/reference.pt as training holds it (a perception model's backbone a model.Perception again)."""
+    from .export import compact_to_perception
+    p = Path(model_dir) / "reference.pt"
+    if not p.exists():
+        raise SystemExit(f"{p} is missing: name a shipped model folder (models/<kind>-<fold>)")
+    ck = torch.load(p, map_location="cpu", weights_only=False)
+    return compact_to_perception(ck) if ck.get("classes") else ck
+
+
+def restore_perception(model_dir):
+    """The perception backbone of a shipped model, written where training reads it (perception_files), with its
+    SAIL tables: a fresh checkout trains on the shipped backbone without pretraining it again."""
+    ck = shipped(model_dir)
+    if ck.get("arch") != "perception":
+        raise SystemExit(f"{model_dir} has no perception backbone (arch {ck.get('arch')!r})")
+    net = Perception(ck["head_sizes"], kernel=CNN_KERNEL[ck["cnn"]])
+    net.load_state_dict(ck["backbone"])
+    ck_path, table_path = perception_files(ck["cnn"])
+    sail = sail_tables(net, ck["image"]["mean"], ck["image"]["std"], table_path)
+    record = {"arch": "perception", "cnn": ck["cnn"], "heads": PERCEPTION_HEADS, "head_sizes": ck["head_sizes"],
+              "restored_from": str(model_dir), "sail_node_frame_recognition": sail}
+    torch.save({"model": net.state_dict(), "image": ck["image"], "record": record, "head_sizes": ck["head_sizes"],
+                "cnn": ck["cnn"], "weights": f"the perception backbone of {model_dir}; frozen"}, ck_path)
     return record
 
 
@@ -667,10 +710,13 @@ def main():
                     help="templated episodes on the training maps added to the training half (export/templates.py)")
     ap.add_argument("--ema", type=float, default=0.0, help="select and keep a moving average of the weights (decay per batch)")
     ap.add_argument("--distill-from", metavar="CONFIG", nargs="+",
-                    help="ensemble distillation: the seeds of these sweep configurations on the fold are the teachers")
+                    help="ensemble distillation: the seeds of these sweep configurations on the fold are the teachers; "
+                         "models/<prefix> names the shipped model of the fold (models/lo: models/lo-<fold>)")
     ap.add_argument("--distill", type=float, default=0.5, help="weight of the teachers' distribution in the loss")
     ap.add_argument("--perception-worlds", type=int, default=400,
                     help="generated worlds the perception backbone is trained on (perception), or was (nav)")
+    ap.add_argument("--restore", metavar="MODEL_DIR",
+                    help="perception: take a shipped model's backbone (models/vg-grid) instead of training one")
     ap.add_argument("--name")
     ap.add_argument("--out-dir", type=Path, default=TRAIN_DIR)
     ap.add_argument("--threads", type=int, default=1)
@@ -679,6 +725,9 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     TRAIN_DIR.mkdir(parents=True, exist_ok=True)
+    if a.what == "perception" and a.restore:
+        print(json.dumps(restore_perception(a.restore), indent=1))
+        return
     if a.what == "perception":
         print(json.dumps(pretrain_perception(count=a.perception_worlds, epochs=a.bb_epochs, cnn=a.cnn), indent=1))
         return

@@ -192,3 +192,65 @@ def test_a_perception_backbone_is_named_by_its_cnn_and_worlds_and_ensembles_do_n
     assert sweep.feature_of("px-patch-swap-md-nohead") == ("vg", "perception", "patch", 400)
     with pytest.raises(SystemExit, match="read different features"):
         sweep.ensemble(["px-patch-swap-md-nohead", "px-patch800-swap-md-nohead"])
+
+
+def test_a_shipped_perception_model_converts_back_to_training_form_with_the_same_function():
+    from export.export import perception_to_compact
+    from export.model import Perception, load_navigator
+    ck = train.shipped(data.ROOT / "models" / "vg-grid")
+    assert ck["arch"] == "perception" and ck["feat_dim"] == sum(ck["head_sizes"]) and "classes" not in ck
+    net = Perception(ck["head_sizes"], kernel=2).eval()
+    net.load_state_dict(ck["backbone"])  # strict: every key of the CNN and of the label classifiers
+    nav = load_navigator(ck)
+    ref = torch.load(data.ROOT / "models" / "vg-grid" / "reference.pt", map_location="cpu", weights_only=False)
+    shipped = load_navigator(ref)
+    images = torch.randn(8, 3, 64, 64)
+    with torch.no_grad():  # posteriors into the training head == CNN features into the shipped PerceptionHead
+        a = nav.head(net(images).reshape(2, -1))
+        b = shipped.head(net.cnn(images).reshape(2, -1))
+    assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
+    # and back again: the exporter's conversion gives the shipped weights exactly
+    again = perception_to_compact(ck)
+    assert again["model"].keys() == ref["model"].keys()
+    assert all(torch.equal(again["model"][k], ref["model"][k]) for k in ref["model"])
+    assert all(torch.equal(again["backbone"][k], ref["backbone"][k]) for k in ref["backbone"])
+
+
+def test_shipped_models_are_teachers_and_a_language_only_teacher_reads_the_words_as_written(episodes):
+    vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), "grid")[0])
+    models, paths = train.load_teachers(["models/vg", "models/lo"], "grid", vocab)
+    assert paths == ["models/vg-grid/reference.pt", "models/lo-grid/reference.pt"]
+    assert [m.kind for m in models] == ["vg", "lo"]
+    with pytest.raises(SystemExit, match=r"models/nope-grid/reference\.pt is missing"):
+        train.load_teachers(["models/nope"], "grid", vocab)
+
+    class Spy(torch.nn.Module):  # a teacher that records the tokens it is given
+        def __init__(self, kind):
+            super().__init__()
+            self.kind, self.seen = kind, []
+
+        def teacher_forcing(self, tok, mask, u, hd, pa):
+            self.seen.append(tok.clone())
+            return torch.log_softmax(torch.zeros(*pa.shape), -1)
+
+    worlds = data.load_worlds()
+    feats = train.oracle_features(worlds)
+    eps = [e for e in episodes["jelly"] if any(w in train.LEXICON for w in data.tokenize(e["text"]))][:16]
+    student = Navigator("vg", len(vocab), feats.table["grid"].shape[-1])
+    vg, lo = Spy("vg"), Spy("lo")
+    rng = np.random.default_rng(0)
+    train.nav_loss(student, vocab, worlds, feats, eps, rng=rng, swap=1.0, teachers=[vg, lo], distill=0.5)
+    as_written = train.encode_batch(vocab, eps)[0]
+    assert torch.equal(lo.seen[0], as_written)
+    assert not torch.equal(vg.seen[0], as_written)  # the vg teacher reads the swapped words, as the student does
+
+
+def test_an_ensemble_of_shipped_models_mixes_kinds_and_names_an_unknown_prefix():
+    from export import sweep
+    assert sweep.feature_of("models/vg") == ("vg", "perception", "patch", 400)
+    assert sweep.feature_of("models/lo") == ("lo", None, None, None)
+    assert sweep.feature_of("lo-kd") == ("lo", None, None, None)
+    with pytest.raises(SystemExit, match=r"models/nope-grid/training\.json is missing"):
+        sweep.feature_of("models/nope")
+    with pytest.raises(SystemExit, match=r"unknown configuration 'nope'"):
+        sweep.feature_of("nope")
