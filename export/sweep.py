@@ -209,7 +209,7 @@ def ensemble(configs, folds=data.MAPS, K=10):
         agents = [Agent(load_navigator(ck), data.Vocab(ck["vocab"]), worlds, feats if ck["kind"] == "vg" else None)
                   for _, ck in members]
         _, dev, test = data.splits(episodes, fold)
-        out[fold] = {"members": [str(p.relative_to(RUNS)) for p, _ in members],
+        out[fold] = {"members": [str(p.relative_to(data.ROOT)) for p, _ in members],
                      **{h: evaluate(Ensemble(agents), eps, K)["success"] for h, eps in (("dev", dev), ("test", test))}}
         print(f"{' + '.join(configs)} {fold} ({len(agents)} models): dev {100 * out[fold]['dev']:.2f} "
               f"test {100 * out[fold]['test']:.2f} (beam {K})", flush=True)

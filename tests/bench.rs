@@ -210,6 +210,28 @@ fn profile_times_every_node_of_each_graph_and_the_head_has_no_softmax_op() {
 }
 
 #[test]
+fn the_recurrent_graphs_keep_one_matrix_product_per_lstm_input_not_one_per_gate_and_input_part() {
+    // tract's declutter would split the decoder's gate product by gate (PushSliceUp) and by the parts of its
+    // concatenated input (ConcatThenEinsum): 20 products at 10 rows, each paying tract's cost per product.
+    let out = std::env::temp_dir().join(format!("sailnav-profile-split-{}.json", std::process::id()));
+    let st = profile("models/vg-jelly", &["--rows", "10", "--json", out.to_str().unwrap()]);
+    assert!(st.status.success(), "profile failed: {}", String::from_utf8_lossy(&st.stderr));
+    let v: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    let _ = std::fs::remove_file(out);
+    let products = |graph: &str| {
+        let g = v["graphs"].as_array().unwrap().iter().find(|g| g["graph"] == graph).unwrap();
+        let nodes = g["nodes"].as_array().unwrap();
+        let names: Vec<&str> = nodes.iter().map(|n| n["name"].as_str().unwrap()).collect();
+        assert!(!names.iter().any(|n| n.contains(".split-over-") || n.contains(".concat-einsum-")), "{graph}: {names:?}");
+        nodes.iter().filter(|n| n["op"] == "OptMatMul").count()
+    };
+    // decoder: x W_ih, h W_hh, the attention scores and context, W_c on [context, h], W_o
+    let decoder = products("decoder");
+    assert!((5..=7).contains(&decoder), "decoder: {decoder} matrix products");
+    assert!(products("encoder") > 0);
+}
+
+#[test]
 fn profile_refuses_unknown_graphs_and_graphs_the_model_lacks_by_name() {
     let st = profile("models/vg-jelly", &["--graph", "nope"]);
     assert!(!st.status.success());

@@ -260,8 +260,7 @@ impl Graph {
         for (i, io) in ins.iter().enumerate() {
             model.set_input_fact(i, InferenceFact::dt_shape(io.dtype, io.shape.as_slice()))?;
         }
-        let typed = model
-            .into_optimized()
+        let typed = optimize(model, name)
             .map_err(|e| anyhow::anyhow!("{}: tract cannot plan it with the manifest's input shapes ({}): {e}", file.display(), field("inputs")))?;
         for (i, io) in outs.iter().enumerate() {
             let fact = typed.output_fact(i)?;
@@ -501,4 +500,28 @@ pub fn preprocess(frames: &[u8], img: &ImageSpec, out: &mut [f32]) {
         let (mean, std, scale) = (img.mean[c], img.std[c], img.scale);
         Zip::from(dst.index_axis_mut(Axis(1), c)).and(src.index_axis(Axis(3), c)).for_each(|o, &x| *o = (x as f32 * scale - mean) / std);
     }
+}
+
+/// tract's declutter passes that split one matrix product into several: by the parts of a concat feeding its
+/// summed axis (`ConcatThenEinsum`: the LSTM's [v, heading, prev_action] input) and by the slices taken of its
+/// output (`PushSliceUp`: the four gates). Right for large products; for the LSTM cells' small ones every split
+/// product pays tract's fixed cost per product again, so the recurrent graphs keep one product per input and cell
+/// (decoder at 10 rows 218-229 -> 144-154 us a call, encoder 1.9-2.5 -> 1.2-1.4 ms: `runtime profile`, README).
+/// The head and the backbone gain from them and keep them.
+const SPLITTING_PASSES: [&str; 2] = ["PushSliceUp", "ConcatThenEinsum"];
+
+/// tract's `into_optimized` (declutter, then codegen), without SPLITTING_PASSES for the recurrent graphs.
+fn optimize(model: InferenceModel, graph: &str) -> TractResult<TypedModel> {
+    let mut typed = model.into_typed()?;
+    let mut declutter = tract_onnx::tract_core::optim::Optimizer::declutter();
+    if matches!(graph, "encoder" | "decoder") {
+        let before = declutter.passes.len();
+        // The passes are private types: they are known by their Debug names, checked so that a tract upgrade that
+        // renames them fails here instead of silently planning the split products again.
+        declutter.passes.retain(|p| !SPLITTING_PASSES.iter().any(|n| format!("{p:?}").starts_with(n)));
+        ensure!(before - declutter.passes.len() == SPLITTING_PASSES.len(), "tract's declutter no longer has the passes {SPLITTING_PASSES:?} (model.rs)");
+    }
+    declutter.session().optimize(&mut typed)?;
+    typed.optimize()?;
+    Ok(typed)
 }
