@@ -67,7 +67,9 @@ CONFIGS = {
     "px-patch800-swap-md-nohead": ["--kind", "vg", "--features", "perception", "--cnn", "patch", "--perception-worlds",
                                    "800", *SHIPPED, "--swap", "1", "--modality-dropout", "0.3", "--no-heading"],
     # the shipped recipe distilled from the two shipped models of the fold, grounded and language only (on grid the
-    # distilled language-only model beats the grounded one; the language-only teacher reads the words as written)
+    # distilled language-only model beats the grounded one; the language-only teacher reads the words as written).
+    # Its nine recorded runs were taught by models/vg-* and models/lo-* of commit f7eedd7 (the vg models since
+    # replaced by this configuration's own seeds: `git show f7eedd7:models/vg-grid/reference.pt`)
     "px-patch-swap-md-nohead-kdvl": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
                                      "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
                                      "--distill-from", "models/vg", "models/lo", "--distill", "0.5"],

@@ -7,6 +7,7 @@ early stop after `--patience` epochs without dev improvement. CPU, seeded, deter
 """
 import argparse
 import copy
+import hashlib
 import json
 import math
 import subprocess
@@ -179,7 +180,10 @@ def load_teachers(configs, heldout, vocab, runs=None):
         if ck["vocab"] != vocab.words:
             raise SystemExit(f"--distill-from: {p} was trained with another vocabulary than this run's")
         models.append(load_navigator(ck).requires_grad_(False))
-        paths.append(str(p.relative_to(data.ROOT)) if p.is_relative_to(data.ROOT) else str(p))
+        name = str(p.relative_to(data.ROOT)) if p.is_relative_to(data.ROOT) else str(p)
+        if p.name == "reference.pt":  # a shipped model is replaced when another is shipped: say which one taught
+            name += f" (sha256 {hashlib.sha256(p.read_bytes()).hexdigest()[:16]})"
+        paths.append(name)
     return models, paths
 
 

@@ -219,7 +219,8 @@ def test_a_shipped_perception_model_converts_back_to_training_form_with_the_same
 def test_shipped_models_are_teachers_and_a_language_only_teacher_reads_the_words_as_written(episodes):
     vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), "grid")[0])
     models, paths = train.load_teachers(["models/vg", "models/lo"], "grid", vocab)
-    assert paths == ["models/vg-grid/reference.pt", "models/lo-grid/reference.pt"]
+    assert [p.split(" (sha256 ")[0] for p in paths] == ["models/vg-grid/reference.pt", "models/lo-grid/reference.pt"]
+    assert all(len(p.split(" (sha256 ")[1]) == 17 for p in paths)  # 16 hex digits and the bracket
     assert [m.kind for m in models] == ["vg", "lo"]
     with pytest.raises(SystemExit, match=r"models/nope-grid/reference\.pt is missing"):
         train.load_teachers(["models/nope"], "grid", vocab)
