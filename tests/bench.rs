@@ -182,13 +182,19 @@ fn profile(model: &str, args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_runtime")).current_dir(root()).args(["profile", "--model", model, "--runs", "20"]).args(args).output().unwrap()
 }
 
+/// `runtime profile --json` of every graph of `model` with `rows` rows.
+fn profile_json(model: &str, rows: usize) -> Value {
+    let out = std::env::temp_dir().join(format!("sailnav-profile-{}-{rows}.json", std::process::id()));
+    let st = profile(model, &["--rows", &rows.to_string(), "--json", out.to_str().unwrap()]);
+    assert!(st.status.success(), "profile failed: {}", String::from_utf8_lossy(&st.stderr));
+    let v = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    let _ = std::fs::remove_file(out);
+    v
+}
+
 #[test]
 fn profile_times_every_node_of_each_graph_and_the_head_has_no_softmax_op() {
-    let out = std::env::temp_dir().join(format!("sailnav-profile-{}.json", std::process::id()));
-    let st = profile("models/vg-jelly", &["--rows", "4", "--json", out.to_str().unwrap()]);
-    assert!(st.status.success(), "profile failed: {}", String::from_utf8_lossy(&st.stderr));
-    let v: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
-    let _ = std::fs::remove_file(out);
+    let v = profile_json("models/vg-jelly", 4);
     let graphs = v["graphs"].as_array().unwrap();
     let names: Vec<&str> = graphs.iter().map(|g| g["graph"].as_str().unwrap()).collect();
     assert_eq!(names, ["encoder", "backbone", "head", "decoder"]);
@@ -213,11 +219,7 @@ fn profile_times_every_node_of_each_graph_and_the_head_has_no_softmax_op() {
 fn the_recurrent_graphs_keep_one_matrix_product_per_lstm_input_not_one_per_gate_and_input_part() {
     // tract's declutter would split the decoder's gate product by gate (PushSliceUp) and by the parts of its
     // concatenated input (ConcatThenEinsum): 20 products at 10 rows, each paying tract's cost per product.
-    let out = std::env::temp_dir().join(format!("sailnav-profile-split-{}.json", std::process::id()));
-    let st = profile("models/vg-jelly", &["--rows", "10", "--json", out.to_str().unwrap()]);
-    assert!(st.status.success(), "profile failed: {}", String::from_utf8_lossy(&st.stderr));
-    let v: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
-    let _ = std::fs::remove_file(out);
+    let v = profile_json("models/vg-jelly", 10);
     let products = |graph: &str| {
         let g = v["graphs"].as_array().unwrap().iter().find(|g| g["graph"] == graph).unwrap();
         let nodes = g["nodes"].as_array().unwrap();
