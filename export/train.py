@@ -682,12 +682,16 @@ def restore_perception(model_dir):
         raise SystemExit(f"{model_dir} has no perception backbone (arch {ck.get('arch')!r})")
     net = Perception(ck["head_sizes"], kernel=CNN_KERNEL[ck["cnn"]])
     net.load_state_dict(ck["backbone"])
-    ck_path, table_path = perception_files(ck["cnn"])
+    training = json.loads((Path(model_dir) / "training.json").read_text())
+    manifest = json.loads((Path(model_dir) / "manifest.json").read_text())
+    ck_path, table_path = perception_files(ck["cnn"], training["config"].get("perception_worlds", 400))
     sail = sail_tables(net, ck["image"]["mean"], ck["image"]["std"], table_path)
-    record = {"arch": "perception", "cnn": ck["cnn"], "heads": PERCEPTION_HEADS, "head_sizes": ck["head_sizes"],
-              "restored_from": str(model_dir), "sail_node_frame_recognition": sail}
+    if sail != training["backbone"]["sail_node_frame_recognition"]:
+        raise SystemExit(f"{model_dir}: the restored backbone does not recognise the SAIL maps as its training.json says")
+    # the pretraining's own record and weights text travel on: the models trained on it say how it was made
+    record = dict(training["backbone"], sail_node_frame_recognition=sail)
     torch.save({"model": net.state_dict(), "image": ck["image"], "record": record, "head_sizes": ck["head_sizes"],
-                "cnn": ck["cnn"], "weights": f"the perception backbone of {model_dir}; frozen"}, ck_path)
+                "cnn": ck["cnn"], "weights": manifest["backbone"]["weights"]}, ck_path)
     return record
 
 

@@ -1,3 +1,4 @@
+import json
 from pathlib import Path
 
 import pytest
@@ -255,3 +256,17 @@ def test_an_ensemble_of_shipped_models_mixes_kinds_and_names_an_unknown_prefix()
         sweep.feature_of("models/nope")
     with pytest.raises(SystemExit, match=r"unknown configuration 'nope'"):
         sweep.feature_of("nope")
+
+
+def test_restoring_the_shipped_perception_backbone_gives_the_recognition_pretraining_recorded(tmp_path, monkeypatch):
+    monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)
+    rec = train.restore_perception(data.ROOT / "models" / "vg-grid")  # refuses a backbone that recognises otherwise
+    pretrained = json.loads((data.ROOT / "models" / "vg-grid" / "training.json").read_text())["backbone"]
+    assert rec == pretrained and rec["worlds"] and rec["frames"] == 24000  # how it was made travels on
+    ck_path, table_path = train.perception_files("patch")
+    assert ck_path.parent == tmp_path and ck_path.exists()
+    assert torch.load(ck_path, weights_only=False)["weights"].startswith("trained on 400 generated worlds")
+    feats = train.load_features("grid", data.load_worlds(), "perception", "patch")
+    assert feats.table["grid"].shape[-1] == sum(rec["head_sizes"])
+    with pytest.raises(SystemExit, match=r"lo-grid has no perception backbone"):
+        train.restore_perception(data.ROOT / "models" / "lo-grid")
