@@ -336,7 +336,13 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, c: Counters) -> Result<
     let Loaded { model, atlas, width, fw, fh } = loaded;
     let vg = model.kind() == Kind::Vg;
     let name = model.manifest.name.clone();
-    let nav = Navigator::new(model)?;
+    let mut nav = Navigator::new(model)?;
+    // The heap's first warm-up window: every plan run once, so the steady steps' high-water is
+    // compared with the widest rung's even where the first steps' beams stayed narrow.
+    let mut watch = crate::heap::LoopWatch::new(30);
+    watch.begin();
+    nav.model.run_every_plan()?;
+    watch.end();
     let Ports { node, frames_svc, frames, out, server, ready, status_svc } = p;
 
     let mode = if width > 1 { Mode::RecedingHorizon } else { Mode::Greedy };
@@ -361,7 +367,7 @@ fn serve(opts: &DaemonOptions, p: Ports, loaded: Loaded, c: Counters) -> Result<
         next_id: 1,
         c,
         scratch,
-        watch: crate::heap::LoopWatch::new(30),
+        watch,
         spin_until: Instant::now(),
         out: &out,
     };

@@ -441,6 +441,21 @@ impl Model {
         self.manifest.kind
     }
 
+    /// Runs every plan once on its current inputs (zeros after load): each plan then holds its
+    /// last turn's values, at its size, from the start, and a loop's heap high-water does not
+    /// depend on which rungs its first steps happened to use (the daemon's warm-up, heap.rs).
+    /// Outputs are overwritten by the next real run of each plan; call it before `begin`.
+    pub fn run_every_plan(&mut self) -> Result<()> {
+        self.encoder.run()?;
+        if let Some(bb) = self.backbone.as_mut() {
+            bb.run()?;
+        }
+        for g in self.heads.iter_mut().chain(self.decoders.iter_mut()) {
+            g.run()?;
+        }
+        Ok(())
+    }
+
     /// The rung whose plans hold `rows` rows with the fewest to spare.
     pub fn rung(&self, rows: usize) -> usize {
         self.rungs.iter().position(|&b| b >= rows).unwrap_or(self.rungs.len() - 1)
