@@ -73,6 +73,15 @@ CONFIGS = {
     "px-patch-swap-md-nohead-kdvl": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
                                      "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
                                      "--distill-from", "models/vg", "models/lo", "--distill", "0.5"],
+    # the same recipe and teachers on the 800-world backbone (held-out item in view 91.9-95.5 %); each teacher reads
+    # the features it was trained on (train.load_teachers), here the 400-world backbone's
+    "px-patch800-swap-md-nohead-kdvl": ["--kind", "vg", "--features", "perception", "--cnn", "patch",
+                                        "--perception-worlds", "800", *SHIPPED, "--swap", "1", "--modality-dropout",
+                                        "0.3", "--no-heading", "--distill-from", "models/vg@f7eedd7",
+                                        "models/lo@f7eedd7", "--distill", "0.5"],
+    # the fair baseline for kdvl: language only taught by the same two teachers (the grounded one reads its pixels)
+    "lo-kdvl": ["--kind", "lo", *SHIPPED, "--distill-from", "models/vg@f7eedd7", "models/lo@f7eedd7",
+                "--distill", "0.5"],
     # the fair baseline for the two above: language only, distilled from its own three seeds the same way
     "lo-kd": ["--kind", "lo", *SHIPPED, "--distill-from", "lo", "--distill", "0.5"],
     # the paper's recipe done honestly: frozen ImageNet EfficientNet-Lite0 features (no named columns: no swap)
@@ -211,7 +220,7 @@ def ensemble(configs, folds=data.MAPS, K=10):
         agents = [Agent(load_navigator(ck), data.Vocab(ck["vocab"]), worlds, feats if ck["kind"] == "vg" else None)
                   for _, ck in members]
         _, dev, test = data.splits(episodes, fold)
-        out[fold] = {"members": [str(p.relative_to(data.ROOT)) for p, _ in members],
+        out[fold] = {"members": [name for name, _ in members],
                      **{h: evaluate(Ensemble(agents), eps, K)["success"] for h, eps in (("dev", dev), ("test", test))}}
         print(f"{' + '.join(configs)} {fold} ({len(agents)} models): dev {100 * out[fold]['dev']:.2f} "
               f"test {100 * out[fold]['test']:.2f} (beam {K})", flush=True)
@@ -222,10 +231,12 @@ def feature_of(config):
     """(kind, features, cnn, perception worlds) that a configuration's runs read (language only: none), or a
     shipped model prefix's (models/vg: its training record's)."""
     if config.startswith("models/"):
-        d = data.ROOT / f"{config}-{data.MAPS[0]}"
-        if not (d / "training.json").exists():
+        from .train import shipped_file
+        prefix, _, commit = config.partition("@")
+        d = data.ROOT / f"{prefix}-{data.MAPS[0]}"
+        if commit == "" and not (d / "training.json").exists():
             raise SystemExit(f"{d}/training.json is missing: name a shipped model prefix (models/vg, models/lo)")
-        cfg = json.loads((d / "training.json").read_text())["config"]
+        cfg = json.loads(shipped_file(d / "training.json", commit or None))["config"]
         args = ["--kind", cfg["kind"], "--features", cfg.get("features", "cnn"), "--cnn", cfg.get("cnn", "compact"),
                 "--perception-worlds", str(cfg.get("perception_worlds", 400))]
     elif config not in CONFIGS:

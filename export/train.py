@@ -121,11 +121,12 @@ def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=
              teachers=(), distill=0.0):
     """swap: share of batches trained on a random entity swap (features and words); modality_dropout: share of
     sequences trained with the features zeroed, so the model also learns to follow the words alone.
-    teachers: trained models whose mean action distribution the loss also matches, with weight `distill`
-    (ensemble distillation: one model learns what several seeds agree on). They see the same episode, swapped
-    alike, but clean: every word and the features; a language-only teacher reads the words as written (it knows
-    the training maps by their names: a swapped instruction would send it elsewhere)."""
-    as_written = eps
+    teachers: (model, features) pairs of trained models whose mean action distribution the loss also matches,
+    with weight `distill` (ensemble distillation: one model learns what several seeds agree on); features None:
+    the teacher reads the student's. They see the same episode, swapped alike, but clean: every word and the
+    features; a language-only teacher reads the words as written (it knows the training maps by their names: a
+    swapped instruction would send it elsewhere)."""
+    as_written, sw = eps, None
     if feats is not None and swap > 0 and rng.random() < swap:
         sw = EntitySwap(rng)
         feats = sw.features(feats)
@@ -143,48 +144,77 @@ def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=
         return nll
     with torch.no_grad():
         clean, cmask = encode_batch(vocab, eps)
-        if any(t.kind == "lo" for t in teachers):
+        if any(t.kind == "lo" for t, _ in teachers):
             plain, pmask = encode_batch(vocab, as_written)
-        lps = torch.stack([t.teacher_forcing(clean, cmask, u, hd, pa) if t.kind == "vg" else
-                           t.teacher_forcing(plain, pmask, None, hd, pa) for t in teachers])
-        target = (torch.logsumexp(lps, 0) - math.log(len(teachers))).exp()  # the teachers' mean probabilities
+        lps = []
+        for t, tf in teachers:
+            if t.kind == "lo":
+                lps.append(t.teacher_forcing(plain, pmask, None, hd, pa))
+                continue
+            tu = u if tf is None else step_batch(eps, worlds, sw.features(tf) if sw else tf, "vg")[0]
+            lps.append(t.teacher_forcing(clean, cmask, tu, hd, pa))
+        target = (torch.logsumexp(torch.stack(lps), 0) - math.log(len(teachers))).exp()  # the teachers' mean probabilities
     valid = (tgt != -100).float()
     soft = -((target * lp).sum(-1) * valid).sum() / valid.sum()  # cross-entropy to the mean: KL + a constant
     return (1 - distill) * nll + distill * soft
 
 
 def trained_seeds(configs, heldout, runs=None):
-    """(path, checkpoint) of every trained seed of the sweep configurations `configs` on this fold
+    """(name, checkpoint) of every trained seed of the sweep configurations `configs` on this fold
     (build/runs/<config>-<fold>-s<seed>/final.pt), or of a shipped model (`models/<prefix>`: that prefix's model of
-    this fold): the teachers of distillation, the members of sweep's ensemble."""
+    this fold; `models/<prefix>@<commit>`: as that commit shipped it): the teachers of distillation, the members of
+    sweep's ensemble. A checkpoint's "training" is its training record (a shipped model's training.json)."""
     runs = Path(runs or data.ROOT / "build" / "runs")
     out = []
     for config in configs:
         if config.startswith("models/"):  # a shipped model of this fold: models/vg -> models/vg-<fold>
-            d = data.ROOT / f"{config}-{heldout}"
-            out.append((d / "reference.pt", shipped(d)))
+            prefix, _, commit = config.partition("@")
+            d = data.ROOT / f"{prefix}-{heldout}"
+            ck = shipped(d, commit or None)
+            name = f"{(d / 'reference.pt').relative_to(data.ROOT)}" + (f"@{commit}" if commit else "")
+            out.append((name, ck))
             continue
         paths = sorted(runs.glob(f"{config}-{heldout}-s*/final.pt"))
         if not paths:
             raise SystemExit(f"{config}: no trained seed in {runs}/{config}-{heldout}-s*/final.pt; "
                              f"train them first (python -m export.sweep run {config} --folds {heldout})")
-        out += [(p, torch.load(p, map_location="cpu", weights_only=False)) for p in paths]
+        out += [(str(p.relative_to(data.ROOT)) if p.is_relative_to(data.ROOT) else str(p),
+                 torch.load(p, map_location="cpu", weights_only=False)) for p in paths]
     return out
 
 
-def load_teachers(configs, heldout, vocab, runs=None):
-    """The trained seeds of `configs` on this fold, frozen, for ensemble distillation. Their vocabulary must be
-    this run's (the same training half)."""
-    models, paths = [], []
-    for p, ck in trained_seeds(configs, heldout, runs):
+def feature_spec(cfg):
+    """(features, cnn, perception worlds) that a run of training config `cfg` read; None for language only."""
+    if cfg.get("kind") == "lo":
+        return None
+    return cfg.get("features", "cnn"), cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400)
+
+
+def load_teachers(configs, heldout, vocab, runs=None, worlds=None, student=None):
+    """The trained seeds of `configs` on this fold, frozen, for ensemble distillation: (model, features) pairs,
+    features None where the teacher reads the student's (`student`: the student's feature_spec) or none. Their
+    vocabulary must be this run's (the same training half)."""
+    teachers, names, tables = [], [], {}
+    for name, ck in trained_seeds(configs, heldout, runs):
         if ck["vocab"] != vocab.words:
-            raise SystemExit(f"--distill-from: {p} was trained with another vocabulary than this run's")
-        models.append(load_navigator(ck).requires_grad_(False))
-        name = str(p.relative_to(data.ROOT)) if p.is_relative_to(data.ROOT) else str(p)
-        if p.name == "reference.pt":  # a shipped model is replaced when another is shipped: say which one taught
-            name += f" (sha256 {hashlib.sha256(p.read_bytes()).hexdigest()[:16]})"
-        paths.append(name)
-    return models, paths
+            raise SystemExit(f"--distill-from: {name} was trained with another vocabulary than this run's")
+        model = load_navigator(ck).requires_grad_(False)
+        spec = feature_spec(ck["training"]["config"]) if "training" in ck else student
+        if ck["kind"] == "lo" or spec == student:
+            feats = None
+            if ck["kind"] == "vg" and student is None:
+                raise SystemExit(f"--distill-from: {name} reads features and records none; a language-only "
+                                 "student cannot give it any")
+        else:  # a teacher that saw other features than the student (oracle or language-only student, other backbone)
+            if spec not in tables:
+                tables[spec] = load_features(heldout, worlds or data.load_worlds(), *spec)
+            feats = tables[spec]
+        teachers.append((model, feats))
+        if name.split("@")[0].endswith("reference.pt"):  # a shipped model is replaced when another is shipped
+            names.append(f"{name} (sha256 {ck['sha256'][:16]})")
+        else:
+            names.append(name)
+    return teachers, names
 
 
 def perception_files(cnn, perception_worlds=400):
@@ -347,7 +377,9 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     feat_dim = feats.table[data.MAPS[0]].shape[-1] if feats else 0
     model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout, heading=heading,
                       late=late)
-    teachers, teacher_paths = load_teachers(distill_from, heldout, vocab) if distill_from else ((), [])
+    student = feature_spec(dict(kind=kind, features=features, cnn=cnn, perception_worlds=perception_worlds))
+    teachers, teacher_paths = load_teachers(distill_from, heldout, vocab, worlds=worlds, student=student) \
+        if distill_from else ((), [])
     opt = torch.optim.Adam(model.parameters())
     rng = np.random.default_rng(seed)
     state = {"epoch": 0, "best_dev": -1.0, "best_epoch": 0, "history": [], "wall": 0.0, "updates": 0}
@@ -664,14 +696,29 @@ def sail_tables(net, mean, std, table_path):
     return sail
 
 
-def shipped(model_dir):
-    """models/<name>/reference.pt as training holds it (a perception model's backbone a model.Perception again)."""
+def shipped(model_dir, commit=None):
+    """models/<name>/reference.pt as training holds it (a perception model's backbone a model.Perception again),
+    as `commit` shipped it (default: the working tree); "training" is its training.json, "sha256" the file's."""
+    import io
     from .export import compact_to_perception
-    p = Path(model_dir) / "reference.pt"
-    if not p.exists():
-        raise SystemExit(f"{p} is missing: name a shipped model folder (models/<kind>-<fold>)")
-    ck = torch.load(p, map_location="cpu", weights_only=False)
-    return compact_to_perception(ck) if ck.get("classes") else ck
+    d = Path(model_dir)
+    raw = {n: shipped_file(d / n, commit) for n in ("reference.pt", "training.json")}
+    ck = torch.load(io.BytesIO(raw["reference.pt"]), map_location="cpu", weights_only=False)
+    ck = compact_to_perception(ck) if ck.get("classes") else ck
+    return dict(ck, training=json.loads(raw["training.json"]), sha256=hashlib.sha256(raw["reference.pt"]).hexdigest())
+
+
+def shipped_file(p, commit=None):
+    """The bytes of a file under the repository, in the working tree or as `commit` holds it."""
+    if commit is None:
+        if not p.exists():
+            raise SystemExit(f"{p} is missing: name a shipped model folder (models/<kind>-<fold>)")
+        return p.read_bytes()
+    rel = p.resolve().relative_to(data.ROOT)
+    r = subprocess.run(["git", "-C", str(data.ROOT), "show", f"{commit}:{rel}"], capture_output=True)
+    if r.returncode:
+        raise SystemExit(f"{rel} at commit {commit}: {r.stderr.decode().strip()}")
+    return r.stdout
 
 
 def restore_perception(model_dir):

@@ -130,11 +130,11 @@ def test_distillation_pulls_the_student_to_the_teachers_mean_and_weight_zero_is_
     teachers = [Navigator("vg", len(vocab), 16).eval().requires_grad_(False) for _ in range(2)]
     student = Navigator("vg", len(vocab), 16)
     plain = train.nav_loss(student, vocab, worlds, feats, eps)
-    assert torch.equal(train.nav_loss(student, vocab, worlds, feats, eps, teachers=teachers, distill=0.0), plain)
+    assert torch.equal(train.nav_loss(student, vocab, worlds, feats, eps, teachers=[(t, None) for t in teachers], distill=0.0), plain)
     before = _kl_to_teachers(student, teachers, vocab, worlds, feats, eps)
     opt = torch.optim.Adam(student.parameters(), lr=1e-2)
     for _ in range(40):  # the gold actions have weight 0: only the teachers teach
-        loss = train.nav_loss(student, vocab, worlds, feats, eps, teachers=teachers, distill=1.0)
+        loss = train.nav_loss(student, vocab, worlds, feats, eps, teachers=[(t, None) for t in teachers], distill=1.0)
         opt.zero_grad(); loss.backward(); opt.step()
     after = _kl_to_teachers(student, teachers, vocab, worlds, feats, eps)
     assert after < 0.3 * before, (before, after)
@@ -160,7 +160,7 @@ def test_teachers_pool_the_seeds_of_every_named_configuration(tmp_path, episodes
                     "model": Navigator("lo", len(vocab)).state_dict()}, tmp_path / run / "final.pt")
     models, paths = train.load_teachers(["a", "b"], "grid", vocab, runs=tmp_path)
     assert [Path(p).parent.name for p in paths] == ["a-grid-s1", "a-grid-s2", "b-grid-s1"]
-    assert len(models) == 3 and not any(p.requires_grad for m in models for p in m.parameters())
+    assert len(models) == 3 and not any(p.requires_grad for m, _ in models for p in m.parameters())
     with pytest.raises(SystemExit, match=r"^c: no trained seed"):
         train.load_teachers(["a", "c"], "grid", vocab, runs=tmp_path)
 
@@ -219,10 +219,11 @@ def test_a_shipped_perception_model_converts_back_to_training_form_with_the_same
 
 def test_shipped_models_are_teachers_and_a_language_only_teacher_reads_the_words_as_written(episodes):
     vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), "grid")[0])
-    models, paths = train.load_teachers(["models/vg", "models/lo"], "grid", vocab)
+    models, paths = train.load_teachers(["models/vg", "models/lo"], "grid", vocab, student=("perception", "patch", 400))
     assert [p.split(" (sha256 ")[0] for p in paths] == ["models/vg-grid/reference.pt", "models/lo-grid/reference.pt"]
     assert all(len(p.split(" (sha256 ")[1]) == 17 for p in paths)  # 16 hex digits and the bracket
-    assert [m.kind for m in models] == ["vg", "lo"]
+    assert [m.kind for m, _ in models] == ["vg", "lo"]
+    assert [f for _, f in models] == [None, None]  # the student reads the features the vg teacher read
     with pytest.raises(SystemExit, match=r"models/nope-grid/reference\.pt is missing"):
         train.load_teachers(["models/nope"], "grid", vocab)
 
@@ -241,10 +242,53 @@ def test_shipped_models_are_teachers_and_a_language_only_teacher_reads_the_words
     student = Navigator("vg", len(vocab), feats.table["grid"].shape[-1])
     vg, lo = Spy("vg"), Spy("lo")
     rng = np.random.default_rng(0)
-    train.nav_loss(student, vocab, worlds, feats, eps, rng=rng, swap=1.0, teachers=[vg, lo], distill=0.5)
+    train.nav_loss(student, vocab, worlds, feats, eps, rng=rng, swap=1.0, teachers=[(vg, None), (lo, None)], distill=0.5)
     as_written = train.encode_batch(vocab, eps)[0]
     assert torch.equal(lo.seen[0], as_written)
     assert not torch.equal(vg.seen[0], as_written)  # the vg teacher reads the swapped words, as the student does
+
+
+def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students(episodes):
+    """An oracle student taught by the shipped pixel model: the teacher reads its perception posteriors, under
+    the same entity swap as the student's labels and words."""
+    vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), "grid")[0])
+    worlds = data.load_worlds()
+    student_spec = ("oracle", "compact", 400)
+    models, paths = train.load_teachers(["models/vg@HEAD", "models/lo"], "grid", vocab, worlds=worlds,
+                                        student=student_spec)
+    assert paths[0].startswith("models/vg-grid/reference.pt@HEAD (sha256 ")
+    (vg, tf), (lo, lf) = models
+    assert lf is None and tf is not None
+    (_, own), _ = train.load_teachers(["models/vg", "models/lo"], "grid", vocab, worlds=worlds, student=None)
+    assert own is not None  # a language-only student: the vg teacher reads its own features too
+    pixels = train.load_features("grid", worlds, "perception", "patch")
+    assert all(np.array_equal(tf.table[m], pixels.table[m]) for m in data.MAPS)
+    with pytest.raises(SystemExit, match=r"models/vg-grid/reference\.pt at commit nope"):
+        train.load_teachers(["models/vg@nope"], "grid", vocab)
+
+    class Spy(torch.nn.Module):  # a teacher that records the features it is given
+        kind = "vg"
+
+        def __init__(self):
+            super().__init__()
+            self.seen = []
+
+        def teacher_forcing(self, tok, mask, u, hd, pa):
+            self.seen.append(u.clone())
+            return torch.log_softmax(torch.zeros(*pa.shape), -1)
+
+    feats = train.oracle_features(worlds)
+    eps = [e for e in episodes["jelly"] if any(w in train.LEXICON for w in data.tokenize(e["text"]))][:8]
+    student = Navigator("vg", len(vocab), feats.table["grid"].shape[-1])
+    spy = Spy()
+    train.nav_loss(student, vocab, worlds, feats, eps, rng=np.random.default_rng(0), swap=1.0,
+                   teachers=[(spy, tf)], distill=0.5)
+    rng = np.random.default_rng(0)  # the same draws: the swap decision, the swap, the words
+    rng.random()
+    sw = train.EntitySwap(rng)
+    swapped = [dict(e, text=sw.text(e["text"], rng)) for e in eps]
+    assert torch.equal(spy.seen[0], train.step_batch(swapped, worlds, sw.features(tf), "vg")[0])
+    assert not torch.equal(spy.seen[0], train.step_batch(eps, worlds, tf, "vg")[0])
 
 
 def test_an_ensemble_of_shipped_models_mixes_kinds_and_names_an_unknown_prefix():
