@@ -234,6 +234,39 @@ fn the_recurrent_graphs_keep_one_matrix_product_per_lstm_input_not_one_per_gate_
 }
 
 #[test]
+fn the_small_rungs_run_the_kernels_that_tile_their_rows_exactly() {
+    // tract's AMD cost model would pick 16x5 for 2 and 4 rows and 8x8 for 8 (runtime/src/kernels.rs).
+    #[cfg(target_arch = "x86_64")]
+    if !is_x86_feature_detected!("fma") || is_x86_feature_detected!("avx512f") {
+        return; // kernels.rs speaks for AVX2 machines only
+    }
+    let want = |n: usize| match n {
+        2 => Some("fma_mmm_f32_40x2"),
+        4 | 8 => Some("fma_mmm_f32_24x4"),
+        _ => None,
+    };
+    let mut seen = std::collections::BTreeSet::new();
+    for rows in [2, 4, 8] {
+        let v = profile_json("models/vg-jelly", rows);
+        for graph in ["head", "decoder"] {
+            let g = v["graphs"].as_array().unwrap().iter().find(|g| g["graph"] == graph).unwrap();
+            for node in g["nodes"].as_array().unwrap().iter().filter(|n| n["op"] == "OptMatMul") {
+                let info = node["info"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect::<Vec<_>>().join(" ");
+                // "Mult: m:800 k:200 n:2 with [fma_mmm_f32_40x2]"
+                let n: usize = info.split(" n:").nth(1).and_then(|t| t.split(' ').next()).and_then(|t| t.parse().ok())
+                    .unwrap_or_else(|| panic!("{graph}: no n in {info}"));
+                let kernel = info.split("with [").nth(1).and_then(|t| t.split(']').next()).unwrap_or_else(|| panic!("{info}"));
+                if let Some(k) = want(n) {
+                    assert_eq!(kernel, k, "{graph} at {rows} rows: {info}");
+                    seen.insert(n);
+                }
+            }
+        }
+    }
+    assert_eq!(seen.into_iter().collect::<Vec<_>>(), [2, 4, 8], "the decoder's products run on its rows");
+}
+
+#[test]
 fn profile_refuses_unknown_graphs_and_graphs_the_model_lacks_by_name() {
     let st = profile("models/vg-jelly", &["--graph", "nope"]);
     assert!(!st.status.success());

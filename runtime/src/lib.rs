@@ -9,6 +9,7 @@ pub mod sail;
 pub mod world;
 pub mod dataset;
 pub mod tokenizer;
+pub mod kernels;
 pub mod plan;
 #[cfg(feature = "ort")]
 pub mod native;

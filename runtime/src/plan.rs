@@ -30,6 +30,8 @@ pub struct NodeTime {
     pub id: usize,
     pub name: String,
     pub op: String,
+    /// tract's description of the node (for a matrix product: its m, k, n and the kernel it runs).
+    pub info: Vec<String>,
     pub seconds: f64,
 }
 
@@ -107,7 +109,7 @@ impl Plan for TractPlan {
     }
 
     fn profile(&mut self, runs: usize) -> Result<Vec<NodeTime>> {
-        let mut total: Vec<Option<(String, String, f64)>> = Vec::new();
+        let mut total: Vec<Option<(String, String, Vec<String>, f64)>> = Vec::new();
         for _ in 0..runs {
             self.feed()?;
             self.state
@@ -117,8 +119,8 @@ impl Plan for TractPlan {
                     if total.len() <= node.id {
                         total.resize(node.id + 1, None);
                     }
-                    let e = total[node.id].get_or_insert_with(|| (node.name.clone(), node.op.name().to_string(), 0.0));
-                    e.2 += t.elapsed().as_secs_f64();
+                    let e = total[node.id].get_or_insert_with(|| (node.name.clone(), node.op.name().to_string(), node.op.info().unwrap_or_default(), 0.0));
+                    e.3 += t.elapsed().as_secs_f64();
                     out
                 })
                 .with_context(|| format!("profiling {}", self.file.display()))?;
@@ -126,7 +128,7 @@ impl Plan for TractPlan {
         Ok(total
             .into_iter()
             .enumerate()
-            .filter_map(|(id, n)| n.map(|(name, op, s)| NodeTime { id, name, op, seconds: s / runs.max(1) as f64 }))
+            .filter_map(|(id, n)| n.map(|(name, op, info, s)| NodeTime { id, name, op, info, seconds: s / runs.max(1) as f64 }))
             .collect())
     }
 }
