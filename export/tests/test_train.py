@@ -248,9 +248,11 @@ def test_shipped_models_are_teachers_and_a_language_only_teacher_reads_the_words
     assert not torch.equal(vg.seen[0], as_written)  # the vg teacher reads the swapped words, as the student does
 
 
-def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students(episodes):
+def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students(episodes, tmp_path, monkeypatch):
     """An oracle student taught by the shipped pixel model: the teacher reads its perception posteriors, under
     the same entity swap as the student's labels and words."""
+    monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)  # a fresh checkout has no backbone tables: restore them
+    train.restore_perception(data.ROOT / "models" / "vg-grid")
     vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), "grid")[0])
     worlds = data.load_worlds()
     student_spec = ("oracle", "compact", 400)
