@@ -230,6 +230,20 @@ fn robustness_runs_every_vg_folder_clean_and_under_each_change() {
     }
     assert!(r.skipped.iter().any(|s| s.ends_with("vg-unfinished")));
     let t = sailnav::robustness::table(&r);
-    assert!(t.contains("vg-l") && t.contains("noise") && t.contains("skipped") && !t.contains("lo-l"), "{t}");
+    assert!(t.starts_with("test success") && t.contains("vg-l") && t.contains("noise") && t.contains("skipped") && !t.contains("lo-l"), "{t}");
+    // The dev half, to choose among models without test: its clean run is eval's on dev.
+    o.split = sailnav::world::Split::Dev;
+    o.limit = Some(3);
+    let d = sailnav::robustness::robustness(&sail, &o).unwrap();
+    let mut e = EvalOptions::new(model("vg-l"));
+    (e.limit, e.split) = (Some(3), sailnav::world::Split::Dev);
+    let dev = eval_model(&sail, &e).unwrap();
+    assert_eq!((d.split, d.models[0].episodes), (sailnav::world::Split::Dev, 3));
+    assert_eq!(d.models[0].conditions[0].success, dev.success);
+    assert!(dev.episodes.iter().all(|x| clean.episodes.iter().all(|y| y.id != x.id)), "dev and test share an episode");
+    assert!(sailnav::robustness::table(&d).starts_with("dev success"));
+    o.split = sailnav::world::Split::Train;
+    let err = sailnav::robustness::robustness(&sail, &o).unwrap_err();
+    assert!(format!("{err:#}").contains("--split dev or test"), "{err:#}");
     let _ = std::fs::remove_dir_all(&models);
 }

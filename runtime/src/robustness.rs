@@ -1,6 +1,6 @@
 //! `runtime robustness`: every visually grounded model under `models/` (each `vg-*` folder) on
-//! its test half, clean and under each named camera change (`perturb::Perturbation`), with the
-//! drop from clean in points.
+//! its test half (or dev, to choose among models without looking at test), clean and under each
+//! named camera change (`perturb::Perturbation`), with the drop from clean in points.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -20,18 +20,20 @@ pub struct RobustnessOptions {
     /// Folder holding the models (every `vg-*` subfolder is run).
     pub models: PathBuf,
     pub beam: usize,
+    /// The held-out map's half: test (the reported figures) or dev (for choosing).
+    pub split: Split,
     /// Seed of the `noise` change.
     pub seed: u64,
     /// Frames folder with one subfolder per map (`DIR/grid`, ...) instead of the renderer.
     pub frames: Option<PathBuf>,
-    /// Only the first N test episodes of each model (for tests; reported figures use all).
+    /// Only the first N episodes of the half per model (for tests; reported figures use all).
     pub limit: Option<usize>,
     pub progress: bool,
 }
 
 impl RobustnessOptions {
     pub fn new(models: PathBuf) -> RobustnessOptions {
-        RobustnessOptions { models, beam: 10, seed: 0, frames: None, limit: None, progress: false }
+        RobustnessOptions { models, beam: 10, split: Split::Test, seed: 0, frames: None, limit: None, progress: false }
     }
 }
 
@@ -75,7 +77,7 @@ pub struct RobustnessReport {
     pub models: Vec<ModelRobustness>,
     /// `vg-*` folders without a manifest.json, not run.
     pub skipped: Vec<String>,
-    /// Only the first N test episodes per model (a quick look).
+    /// Only the first N episodes of the half per model (a quick look).
     pub limit: Option<usize>,
     pub wall_s: f64,
 }
@@ -129,14 +131,17 @@ fn condition(change: String, description: String, r: &EvalReport, clean: Option<
 pub fn robustness(sail: &Sail, o: &RobustnessOptions) -> Result<RobustnessReport> {
     let t0 = Instant::now();
     let (dirs, skipped) = vg_models(&o.models)?;
-    // The bar's length: every model's test half, six times.
+    if o.split == Split::Train {
+        bail!("robustness runs a held-out half: --split dev or test");
+    }
+    // The bar's length: every model's half, six times.
     let mut total = 0;
     let mut heldouts = Vec::new();
     for d in &dirs {
         let m = Manifest::load(d)?;
         let h = m.heldout.as_deref().with_context(|| format!("{} names no held-out map", d.display()))?;
         let h = check_map_name(h)?;
-        let n = split_episodes(sail, h, Split::Test)?.len();
+        let n = split_episodes(sail, h, o.split)?.len();
         total += o.limit.map_or(n, |l| l.min(n));
         heldouts.push(h);
     }
@@ -158,6 +163,7 @@ pub fn robustness(sail: &Sail, o: &RobustnessOptions) -> Result<RobustnessReport
         let name = d.file_name().unwrap().to_string_lossy().to_string();
         let mut opts = EvalOptions::new(d.clone());
         opts.beam = o.beam;
+        opts.split = o.split;
         opts.limit = o.limit;
         opts.frames = frames;
         bar.set_message(format!("{name} clean"));
@@ -175,7 +181,7 @@ pub fn robustness(sail: &Sail, o: &RobustnessOptions) -> Result<RobustnessReport
     }
     bar.finish_and_clear();
     Ok(RobustnessReport {
-        split: Split::Test,
+        split: o.split,
         beam: o.beam,
         noise_seed: o.seed,
         observations: o.frames.as_ref().map_or("renderer".to_string(), |f| f.display().to_string()),
@@ -190,7 +196,7 @@ pub fn robustness(sail: &Sail, o: &RobustnessOptions) -> Result<RobustnessReport
 pub fn table(r: &RobustnessReport) -> String {
     let mut s = String::new();
     let names: Vec<&str> = std::iter::once("clean").chain(Perturbation::ALL.iter().map(|p| p.name())).collect();
-    s.push_str(&format!("test success %, beam {} ({}; noise seed {}); in parentheses the change from clean in points (negative: a drop)\n", r.beam, r.observations, r.noise_seed));
+    s.push_str(&format!("{} success %, beam {} ({}; noise seed {}); in parentheses the change from clean in points (negative: a drop)\n", split_name(r.split), r.beam, r.observations, r.noise_seed));
     s.push_str(&format!("{:<12} {:>5} {:>6}", "model", "held", "n"));
     for n in &names {
         s.push_str(&format!(" {n:>15}"));
@@ -231,5 +237,13 @@ impl std::fmt::Display for RobustnessReport {
             writeln!(f, "(--limit {n}: first episodes only)")?;
         }
         writeln!(f, "{:.1} s", self.wall_s)
+    }
+}
+
+fn split_name(s: Split) -> &'static str {
+    match s {
+        Split::Train => "train",
+        Split::Dev => "dev",
+        Split::Test => "test",
     }
 }

@@ -78,6 +78,9 @@ pub enum Job {
         models: PathBuf,
         #[arg(long, default_value_t = 10)]
         beam: usize,
+        /// The held-out half: test (the reported figures) or dev (to choose among models).
+        #[arg(long, default_value = "test")]
+        split: String,
         /// Seed of the noise change.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -85,7 +88,7 @@ pub enum Job {
         /// the renderer.
         #[arg(long)]
         frames: Option<PathBuf>,
-        /// Only the first N test episodes per model (a quick look; not the reported figures).
+        /// Only the first N episodes of the half per model (a quick look; not the reported figures).
         #[arg(long)]
         limit: Option<usize>,
         #[arg(long)]

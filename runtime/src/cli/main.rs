@@ -126,8 +126,8 @@ fn run(cli: Cli) -> Result<()> {
             let how = perturb.map_or(String::new(), |p| format!(", perturbed: {}", p.label()));
             println!("wrote {n} frames of {} at {size}x{size}{how} and labels.json to {}", map.name, out.display());
         }
-        Job::Robustness { models, beam, seed, frames, limit, json } => {
-            let o = robustness::RobustnessOptions { models, beam, seed, frames, limit, progress: true };
+        Job::Robustness { models, beam, split: s, seed, frames, limit, json } => {
+            let o = robustness::RobustnessOptions { models, beam, split: split(&s)?, seed, frames, limit, progress: true };
             report(&robustness::robustness(&Sail::load(&dir)?, &o)?, json.as_deref())?;
         }
         Job::Worlds { seed, count, views, size, out } => {
