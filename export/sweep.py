@@ -79,6 +79,11 @@ CONFIGS = {
                                         "--perception-worlds", "800", *SHIPPED, "--swap", "1", "--modality-dropout",
                                         "0.3", "--no-heading", "--distill-from", "models/vg@f7eedd7",
                                         "models/lo@f7eedd7", "--distill", "0.5"],
+    # the oracle taught by the kdvl recipe's two teachers, each reading its own features (the grounded one its
+    # pixels, the language-only one none): the oracle alone stays below language only + 3 on grid and l
+    "oracle-swap-md-nohead-kdvl": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
+                                   "--modality-dropout", "0.3", "--no-heading", "--distill-from", "models/vg@f7eedd7",
+                                   "models/lo@f7eedd7", "--distill", "0.5"],
     # the fair baseline for kdvl: language only taught by the same two teachers (the grounded one reads its pixels)
     "lo-kdvl": ["--kind", "lo", *SHIPPED, "--distill-from", "models/vg@f7eedd7", "models/lo@f7eedd7",
                 "--distill", "0.5"],
