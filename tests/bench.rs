@@ -184,7 +184,10 @@ fn profile(model: &str, args: &[&str]) -> std::process::Output {
 
 /// `runtime profile --json` of every graph of `model` with `rows` rows.
 fn profile_json(model: &str, rows: usize) -> Value {
-    let out = std::env::temp_dir().join(format!("sailnav-profile-{}-{rows}.json", std::process::id()));
+    // Tests run as threads of one process: each call its own file.
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let out = std::env::temp_dir().join(format!("sailnav-profile-{}-{call}-{rows}.json", std::process::id()));
     let st = profile(model, &["--rows", &rows.to_string(), "--json", out.to_str().unwrap()]);
     assert!(st.status.success(), "profile failed: {}", String::from_utf8_lossy(&st.stderr));
     let v = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
@@ -264,6 +267,26 @@ fn the_small_rungs_run_the_kernels_that_tile_their_rows_exactly() {
         }
     }
     assert_eq!(seen.into_iter().collect::<Vec<_>>(), [2, 4, 8], "the decoder's products run on its rows");
+    // The backbone's fourth convolution multiplies over its 16 output positions.
+    let v = profile_json("models/vg-jelly", 1);
+    let bb = v["graphs"].as_array().unwrap().iter().find(|g| g["graph"] == "backbone").unwrap();
+    let infos: Vec<String> = bb["nodes"].as_array().unwrap().iter().filter(|n| n["op"] == "OptMatMul")
+        .map(|n| n["info"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect::<Vec<_>>().join(" ")).collect();
+    assert!(infos.iter().any(|i| i.contains(" n:16 with [fma_mmm_f32_24x4]")), "{infos:#?}");
+}
+
+#[test]
+fn the_backbone_s_products_apply_its_relus_as_they_store() {
+    // tract leaves each ReLU a pass of its own behind the convolution's reshape (model.rs, ConvThenRelu).
+    let v = profile_json("models/vg-jelly", 1);
+    let bb = v["graphs"].as_array().unwrap().iter().find(|g| g["graph"] == "backbone").unwrap();
+    let nodes = bb["nodes"].as_array().unwrap();
+    let ops: Vec<&str> = nodes.iter().map(|n| n["op"].as_str().unwrap()).collect();
+    assert!(!ops.iter().any(|o| o.contains("Max")), "a ReLU runs apart from its product: {ops:?}");
+    let products: Vec<String> = nodes.iter().filter(|n| n["op"] == "OptMatMul")
+        .map(|n| n["info"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect::<Vec<_>>().join(" ")).collect();
+    assert_eq!(products.len(), 5, "five convolutions: {products:#?}");
+    assert!(products.iter().all(|p| p.contains("scalarMax >>> store")), "{products:#?}");
 }
 
 #[test]

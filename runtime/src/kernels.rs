@@ -6,6 +6,9 @@
 //! (AVX2, no AVX-512) it picks padded tiles for 2 and 4 rows (16x5: 5 lanes for 2 or 4 rows) and the
 //! load-bound 8x8 for 8, where tract's own kernels that tile the rows exactly (40x2; 24x4, once or
 //! twice) are faster. `runtime profile --rows R`, the two choices in turn, README "Ninth session".
+//! The backbone's fourth convolution multiplies over 16 positions (n = 16), where tract picks 8x8
+//! too and 24x4 (four tiles, exactly) takes 0.97-1.03 of the third convolution's time against
+//! 1.06-1.22 (five rounds, `runtime profile --graph backbone`, README "Tenth session").
 //! Other row counts keep tract's choice (at 10 rows, 16x5 twice: no other kernel was faster), as
 //! does every machine with AVX-512 (not measured here).
 
@@ -14,11 +17,11 @@ use tract_linalg::mmm::{Query, Suitable};
 use tract_linalg::mmm_tiers::MmmTier;
 use tract_onnx::prelude::DatumType;
 
-/// The kernel for `n` rows of f32, by tract's name; None leaves the choice to tract's tiers below.
+/// The kernel for `n` rows (columns of the product) of f32, by tract's name; None leaves the choice to tract's tiers below.
 pub fn exact_width(n: Option<usize>) -> Option<&'static str> {
     match n {
         Some(2) => Some("fma_mmm_f32_40x2"),
-        Some(4 | 8) => Some("fma_mmm_f32_24x4"),
+        Some(4 | 8 | 16) => Some("fma_mmm_f32_24x4"),
         _ => None,
     }
 }

@@ -537,6 +537,57 @@ fn optimize(model: InferenceModel, graph: &str) -> TractResult<TypedModel> {
         ensure!(before - declutter.passes.len() == SPLITTING_PASSES.len(), "tract's declutter no longer has the passes {SPLITTING_PASSES:?} (model.rs)");
     }
     declutter.session().optimize(&mut typed)?;
+    if graph == "backbone" {
+        ConvThenRelu::optimizer().optimize(&mut typed)?;
+    }
     typed.optimize()?;
     Ok(typed)
+}
+
+/// A convolution is planned as Im2col, a matrix product and a reshape of its output to the image's shape; the
+/// ReLU after it comes after the reshape, so tract's fuse pass (which looks at a product's next node) leaves it a
+/// pass of its own over the output. tract's fuse moves such a reshape below a plain elementwise op, but by then
+/// codegen has made the ReLU a by-scalar op it no longer recognises. Planning the convolutions first and
+/// moving their reshapes below the ReLUs lets the products apply the ReLU as they store.
+#[derive(Clone, Debug, Default)]
+struct ConvThenRelu;
+
+impl ConvThenRelu {
+    fn optimizer() -> tract_onnx::tract_core::optim::Optimizer {
+        tract_onnx::tract_core::optim::Optimizer { passes: vec![Box::new(ConvThenRelu)], steps: None }
+    }
+}
+
+impl tract_onnx::tract_core::optim::TypedPass for ConvThenRelu {
+    fn reset(&mut self) -> TractResult<()> {
+        Ok(())
+    }
+
+    fn next(
+        &mut self,
+        _: &mut tract_onnx::tract_core::optim::OptimizerSession,
+        model: &TypedModel,
+    ) -> TractResult<Option<TypedModelPatch>> {
+        use tract_onnx::tract_core::ops::binary::TypedBinOp;
+        use tract_onnx::tract_core::ops::cnn::Conv;
+        use tract_onnx::tract_core::optim::change_axes::{node_axis_op, sink_axis_op};
+        for id in model.eval_order()? {
+            let node = model.node(id);
+            if node.op_is::<Conv>() {
+                if let Some(patch) = node.op.codegen(model, node)? {
+                    return Ok(Some(patch));
+                }
+            }
+            if node_axis_op(model, node)?.is_some() {
+                if let &[next] = &*node.outputs[0].successors {
+                    if model.node(next.node).op_as::<TypedBinOp>().is_some_and(|op| op.0.as_linalg_binop().is_some()) {
+                        if let Some(patch) = sink_axis_op(model, node)? {
+                            return Ok(Some(patch));
+                        }
+                    }
+                }
+            }
+        }
+        Ok(None)
+    }
 }
