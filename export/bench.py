@@ -67,6 +67,32 @@ def load_frames(m, size):
 
 # ---------------------------------------------------------------- engines
 
+# The decoder's token rungs below max_tokens (runtime/src/model.rs TOKEN_RUNGS, TOKEN_AXES): an instruction
+# runs the shortest decoder that holds its tokens, in every engine, so the engines run one algorithm.
+TOKEN_RUNGS = (16,)
+TOKEN_AXES = ("states", "mask", "attention")
+
+
+def token_rungs(max_tokens):
+    return [t for t in TOKEN_RUNGS if t < max_tokens] + [max_tokens]
+
+
+def plan_tokens(n, max_tokens):
+    return next(t for t in token_rungs(max_tokens) if t >= n)
+
+
+def token_rung_model(path, t, max_tokens):
+    """The decoder file (a path), or its bytes with the token axis fixed at t < max_tokens."""
+    if t == max_tokens:
+        return str(path)
+    import onnx
+    m = onnx.load(str(path))
+    for v in list(m.graph.input) + list(m.graph.output):
+        if v.name in TOKEN_AXES:
+            v.type.tensor_type.shape.dim[1].dim_value = t
+    return m.SerializeToString()
+
+
 class OrtEngine:
     def __init__(self, model_dir, manifest, threads):
         import onnxruntime as ort
@@ -80,7 +106,12 @@ class OrtEngine:
         g = manifest["graphs"]
         sess = lambda k: ort.InferenceSession(str(Path(model_dir) / g[k]["file"]), so,
                                               providers=["CPUExecutionProvider"]) if k in g else None
-        self.enc, self.bb, self.hd, self.dec = sess("encoder"), sess("backbone"), sess("head"), sess("decoder")
+        self.enc, self.bb, self.hd = sess("encoder"), sess("backbone"), sess("head")
+        # One decoder session per token rung, as the runtime plans them: onnxruntime refuses inputs shorter
+        # than the file's fixed token axis, so the shorter rungs get a copy whose axis says their length.
+        T = manifest["max_tokens"]
+        self.dec = {t: ort.InferenceSession(token_rung_model(Path(model_dir) / g["decoder"]["file"], t, T), so,
+                                            providers=["CPUExecutionProvider"]) for t in token_rungs(T)}
 
     def encoder(self, tokens):
         return self.enc.run(None, {"tokens": tokens})
@@ -92,7 +123,7 @@ class OrtEngine:
         return self.hd.run(None, {"u": u})[0]
 
     def decoder(self, feeds):
-        return self.dec.run(None, feeds)
+        return self.dec[feeds["states"].shape[1]].run(None, feeds)
 
 
 class TorchEngine:
@@ -222,6 +253,8 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
             tok[0, :len(ids)] = ids
             states, h0, c0 = eng.encoder(tok)
             mask = (tok != 0).astype(np.float32)
+            tp = plan_tokens(len(ids), T)
+            states, mask = states[:, :tp], mask[:, :tp]
             pose, prev, h, c, n_steps = ep["start_pose"], None, h0[0], c0[0], 0
             seen = {}  # pose -> (features, head output) since this instruction began
             taken = []

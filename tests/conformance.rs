@@ -75,6 +75,7 @@ fn check_model(sail: &Sail, name: &str) {
     }
     let mut blind = Blind;
     let mut worst = 0.0f32;
+    let mut plan_tokens = std::collections::BTreeSet::new();
     for ep in &fx.episodes {
         let m = MAP_NAMES.iter().position(|n| *n == ep.map).unwrap();
         let map = &sail.maps[m];
@@ -90,6 +91,11 @@ fn check_model(sail: &Sail, name: &str) {
             None => &mut blind,
         };
         let forced = greedy.force(&ep.text, ep.start, &ep.gold, world, obs).unwrap();
+        // An instruction of at most 16 tokens runs the decoders planned for 16 (model.rs, TOKEN_RUNGS).
+        let tokens = greedy.stats().tokens;
+        assert_eq!(tokens, if n <= 16 { 16 } else { greedy.model.manifest.max_tokens }, "{what}: {n} tokens ran the {tokens}-token decoder");
+        plan_tokens.insert(tokens);
+        assert!(forced.attention.iter().all(|a| a.len() == n), "{what}: attention over the instruction's {n} tokens");
         assert_eq!(forced.log_probs.len(), ep.teacher_log_probs.len(), "{what}: teacher-forced step count");
         for (s, (ours, theirs)) in forced.log_probs.iter().zip(&ep.teacher_log_probs).enumerate() {
             let d = max_diff(ours, theirs);
@@ -112,6 +118,7 @@ fn check_model(sail: &Sail, name: &str) {
         assert_eq!(greedy.pose(), ep.greedy.final_pose, "{what}: step-wise greedy ends elsewhere");
     }
     eprintln!("{name}: {} episodes conform; worst log-prob difference {worst:e}", fx.episodes.len());
+    assert_eq!(plan_tokens.len(), 2, "{name}: the fixtures exercise both token rungs: {plan_tokens:?}");
 
     if vg {
         let fr: Frames = load_fixture(&fixture_dir.join("frames.json"));
@@ -156,6 +163,60 @@ fn every_fixture_set_has_a_model() {
         if e.path().is_dir() {
             let name = e.file_name().to_string_lossy().to_string();
             assert!(root().join("models").join(&name).join("manifest.json").exists(), "fixtures/{name} has no model in models/{name}: stale fixture set");
+        }
+    }
+}
+
+/// The decoder planned for 16 tokens computes what the full-length plan computes on an instruction's
+/// first 16 tokens, bit for bit, whatever the full plan's padding states hold (they are masked).
+#[test]
+fn the_short_decoder_plans_give_the_full_length_plans_numbers() {
+    let mut seed = 0x9e37_79b9_u32;
+    let mut noise = move || {
+        seed ^= seed << 13;
+        seed ^= seed >> 17;
+        seed ^= seed << 5;
+        (seed as f32 / u32::MAX as f32) * 2.0 - 1.0
+    };
+    for name in shipped_models() {
+        let mut model = Model::load(&root().join("models").join(&name), 4).unwrap();
+        let max = model.manifest.max_tokens;
+        let (short, full) = (model.token_rung(16), model.token_rung(max));
+        assert_eq!((model.tokens_of(short), model.tokens_of(full)), (16, max), "{name}: token rungs");
+        for n in [1, 9, 16] {
+            for rung in 0..model.decoders[full].len() {
+                let mut inputs: Vec<(&str, Vec<f32>)> = Vec::new();
+                let g = &mut model.decoders[full][rung];
+                for k in ["states", "mask", "v", "heading", "prev_action", "h", "c"] {
+                    let Ok(ix) = g.input_index(k) else { continue }; // language only: no v, heading
+                    let buf = g.input_f32(ix).unwrap();
+                    let vals: Vec<f32> = match k {
+                        "mask" => (0..buf.len()).map(|t| (t < n) as u8 as f32).collect(),
+                        _ => (0..buf.len()).map(|_| noise()).collect(),
+                    };
+                    buf.copy_from_slice(&vals);
+                    inputs.push((k, vals));
+                }
+                model.decoders[full][rung].run().unwrap();
+                let g = &mut model.decoders[short][rung];
+                for (k, vals) in &inputs {
+                    let buf = g.input_f32(g.input_index(k).unwrap()).unwrap();
+                    let len = buf.len();
+                    buf.copy_from_slice(&vals[..len]); // states and mask: the first 16 tokens
+                }
+                g.run().unwrap();
+                let (f, s) = (&model.decoders[full][rung], &model.decoders[short][rung]);
+                for out in ["log_probs", "h_out", "c_out"] {
+                    let (a, b) = (f.output_f32(f.output_index(out).unwrap()).unwrap(), s.output_f32(s.output_index(out).unwrap()).unwrap());
+                    assert!(a == b, "{name}: {out} at rung {rung}, {n} tokens: the 16-token plan differs");
+                }
+                let (a, b) = (f.output_f32(f.output_index("attention").unwrap()).unwrap(), s.output_f32(s.output_index("attention").unwrap()).unwrap());
+                let rows = a.len() / max;
+                for r in 0..rows {
+                    assert!(a[r * max..r * max + 16] == b[r * 16..(r + 1) * 16], "{name}: attention row {r} at rung {rung}, {n} tokens");
+                    assert!(a[r * max + 16..(r + 1) * max].iter().all(|&x| x == 0.0), "{name}: masked attention is not 0");
+                }
+            }
         }
     }
 }

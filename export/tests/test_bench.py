@@ -89,3 +89,27 @@ def test_peer_takes_the_runtimes_actions():
     rt = bench.run_runtime(vg_model(), 3, 40, 0, 1, False)
     peer = bench.run_bench(vg_model(), "ort", beam=3, steps=40, warmup=0, threads=1)
     assert rt["actions"] and rt["actions"] == peer["actions"]
+
+
+def test_the_peers_16_token_decoder_gives_the_full_length_decoders_numbers():
+    # The runtime plans the decoder per token rung (runtime/src/model.rs); the peers' sessions must run the
+    # same algorithm: onnxruntime on a copy whose token axis is 16 gives what the file gives on 16 tokens.
+    import numpy as np
+    import onnxruntime as ort
+    d = vg_model()
+    T = json.loads((d / "manifest.json").read_text())["max_tokens"]
+    assert bench.token_rungs(T) == [16, T] and bench.plan_tokens(16, T) == 16 and bench.plan_tokens(17, T) == T
+    full = ort.InferenceSession(bench.token_rung_model(d / "decoder.onnx", T, T), providers=["CPUExecutionProvider"])
+    short = ort.InferenceSession(bench.token_rung_model(d / "decoder.onnx", 16, T), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(1)
+    rows, n = 3, 11
+    feeds = {k: rng.standard_normal((rows, w)).astype(np.float32)
+             for k, w in (("v", 100), ("heading", 4), ("prev_action", 4), ("h", 200), ("c", 200))}
+    states = rng.standard_normal((1, T, 200)).astype(np.float32)  # padding states too: the mask hides them
+    mask = (np.arange(T) < n).astype(np.float32)[None]
+    a = full.run(None, dict(feeds, states=states, mask=mask))
+    b = short.run(None, dict(feeds, states=states[:, :16], mask=mask[:, :16]))
+    for x, y in zip(a[:3], b[:3]):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a[3][:, :16], b[3])
+    assert not a[3][:, 16:].any()

@@ -727,6 +727,8 @@ pub struct GraphProfile {
     pub graph: String,
     /// Rows of the plan profiled (`--rows` for the head and decoder, the four views for the backbone).
     pub rows: usize,
+    /// The decoder's planned tokens (its token rung); None for the other graphs.
+    pub tokens: Option<usize>,
     /// Sum of the nodes' mean times, seconds per run.
     pub seconds: f64,
     pub nodes: Vec<crate::plan::NodeTime>,
@@ -753,9 +755,10 @@ impl GraphProfile {
 pub const GRAPHS: [&str; 4] = ["encoder", "backbone", "head", "decoder"];
 
 /// Profiles `graph` (every graph of the model when None) of the model in `dir`, `rows` rows for the
-/// head and decoder, over `runs` runs after `runs / 10` warm-up runs, on zero inputs (the graphs
-/// have no data-dependent branches, so their cost does not depend on the values).
-pub fn profile(dir: &Path, graph: Option<&str>, rows: usize, runs: usize) -> Result<ProfileReport> {
+/// head and decoder, the decoder planned for `tokens` tokens (its token rung; None: max_tokens), over
+/// `runs` runs after `runs / 10` warm-up runs, on zero inputs (the graphs have no data-dependent
+/// branches, so their cost does not depend on the values).
+pub fn profile(dir: &Path, graph: Option<&str>, rows: usize, tokens: Option<usize>, runs: usize) -> Result<ProfileReport> {
     if rows == 0 || runs == 0 {
         bail!("--rows and --runs must be at least 1");
     }
@@ -764,13 +767,20 @@ pub fn profile(dir: &Path, graph: Option<&str>, rows: usize, runs: usize) -> Res
     }
     // The widest rung of the head and decoder ladders is planned for exactly `rows`.
     let mut model = Model::load(dir, rows)?;
+    let max = model.manifest.max_tokens;
+    let tr = match tokens {
+        Some(t) if t == 0 || t > max => bail!("--tokens {t} is outside 1..={max} (the model's max_tokens)"),
+        Some(t) => model.token_rung(t),
+        None => model.token_rung(max),
+    };
+    let plan_tokens = model.tokens_of(tr);
     let mut graphs = Vec::new();
     for name in GRAPHS.iter().filter(|g| graph.is_none_or(|want| want == **g)) {
         let (g, plan_rows) = match *name {
             "encoder" => (Some(&mut model.encoder), 1),
             "backbone" => (model.backbone.as_mut(), 4),
             "head" => (model.heads.last_mut(), rows),
-            _ => (model.decoders.last_mut(), rows),
+            _ => (model.decoders[tr].last_mut(), rows),
         };
         let Some(g) = g else {
             if graph.is_some() {
@@ -780,7 +790,8 @@ pub fn profile(dir: &Path, graph: Option<&str>, rows: usize, runs: usize) -> Res
         };
         g.profile(runs / 10)?;
         let nodes = g.profile(runs)?;
-        graphs.push(GraphProfile { graph: name.to_string(), rows: plan_rows, seconds: nodes.iter().map(|n| n.seconds).sum(), nodes });
+        let tokens = (*name == "decoder").then_some(plan_tokens);
+        graphs.push(GraphProfile { graph: name.to_string(), rows: plan_rows, tokens, seconds: nodes.iter().map(|n| n.seconds).sum(), nodes });
     }
     Ok(ProfileReport { model: dir.display().to_string(), runs, graphs })
 }
@@ -789,7 +800,8 @@ impl std::fmt::Display for ProfileReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(f, "profile of {} ({} runs per graph, tract {}, zero inputs; the backbone's rows are its four views)", self.model, self.runs, env!("TRACT_VERSION"))?;
         for g in &self.graphs {
-            writeln!(f, "{} at {} rows: {:.1} us per run over {} nodes", g.graph, g.rows, g.seconds * 1e6, g.nodes.len())?;
+            let tokens = g.tokens.map(|t| format!(", {t} tokens")).unwrap_or_default();
+            writeln!(f, "{} at {} rows{tokens}: {:.1} us per run over {} nodes", g.graph, g.rows, g.seconds * 1e6, g.nodes.len())?;
             for (op, s, n) in g.by_op().iter().take(8) {
                 writeln!(f, "  {op:<28} {:8.1} us {:5.1} %  ({n} nodes)", s * 1e6, 100.0 * s / g.seconds.max(1e-12))?;
             }

@@ -214,8 +214,9 @@ pub struct Graph {
 
 impl Graph {
     /// Loads `spec.file`, checks its inputs and outputs (names, order, dtypes, shapes with B =
-    /// `batch`) against the manifest with tract, and plans it on `engine`.
-    fn load(dir: &Path, manifest_path: &Path, name: &str, spec: &GraphSpec, batch: usize, engine: &Engine) -> Result<Graph> {
+    /// `batch`) against the manifest with tract, and plans it on `engine`. `tokens`: the decoder's
+    /// token axis (`TOKEN_AXES`) planned that long instead of the manifest's max_tokens.
+    fn load(dir: &Path, manifest_path: &Path, name: &str, spec: &GraphSpec, batch: usize, tokens: Option<usize>, engine: &Engine) -> Result<Graph> {
         let file = dir.join(&spec.file);
         let field = |rest: &str| format!("graphs.{name}.{rest}");
         let parse_specs = |which: &str, map: &serde_json::Map<String, serde_json::Value>| -> Result<Vec<Io>> {
@@ -240,8 +241,16 @@ impl Graph {
                 })
                 .collect()
         };
-        let ins = parse_specs("inputs", &spec.inputs)?;
-        let outs = parse_specs("outputs", &spec.outputs)?;
+        let mut ins = parse_specs("inputs", &spec.inputs)?;
+        let mut outs = parse_specs("outputs", &spec.outputs)?;
+        if let Some(t) = tokens {
+            for io in ins.iter_mut().chain(outs.iter_mut()).filter(|io| TOKEN_AXES.contains(&io.name.as_str())) {
+                if io.shape.len() < 2 {
+                    return Err(bad(manifest_path, &field(&io.name), format!("shape {:?} has no token axis (axis 1)", io.shape)));
+                }
+                io.shape[1] = t;
+            }
+        }
 
         let mut model = tract_onnx::onnx()
             .model_for_path(&file)
@@ -321,11 +330,22 @@ impl Graph {
     }
 }
 
+/// The decoder's inputs and output along the instruction's tokens (axis 1): the encoder's states, their
+/// mask and the attention over them. The graph has no other tie to max_tokens (the mask's sum and the
+/// softmax run over the axis; a masked token's attention is exactly 0), so one ONNX file plans at any
+/// length and gives the same numbers for the instruction's own tokens.
+pub const TOKEN_AXES: [&str; 3] = ["states", "mask", "attention"];
+
+/// Token lengths the decoder is also planned for, below max_tokens: 93-95 % of SAIL's instructions
+/// have at most 16 tokens, and the attention's products and the packing of the states scale with it.
+const TOKEN_RUNGS: [usize; 1] = [16];
+
 /// A loaded model: manifest, vocabulary and planned graphs.
 ///
 /// The head and decoder are planned once per rung of a small ladder of batch sizes (1, 2, 4, 8,
 /// up to the beam width): a round scores only its unfinished hypotheses, and the smallest plan
-/// that holds them does the least work. All plans are made at load.
+/// that holds them does the least work. The decoder is planned again per token rung (16, then
+/// max_tokens): an instruction runs the shortest that holds its tokens. All plans are made at load.
 pub struct Model {
     pub dir: PathBuf,
     pub manifest: Manifest,
@@ -334,8 +354,10 @@ pub struct Model {
     pub backbone: Option<Graph>,
     /// One per rung of `rungs` (empty for a language-only model).
     pub heads: Vec<Graph>,
-    /// One per rung of `rungs`.
-    pub decoders: Vec<Graph>,
+    /// `decoders[token rung][rung]`: one per rung of `token_rungs` and of `rungs`.
+    pub decoders: Vec<Vec<Graph>>,
+    /// Tokens of each token rung's decoders, ascending; the last is max_tokens.
+    token_rungs: Vec<usize>,
     /// Rows of each rung's plans, ascending; the last is the beam width.
     rungs: Vec<usize>,
     /// The beam width: rows of the widest plans.
@@ -386,21 +408,30 @@ impl Model {
         if vocab.pad != manifest.tokenizer.pad_id || vocab.unk != manifest.tokenizer.unk_id {
             return Err(bad(&mpath, "tokenizer.pad_id/unk_id", "does not match vocab.json"));
         }
-        let graph = |name: &str, rows: usize| -> Result<Option<Graph>> {
+        let graph_of = |name: &str, rows: usize, tokens: Option<usize>| -> Result<Option<Graph>> {
             match manifest.graphs.get(name) {
-                Some(spec) => Ok(Some(Graph::load(dir, &mpath, name, spec, rows, engine)?)),
+                Some(spec) => Ok(Some(Graph::load(dir, &mpath, name, spec, rows, tokens, engine)?)),
                 None => Ok(None),
             }
         };
+        let graph = |name: &str, rows: usize| graph_of(name, rows, None);
         let mut rungs: Vec<usize> = [1, 2, 4, 8].into_iter().filter(|&b| b < beam).collect();
         rungs.push(beam);
         let encoder = graph("encoder", 1)?.expect("checked by Manifest::check");
-        let decoders = rungs.iter().map(|&b| Ok(graph("decoder", b)?.expect("checked by Manifest::check"))).collect::<Result<Vec<_>>>()?;
+        let mut token_rungs: Vec<usize> = TOKEN_RUNGS.into_iter().filter(|&t| t < manifest.max_tokens).collect();
+        token_rungs.push(manifest.max_tokens);
+        let decoders = token_rungs
+            .iter()
+            .map(|&t| {
+                let tokens = (t < manifest.max_tokens).then_some(t);
+                rungs.iter().map(|&b| Ok(graph_of("decoder", b, tokens)?.expect("checked by Manifest::check"))).collect::<Result<Vec<_>>>()
+            })
+            .collect::<Result<Vec<_>>>()?;
         let (backbone, heads) = match manifest.kind {
             Kind::Vg => (graph("backbone", 1)?, rungs.iter().map(|&b| Ok(graph("head", b)?.expect("checked by Manifest::check"))).collect::<Result<Vec<_>>>()?),
             Kind::Lo => (None, Vec::new()),
         };
-        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, heads, decoders, rungs, beam };
+        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, heads, decoders, token_rungs, rungs, beam };
         model.check_wiring(&mpath)?;
         Ok(model)
     }
@@ -423,10 +454,19 @@ impl Model {
             need(self.backbone.as_ref().unwrap(), &["images", "features"])?;
             need(&self.heads[0], &["u", "v"])?;
         }
-        need(&self.decoders[0], &dec)?;
+        need(&self.decoders[0][0], &dec)?;
         let tokens = self.encoder.input_shapes[0].as_slice();
         if tokens != [1, m.max_tokens] {
             bail!(bad(mpath, "graphs.encoder.inputs.tokens", format!("shape {tokens:?}, expected [1, max_tokens = {}]", m.max_tokens)));
+        }
+        // The full-length decoders read the encoder's states as they are (the shorter ones a prefix).
+        let full = &self.decoders[self.decoders.len() - 1][0];
+        let want = [1, m.max_tokens, m.dims.states];
+        for (input, shape) in [("states", &want[..]), ("mask", &want[..2])] {
+            let got = full.input_shapes[full.input_index(input)?].as_slice();
+            if got != shape {
+                bail!(bad(mpath, &format!("graphs.decoder.inputs.{input}"), format!("shape {got:?}, expected {shape:?} (max_tokens, dims.states)")));
+            }
         }
         if let (Some(bb), Some(img)) = (&self.backbone, &m.image) {
             let s = bb.input_shapes[0].as_slice();
@@ -441,17 +481,21 @@ impl Model {
         self.manifest.kind
     }
 
-    /// Runs every plan once on its current inputs (zeros after load): each plan then holds its
-    /// last turn's values, at its size, from the start, and a loop's heap high-water does not
-    /// depend on which rungs its first steps happened to use (the daemon's warm-up, heap.rs).
-    /// Outputs are overwritten by the next real run of each plan; call it before `begin`.
+    /// Runs every plan twice on its current inputs (zeros after load): each plan then holds its
+    /// last turn's values, at its size, from the start, and the second run is a run while they are
+    /// held, as every later one is. So a loop's heap high-water does not depend on which rungs its
+    /// first steps happened to use (the daemon's warm-up, heap.rs): a full-length decoder that no
+    /// warm-up instruction needed has run that way too. Outputs are overwritten by the next real
+    /// run of each plan; call it before `begin`.
     pub fn run_every_plan(&mut self) -> Result<()> {
-        self.encoder.run()?;
-        if let Some(bb) = self.backbone.as_mut() {
-            bb.run()?;
-        }
-        for g in self.heads.iter_mut().chain(self.decoders.iter_mut()) {
-            g.run()?;
+        for _ in 0..2 {
+            self.encoder.run()?;
+            if let Some(bb) = self.backbone.as_mut() {
+                bb.run()?;
+            }
+            for g in self.heads.iter_mut().chain(self.decoders.iter_mut().flatten()) {
+                g.run()?;
+            }
         }
         Ok(())
     }
@@ -459,6 +503,16 @@ impl Model {
     /// The rung whose plans hold `rows` rows with the fewest to spare.
     pub fn rung(&self, rows: usize) -> usize {
         self.rungs.iter().position(|&b| b >= rows).unwrap_or(self.rungs.len() - 1)
+    }
+
+    /// The token rung whose decoders hold `tokens` tokens with the fewest to spare.
+    pub fn token_rung(&self, tokens: usize) -> usize {
+        self.token_rungs.iter().position(|&t| t >= tokens).unwrap_or(self.token_rungs.len() - 1)
+    }
+
+    /// Tokens of the decoders of token rung `tr`.
+    pub fn tokens_of(&self, tr: usize) -> usize {
+        self.token_rungs[tr]
     }
 
     /// The beam width the plans were made for (rows of the widest rung).

@@ -88,7 +88,7 @@ impl Ort {
             .map_err(err(&what))?
             .with_dimension_override("B", batch as i64)
             .map_err(err(&what))?
-            .commit_from_file(file)
+            .commit_from_memory(&with_fixed_dims(file, ins, outs)?)
             .map_err(err(&what))?;
         let mut binding = session.create_binding().map_err(err(&what))?;
         let alloc = Allocator::default();
@@ -125,6 +125,35 @@ impl Ort {
         }
         Ok(OrtPlan { file: file.to_path_buf(), session, binding, inputs, outputs })
     }
+}
+
+/// The model's bytes with each input's and output's fixed dims set to the planned shape's. onnxruntime
+/// refuses an input that differs from a fixed dim, and the decoder is planned shorter than the file
+/// says along its token axis (model.rs, TOKEN_AXES); symbolic dims (B) stay for the session's override.
+fn with_fixed_dims(file: &Path, ins: &[Io], outs: &[Io]) -> Result<Vec<u8>> {
+    use prost::Message;
+    use tract_onnx::pb::tensor_shape_proto::dimension::Value as DimValue;
+    use tract_onnx::pb::type_proto::Value as TypeValue;
+    let bytes = std::fs::read(file).with_context(|| format!("cannot read {}", file.display()))?;
+    let mut model = tract_onnx::pb::ModelProto::decode(bytes.as_slice()).with_context(|| format!("{} is not an ONNX model", file.display()))?;
+    let Some(graph) = model.graph.as_mut() else { bail!("{} has no graph", file.display()) };
+    let mut changed = false;
+    for (info, io) in graph.input.iter_mut().chain(graph.output.iter_mut()).filter_map(|v| {
+        let io = ins.iter().chain(outs).find(|io| io.name == v.name)?;
+        Some((v, io))
+    }) {
+        let Some(TypeValue::TensorType(t)) = info.r#type.as_mut().and_then(|t| t.value.as_mut()) else { continue };
+        let Some(shape) = t.shape.as_mut() else { continue };
+        for (d, &want) in shape.dim.iter_mut().zip(&io.shape) {
+            if let Some(DimValue::DimValue(v)) = d.value.as_mut() {
+                if *v != want as i64 {
+                    *v = want as i64;
+                    changed = true;
+                }
+            }
+        }
+    }
+    Ok(if changed { model.encode_to_vec() } else { bytes })
 }
 
 fn check_f32(dtype: DatumType, what: &str, name: &str) -> Result<()> {

@@ -31,6 +31,8 @@ pub struct StepStats {
     pub tract_allocs: (u64, u64),
     /// The batch-ladder rung (index into `Model::batches`) of the last decoder run.
     pub rung: usize,
+    /// Tokens the last decoder run's plan was made for (its token rung, `Model::token_rung`).
+    pub tokens: usize,
     /// The rung of the last round's head run; None when every pose's head output was cached.
     pub head_rung: Option<usize>,
     /// Rows (hypotheses, or distinct poses for the head) the head and the decoder ran on, summed
@@ -58,6 +60,9 @@ struct Core {
     ix: DecoderInputs,
     hd: usize,
     t: usize,
+    /// The instruction's token rung (`Model::token_rung`) and its decoders' token count.
+    token_rung: usize,
+    t_plan: usize,
     f4: usize,
     dv: usize,
     n_tokens: usize,
@@ -212,7 +217,7 @@ struct Scoring<'a> {
 impl Scorer for Scoring<'_> {
     fn score(&mut self, beam: &[Hyp], out: &mut [[f32; 4]]) -> Result<()> {
         let (model, core) = (&mut *self.model, &mut *self.core);
-        let (hd, t, f4, dv) = (core.hd, core.t, core.f4, core.dv);
+        let (hd, t, tp, tr, f4, dv) = (core.hd, core.t, core.t_plan, core.token_rung, core.f4, core.dv);
         core.rows.clear();
         for (i, h) in beam.iter().enumerate() {
             if !h.finished {
@@ -222,6 +227,7 @@ impl Scorer for Scoring<'_> {
         let n = core.rows.len();
         let rung = model.rung(n);
         core.stats.rung = rung;
+        core.stats.tokens = tp;
         if model.kind() == Kind::Vg {
             // Each distinct pose of the round gets its features u (backbone or atlas), then its head
             // output v from the cache when the same u was seen at that pose since `begin`; the head
@@ -293,12 +299,12 @@ impl Scorer for Scoring<'_> {
                     core.seen.put(core.cache[s], &core.feats[s * f4..(s + 1) * f4], v);
                 }
             }
-            let input = model.decoders[rung].input_f32(core.ix.v.unwrap())?;
+            let input = model.decoders[tr][rung].input_f32(core.ix.v.unwrap())?;
             for (r, &s) in core.slot_of_row.iter().enumerate() {
                 input[r * dv..(r + 1) * dv].copy_from_slice(&core.v[s * dv..(s + 1) * dv]);
             }
         }
-        let dec = &mut model.decoders[rung];
+        let dec = &mut model.decoders[tr][rung];
         if let Some(ix) = core.ix.heading {
             let buf = dec.input_f32(ix)?;
             for (r, &i) in core.rows.iter().enumerate() {
@@ -330,7 +336,10 @@ impl Scorer for Scoring<'_> {
             out[i].copy_from_slice(&lp[r * 4..r * 4 + 4]);
             core.next_h[i * hd..(i + 1) * hd].copy_from_slice(&ho[r * hd..(r + 1) * hd]);
             core.next_c[i * hd..(i + 1) * hd].copy_from_slice(&co[r * hd..(r + 1) * hd]);
-            core.attention[i * t..(i + 1) * t].copy_from_slice(&at[r * t..(r + 1) * t]);
+            // Past the plan's tokens the full-length plan's attention is exactly 0 (masked).
+            let row = &mut core.attention[i * t..(i + 1) * t];
+            row[..tp].copy_from_slice(&at[r * tp..(r + 1) * tp]);
+            row[tp..].fill(0.0);
         }
         Ok(())
     }
@@ -387,7 +396,7 @@ impl Navigator {
     /// A navigator with a beam as wide as the model's plans (`Model::load(dir, width)`).
     pub fn new(model: Model) -> Result<Navigator> {
         let m = &model.manifest;
-        let dec = &model.decoders[0];
+        let dec = &model.decoders[0][0];
         let vg = m.kind == Kind::Vg;
         let ix = DecoderInputs {
             states: dec.input_index("states")?,
@@ -409,6 +418,8 @@ impl Navigator {
             ix,
             hd,
             t,
+            token_rung: 0,
+            t_plan: t,
             f4,
             dv: m.dims.visual,
             n_tokens: 0,
@@ -444,16 +455,22 @@ impl Navigator {
     /// Tokenizes the instruction (refusing empty or oversized ones), runs the encoder once and
     /// starts the beam at `start`.
     pub fn begin(&mut self, text: &str, start: Pose) -> Result<()> {
-        let enc = &mut self.model.encoder;
-        let n = self.model.vocab.encode_into(text, enc.input_i64(0)?)?;
+        let n = self.model.vocab.encode_into(text, self.model.encoder.input_i64(0)?)?;
+        let tr = self.model.token_rung(n);
+        let tp = self.model.tokens_of(tr);
+        let Model { encoder: enc, decoders, .. } = &mut self.model;
         enc.run()?;
         let (si, hi, ci) = (enc.output_index("states")?, enc.output_index("h0")?, enc.output_index("c0")?);
-        for dec in &mut self.model.decoders {
-            dec.input_f32(self.core.ix.states)?.copy_from_slice(enc.output_f32(si)?);
+        let states = enc.output_f32(si)?;
+        let per_token = states.len() / self.core.t;
+        for dec in &mut decoders[tr] {
+            dec.input_f32(self.core.ix.states)?.copy_from_slice(&states[..tp * per_token]);
             let mask = dec.input_f32(self.core.ix.mask)?;
             mask.fill(0.0);
             mask[..n].fill(1.0);
         }
+        self.core.token_rung = tr;
+        self.core.t_plan = tp;
         let hd = self.core.hd;
         self.core.h[..hd].copy_from_slice(enc.output_f32(hi)?);
         self.core.c[..hd].copy_from_slice(enc.output_f32(ci)?);

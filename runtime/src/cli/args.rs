@@ -319,6 +319,9 @@ pub enum Job {
         /// Rows of the head and decoder plans (a beam round's hypotheses).
         #[arg(long, default_value_t = 10)]
         rows: usize,
+        /// The decoder's plan for an instruction of this many tokens (its token rung; default: max_tokens).
+        #[arg(long)]
+        tokens: Option<usize>,
         #[arg(long, default_value_t = 1000)]
         runs: usize,
         #[arg(long)]

@@ -178,7 +178,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Job::BenchIpc { sink: true, robot, spin_us, .. } => bench::handoff_sink(&robot, std::time::Duration::from_micros(spin_us))?,
         Job::BenchIpc { frames, size, spin_us, json, .. } => report(&bench::bench_handoff(frames, size, std::time::Duration::from_micros(spin_us))?, json.as_deref())?,
-        Job::Profile { model, graph, rows, runs, json } => report(&bench::profile(&model, graph.as_deref(), rows, runs)?, json.as_deref())?,
+        Job::Profile { model, graph, rows, tokens, runs, json } => report(&bench::profile(&model, graph.as_deref(), rows, tokens, runs)?, json.as_deref())?,
         Job::BenchRender { size } => {
             let maps = sailnav::sail::MAP_NAMES.iter().map(|m| sailnav::sail::load_map(&dir, m)).collect::<Result<Vec<_>, _>>()?;
             report(&sailnav::render::bench_render(&maps, size), None)?;
