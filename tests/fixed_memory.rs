@@ -120,7 +120,27 @@ fn first_model(kind: Kind) -> Option<std::path::PathBuf> {
 
 fn main() {
     steady_state_loop_has_a_fixed_footprint();
+    a_soak_holds_its_high_water_and_takes_no_faults_after_its_first_window();
     eprintln!("fixed_memory: ok");
+}
+
+/// `runtime bench --soak` in small: the robot's loop (vg-jelly, live frames and the atlas, beam 10) over
+/// six windows of 500 steps; after the first window the heap's high-water and the peak RSS do not move and
+/// no window takes a minor page fault. (The README's soak is 1 000 000 steps in windows of 100 000.)
+fn a_soak_holds_its_high_water_and_takes_no_faults_after_its_first_window() {
+    let sail = Sail::load(&sail_dir(None)).unwrap();
+    let mut o = sailnav::bench::BenchOptions::new();
+    o.model = Some(first_model(Kind::Vg).unwrap());
+    let r = sailnav::soak::soak(&sail, &o, 3_000, 500, &mut |_| {}).unwrap();
+    assert_eq!(r.windows.len(), 6);
+    assert_eq!(r.windows.last().unwrap().steps, 3_000);
+    let first = &r.windows[0];
+    for w in &r.windows[1..] {
+        assert_eq!(w.heap_high_water_mib, first.heap_high_water_mib, "soak: the heap's high-water moved: {:?}", r.windows);
+        assert_eq!(w.peak_rss_mib, first.peak_rss_mib, "soak: the peak RSS moved: {:?}", r.windows);
+        assert_eq!(w.minor_faults, 0, "soak: minor page faults: {:?}", r.windows);
+        assert!(0.0 < w.p50_ms && w.p50_ms <= w.p99_ms && w.p99_ms <= w.max_ms, "{w:?}");
+    }
 }
 
 fn steady_state_loop_has_a_fixed_footprint() {

@@ -494,46 +494,10 @@ impl Serving<'_> {
             let m = msg!("instruction {} is running (step {}); instructions are not queued: cancel it or wait until it finishes", run.id, run.steps);
             return reject(self, Reject::Busy, m);
         }
-        if r.text_len as usize > MAX_TEXT {
-            return reject(self, Reject::TooLong, msg!("text_len {} exceeds the {MAX_TEXT}-byte text field", r.text_len));
-        }
-        let text = match std::str::from_utf8(&r.text[..r.text_len as usize]) {
-            Ok(t) => t,
-            Err(e) => return reject(self, Reject::NotUtf8, msg!("the text is not UTF-8 (invalid byte at {})", e.valid_up_to())),
+        let (text, start, n) = match read_start(r, opts.map.as_ref(), &self.nav.model.vocab, &mut self.scratch) {
+            Ok(v) => v,
+            Err((why, m)) => return reject(self, why, m),
         };
-        let heading = u16::try_from(r.start_heading).ok().and_then(|d| Heading::from_degrees(d).ok());
-        let start = match (&opts.map, r.has_start == 1) {
-            (Some(m), true) => {
-                let Some(h) = heading.filter(|_| m.node_at(r.start_x, r.start_y).is_some()) else {
-                    return reject(self, Reject::BadStart, msg!("start ({}, {}, {}) is not a node and heading of map {}", r.start_x, r.start_y, r.start_heading, m.name));
-                };
-                Pose::new(r.start_x, r.start_y, h)
-            }
-            (Some(m), false) => return reject(self, Reject::BadStart, msg!("the daemon knows map {}: the request needs a start pose (has_start = 1)", m.name)),
-            (None, true) => {
-                let Some(h) = heading else {
-                    return reject(self, Reject::BadStart, msg!("start heading {} is not 0, 90, 180 or 270", r.start_heading));
-                };
-                Pose::new(r.start_x, r.start_y, h)
-            }
-            (None, false) => Pose::new(0, 0, Heading::North),
-        };
-        // A paragraph: every sentence must be readable before the first one runs.
-        if let Some(i) = text.bytes().position(|b| b.is_ascii_control() && !b.is_ascii_whitespace()) {
-            return reject(self, Reject::ControlCharacter, msg!("{}", TokenError::Control(i)));
-        }
-        let n = sentences(text).count();
-        if n == 0 {
-            return reject(self, Reject::Empty, msg!("the instruction is empty: no sentence has words (sentences end at . ! ?; a bare position label such as \"this is 4\" is not a sentence)"));
-        }
-        for (k, s) in sentences(text).enumerate() {
-            if let Err(e) = self.nav.model.vocab.encode_into(s, &mut self.scratch) {
-                let why = if matches!(e, TokenError::TooLong { .. }) { Reject::TooLong } else { Reject::Error };
-                // The sentence's first 40 characters name it (no allocation: a slice).
-                let head = &s[..s.char_indices().nth(40).map_or(s.len(), |(i, _)| i)];
-                return reject(self, why, msg!("sentence {} of {n} ({head:?}...): {e}", k + 1));
-            }
-        }
         let first = sentences(text).next().unwrap_or(text);
         if let Err(e) = self.nav.begin(first, start) {
             let (why, m) = match e.downcast_ref::<TokenError>() {
@@ -747,6 +711,52 @@ fn sentence_of(run: &Running, k: usize) -> Option<&str> {
 fn send_sentence(out: &Outbox, run: &Running, frame_sequence: u64, c: Counters) {
     let m = msg!("sentence {} of {}: {}", run.sentence + 1, run.sentences, sentence_of(run, run.sentence).unwrap_or(""));
     out.status(StatusMsg::new(StatusKind::Sentence, run.sentence as u32 + 1, run.id, frame_sequence, c, m.as_str()));
+}
+
+/// What a START request asks, or why it is refused: its text (UTF-8 within the text field, no control
+/// characters, at least one sentence with words, every sentence within the tokenizer's limits), its start
+/// pose (on `map`'s nodes when the daemon knows a map; required then) and its sentence count. Pure: the
+/// daemon's answer to a START and `runtime fuzz`'s request target call it alike.
+pub fn read_start<'r>(r: &'r InstructionRequest, map: Option<&Map>, vocab: &crate::tokenizer::Vocab, scratch: &mut [i64]) -> Result<(&'r str, Pose, usize), (Reject, ipc::Msg)> {
+    if r.text_len as usize > MAX_TEXT {
+        return Err((Reject::TooLong, msg!("text_len {} exceeds the {MAX_TEXT}-byte text field", r.text_len)));
+    }
+    let text = std::str::from_utf8(&r.text[..r.text_len as usize])
+        .map_err(|e| (Reject::NotUtf8, msg!("the text is not UTF-8 (invalid byte at {})", e.valid_up_to())))?;
+    let heading = u16::try_from(r.start_heading).ok().and_then(|d| Heading::from_degrees(d).ok());
+    let start = match (map, r.has_start == 1) {
+        (Some(m), true) => {
+            let Some(h) = heading.filter(|_| m.node_at(r.start_x, r.start_y).is_some()) else {
+                return Err((Reject::BadStart, msg!("start ({}, {}, {}) is not a node and heading of map {}", r.start_x, r.start_y, r.start_heading, m.name)));
+            };
+            Pose::new(r.start_x, r.start_y, h)
+        }
+        (Some(m), false) => return Err((Reject::BadStart, msg!("the daemon knows map {}: the request needs a start pose (has_start = 1)", m.name))),
+        (None, true) => {
+            let Some(h) = heading else {
+                return Err((Reject::BadStart, msg!("start heading {} is not 0, 90, 180 or 270", r.start_heading)));
+            };
+            Pose::new(r.start_x, r.start_y, h)
+        }
+        (None, false) => Pose::new(0, 0, Heading::North),
+    };
+    // A paragraph: every sentence must be readable before the first one runs.
+    if let Some(i) = text.bytes().position(|b| b.is_ascii_control() && !b.is_ascii_whitespace()) {
+        return Err((Reject::ControlCharacter, msg!("{}", TokenError::Control(i))));
+    }
+    let n = sentences(text).count();
+    if n == 0 {
+        return Err((Reject::Empty, msg!("the instruction is empty: no sentence has words (sentences end at . ! ?; a bare position label such as \"this is 4\" is not a sentence)")));
+    }
+    for (k, s) in sentences(text).enumerate() {
+        if let Err(e) = vocab.encode_into(s, scratch) {
+            let why = if matches!(e, TokenError::TooLong { .. }) { Reject::TooLong } else { Reject::Error };
+            // The sentence's first 40 characters name it (no allocation: a slice).
+            let head = &s[..s.char_indices().nth(40).map_or(s.len(), |(i, _)| i)];
+            return Err((why, msg!("sentence {} of {n} ({head:?}...): {e}", k + 1)));
+        }
+    }
+    Ok((text, start, n))
 }
 
 fn text_prefix(r: &InstructionRequest) -> &str {

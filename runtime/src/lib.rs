@@ -35,6 +35,8 @@ pub mod signal;
 pub mod ipc;
 pub mod gate;
 pub mod daemon;
+pub mod fuzz;
 pub mod sim;
 pub mod drive;
 pub mod bench;
+pub mod soak;

@@ -125,8 +125,13 @@ impl Manifest {
         let path = dir.join("manifest.json");
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("cannot read {} (is {} a model folder? models/ holds one per model)", path.display(), dir.display()))?;
-        let m: Manifest = serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a sailnav manifest: {e}", path.display()))?;
-        m.check(&path)?;
+        Manifest::parse(&path, &text)
+    }
+
+    /// A manifest from its text (`path` names it in errors), checked against the contract's conventions.
+    pub fn parse(path: &Path, text: &str) -> Result<Manifest> {
+        let m: Manifest = serde_json::from_str(text).map_err(|e| anyhow::anyhow!("{}: not a sailnav manifest: {e}", path.display()))?;
+        m.check(path)?;
         Ok(m)
     }
 

@@ -302,10 +302,31 @@ pub enum Job {
         /// a build with `--features ort`.
         #[arg(long, conflicts_with = "ipc")]
         ort: bool,
+        /// Run N steps of the step loop and report the heap's high-water, RSS, page faults and p99 per
+        /// 100 000 steps (the robot's loop for hours; see README)
+        #[arg(long, value_name = "N", conflicts_with_all = ["ipc", "ort", "backbone_only"])]
+        soak: Option<u64>,
         /// The libonnxruntime.so of --ort (default: $ORT_DYLIB_PATH, else the pinned wheel's in
         /// .venv/lib/python3.11/site-packages/onnxruntime/capi/).
         #[arg(long, requires = "ort")]
         ort_lib: Option<PathBuf>,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Fuzz what the runtime reads from outside (map XML, instruction JSON, manifest, frame gate, START requests):
+    /// mutated valid inputs, counting panics and broken contracts; exits 1 when there are any
+    Fuzz {
+        /// Cases per target.
+        #[arg(long, default_value_t = 100_000)]
+        cases: u64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Only these targets (map-xml, instructions-json, manifest, frame-gate, instruction-request; default: all).
+        #[arg(long)]
+        target: Vec<String>,
+        /// The model whose manifest and vocabulary are the valid inputs.
+        #[arg(long, default_value = "models/vg-jelly")]
+        model: PathBuf,
         #[arg(long)]
         json: Option<PathBuf>,
     },

@@ -57,7 +57,7 @@ fn run(cli: Cli) -> Result<()> {
     let split = |s: &str| Split::parse(s).with_context(|| format!("unknown split {s:?}: use train, dev or test"));
     let perturbation = |p: Option<String>, seed| p.map(|p| Perturbation::from_arg(&p).map(|k| Perturb::new(k, seed))).transpose();
     match cli.job {
-        Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, idle_ms, ipc, spin_us, ort, ort_lib, json } => {
+        Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, idle_ms, ipc, spin_us, ort, ort_lib, soak, json } => {
             let mut o = bench::BenchOptions::new();
             (o.model, o.beam, o.steps, o.warmup, o.heldout) = (model, beam, steps, warmup, heldout);
             o.threads = threads.unwrap_or(o.threads);
@@ -67,6 +67,12 @@ fn run(cli: Cli) -> Result<()> {
                 anyhow::bail!("--idle-ms {idle_ms}: give 0 to 60000 ms");
             }
             o.idle = std::time::Duration::from_secs_f64(idle_ms / 1e3);
+            if let Some(n) = soak {
+                let r = sailnav::soak::soak(&Sail::load(&dir)?, &o, n, sailnav::soak::WINDOW, &mut |w| {
+                    eprintln!("soak: {} steps, p99 {:.3} ms, heap high-water {:.2} MiB, RSS {:.1} MiB, {} faults", w.steps, w.p99_ms, w.heap_high_water_mib, w.rss_mib, w.minor_faults)
+                })?;
+                return report(&r, json.as_deref());
+            }
             match ipc {
                 true => report(&bench::bench_ipc(&dir, &o)?, json.as_deref())?,
                 false => report(&bench::bench_latency(&Sail::load(&dir)?, &o)?, json.as_deref())?,
@@ -178,6 +184,13 @@ fn run(cli: Cli) -> Result<()> {
         }
         Job::BenchIpc { sink: true, robot, spin_us, .. } => bench::handoff_sink(&robot, std::time::Duration::from_micros(spin_us))?,
         Job::BenchIpc { frames, size, spin_us, json, .. } => report(&bench::bench_handoff(frames, size, std::time::Duration::from_micros(spin_us))?, json.as_deref())?,
+        Job::Fuzz { cases, seed, target, model, json } => {
+            let r = sailnav::fuzz::fuzz(&target, cases, seed, &dir, &model, &mut |t| eprintln!("fuzz {}: {} cases, {} failures ({:.1} s)", t.target, t.cases, t.failures, t.seconds))?;
+            report(&r, json.as_deref())?;
+            if r.failures() > 0 {
+                anyhow::bail!("{} fuzz cases failed (the first failure of each target is above)", r.failures());
+            }
+        }
         Job::Profile { model, graph, rows, tokens, runs, json } => report(&bench::profile(&model, graph.as_deref(), rows, tokens, runs)?, json.as_deref())?,
         Job::BenchRender { size } => {
             let maps = sailnav::sail::MAP_NAMES.iter().map(|m| sailnav::sail::load_map(&dir, m)).collect::<Result<Vec<_>, _>>()?;
