@@ -18,6 +18,7 @@ use crate::gate::{Accepted, FrameGate, Window};
 use crate::ipc::{FrameHeader, InstructionRequest, Op, LAYOUT_VERSION, MAX_TEXT};
 use crate::model::Manifest;
 use crate::pose::Heading;
+use crate::rng::Rng;
 use crate::sail::{self, Map};
 use crate::tokenizer::Vocab;
 
@@ -62,19 +63,9 @@ impl std::fmt::Display for FuzzReport {
     }
 }
 
-/// xorshift64*: the cases are a function of the seed alone.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
-    }
+/// `rng.below` for lengths and indices.
+fn pick(rng: &mut Rng, n: usize) -> usize {
+    rng.below(n as u64) as usize
 }
 
 /// Bytes that matter to the parsers' syntax and to the binary layouts' fields.
@@ -82,31 +73,31 @@ const INTERESTING: &[u8] = b"<>\"'{}[],:/=.-+09 \n\t\\&;eE\x00\x7f\xff\x80";
 
 fn mutate(rng: &mut Rng, corpus: &[Vec<u8>], out: &mut Vec<u8>) {
     out.clear();
-    out.extend_from_slice(&corpus[rng.below(corpus.len())]);
+    out.extend_from_slice(&corpus[pick(rng, corpus.len())]);
     let cap = 2 * out.len() + 1024;
-    for _ in 0..1 + rng.below(8) {
+    for _ in 0..1 + pick(rng, 8) {
         let len = out.len();
-        let at = rng.below(len + 1);
-        match rng.below(7) {
-            0 if len > 0 => out[at.min(len - 1)] ^= 1 << rng.below(8),
-            1 if len > 0 => out[at.min(len - 1)] = INTERESTING[rng.below(INTERESTING.len())],
+        let at = pick(rng, len + 1);
+        match pick(rng, 7) {
+            0 if len > 0 => out[at.min(len - 1)] ^= 1 << pick(rng, 8),
+            1 if len > 0 => out[at.min(len - 1)] = INTERESTING[pick(rng, INTERESTING.len())],
             2 => {
-                let n = (1 + rng.below(16)).min(len - at);
+                let n = (1 + pick(rng, 16)).min(len - at);
                 out.drain(at..at + n);
             }
             3 => {
-                let n = (1 + rng.below(64)).min(len - at);
+                let n = (1 + pick(rng, 64)).min(len - at);
                 let run = out[at..at + n].to_vec();
                 out.splice(at..at, run);
             }
             4 => {
-                let run: Vec<u8> = (0..1 + rng.below(8)).map(|_| rng.next() as u8).collect();
+                let run: Vec<u8> = (0..1 + pick(rng, 8)).map(|_| rng.next() as u8).collect();
                 out.splice(at..at, run);
             }
             5 => out.truncate(at),
             _ => {
-                let other = &corpus[rng.below(corpus.len())];
-                let from = rng.below(other.len() + 1);
+                let other = &corpus[pick(rng, corpus.len())];
+                let from = pick(rng, other.len() + 1);
                 out.truncate(at);
                 out.extend_from_slice(&other[from..]);
             }

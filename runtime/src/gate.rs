@@ -221,20 +221,7 @@ mod tests {
         Err((why, m.to_string()))
     }
 
-    /// xorshift64*: a seeded stream of numbers for the randomised tests (no dependency).
-    struct Rng(u64);
-
-    impl Rng {
-        fn next(&mut self) -> u64 {
-            self.0 ^= self.0 >> 12;
-            self.0 ^= self.0 << 25;
-            self.0 ^= self.0 >> 27;
-            self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
-        }
-        fn below(&mut self, n: u64) -> u64 {
-            self.next() % n
-        }
-    }
+    use crate::rng::Rng;
 
     #[test]
     fn random_headers_get_the_verdict_a_reference_gives() {

@@ -22,6 +22,7 @@ pub mod perturb;
 pub mod atlas;
 pub mod navigator;
 pub mod probe;
+pub mod rng;
 pub mod heap;
 pub mod render;
 pub mod worlds;
