@@ -206,10 +206,15 @@ pub fn default_model(models: &Path) -> Result<PathBuf> {
 
 /// Peak resident set size (VmHWM), MiB.
 pub fn peak_rss_mib() -> f64 {
+    proc_status_mib("VmHWM:")
+}
+
+/// A kB field of /proc/self/status (`key` with its colon: "VmRSS:"), MiB; 0 when it cannot be read.
+pub fn proc_status_mib(key: &str) -> f64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     status
         .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .find_map(|l| l.strip_prefix(key))
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
         .map_or(0.0, |kb| kb / 1024.0)
 }

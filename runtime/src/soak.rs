@@ -10,11 +10,12 @@ use anyhow::{bail, Context, Result};
 
 use crate::atlas::{Atlas, LiveWithAtlas};
 use crate::beam::World;
-use crate::bench::{default_model, BenchOptions};
+use crate::bench::{default_model, peak_rss_mib, proc_status_mib, BenchOptions};
 use crate::dataset::split_episodes;
 use crate::model::{Kind, Model};
 use crate::navigator::Navigator;
 use crate::observe::{Blind, MapFrames};
+use crate::probe::percentile;
 use crate::sail::Sail;
 use crate::world::Split;
 
@@ -50,17 +51,8 @@ pub struct SoakReport {
     pub windows: Vec<SoakWindow>,
 }
 
-fn proc_status_mib(key: &str) -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix(key))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .map_or(0.0, |kb| kb / 1024.0)
-}
-
-fn quantile(sorted: &[Duration], q: f64) -> f64 {
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize].as_secs_f64() * 1e3
+fn ms(sorted: &[Duration], q: f64) -> f64 {
+    percentile(sorted, q).as_secs_f64() * 1e3
 }
 
 /// Runs the soak: `steps` steps after `opts.warmup` warm-up steps, reported per `window` steps (`WINDOW` from
@@ -120,13 +112,13 @@ pub fn soak(sail: &Sail, opts: &BenchOptions, steps: u64, window_steps: usize, p
                     let faults = crate::heap::minor_faults();
                     let w = SoakWindow {
                         steps: done - opts.warmup as u64,
-                        p50_ms: quantile(&window, 0.5),
-                        p99_ms: quantile(&window, 0.99),
-                        max_ms: quantile(&window, 1.0),
+                        p50_ms: ms(&window, 0.5),
+                        p99_ms: ms(&window, 0.99),
+                        max_ms: ms(&window, 1.0),
                         heap_high_water_mib: mib(h.high_water_since_start),
                         heap_in_use_mib: mib(h.in_use),
                         rss_mib: proc_status_mib("VmRSS:"),
-                        peak_rss_mib: proc_status_mib("VmHWM:"),
+                        peak_rss_mib: peak_rss_mib(),
                         minor_faults: faults - faults_at,
                     };
                     faults_at = faults;
