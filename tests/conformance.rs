@@ -220,3 +220,50 @@ fn the_short_decoder_plans_give_the_full_length_plans_numbers() {
         }
     }
 }
+
+/// The backbone runs as products over Morton-ordered pixels (morton.rs): no Im2col is left, and on random frames it
+/// computes what tract's plan of the ONNX file as written computes from the same frames in NCHW.
+#[test]
+fn the_backbone_runs_as_products_and_computes_what_its_onnx_file_computes() {
+    use tract_onnx::prelude::*;
+    let mut seed = 0x2545_f491_u32;
+    for name in shipped_models() {
+        let dir = root().join("models").join(&name);
+        let mut model = Model::load(&dir, 1).unwrap();
+        if model.kind() != Kind::Vg {
+            continue;
+        }
+        let img = model.image().unwrap().clone();
+        let (h, w, f) = (img.height, img.width, model.feature_width());
+        let bb = model.backbone.as_mut().unwrap();
+        let ops: Vec<String> = bb.profile(1).unwrap().into_iter().map(|n| n.op).collect();
+        assert!(!ops.iter().any(|op| op.contains("Im2col") || op.contains("Conv")), "{name}: the backbone still gathers patches: {ops:?}");
+
+        let plain = tract_onnx::onnx()
+            .model_for_path(dir.join("backbone.onnx"))
+            .unwrap()
+            .with_input_fact(0, f32::fact([4, 3, h, w]).into())
+            .unwrap()
+            .into_optimized()
+            .unwrap()
+            .into_runnable()
+            .unwrap();
+        let frames: Vec<u8> = (0..4 * h * w * 3)
+            .map(|_| {
+                seed ^= seed << 13;
+                seed ^= seed >> 17;
+                seed ^= seed << 5;
+                (seed >> 24) as u8
+            })
+            .collect();
+        let mut nchw = vec![0f32; 4 * 3 * h * w];
+        sailnav::model::preprocess(&frames, &img, None, &mut nchw);
+        let want = plain.run(tvec![Tensor::from_shape(&[4, 3, h, w], &nchw).unwrap().into()]).unwrap();
+        let want = want[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap();
+        let mut got = vec![0f32; 4 * f];
+        model.backbone_features(&frames, &mut got).unwrap();
+        let scale = want.iter().fold(0f32, |m, x| m.max(x.abs()));
+        let d = max_diff(&got, want);
+        assert!(scale > 0.0 && d <= 1e-5 * scale.max(1.0), "{name}: the products differ from the ONNX plan by {d:e} (features up to {scale})");
+    }
+}

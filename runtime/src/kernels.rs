@@ -6,9 +6,11 @@
 //! (AVX2, no AVX-512) it picks padded tiles for 2 and 4 rows (16x5: 5 lanes for 2 or 4 rows) and the
 //! load-bound 8x8 for 8, where tract's own kernels that tile the rows exactly (40x2; 24x4, once or
 //! twice) are faster. `runtime profile --rows R`, the two choices in turn, README "Ninth session".
-//! The backbone's fourth convolution multiplies over 16 positions (n = 16), where tract picks 8x8
-//! too and 24x4 (four tiles, exactly) takes 0.97-1.03 of the third convolution's time against
-//! 1.06-1.22 (five rounds, `runtime profile --graph backbone`, README "Tenth session").
+//! Products with 16 columns (n = 16) run 24x4 too, where tract picks 8x8: in the backbone's plan of
+//! the tenth session (Im2col, NCHW) its fourth convolution over 16 positions took 0.97-1.03 of the
+//! third's time against 1.06-1.22 (five rounds, `runtime profile --graph backbone`). In the Morton
+//! plan (morton.rs) n = 16 is the first product's 16 channels, where tract picks 24x4 as well, and
+//! the last product's 16 positions, where 24x4 and 8x8 were level within this machine's noise.
 //! Other row counts keep tract's choice (at 10 rows, 16x5 twice: no other kernel was faster), as
 //! does every machine with AVX-512 (not measured here).
 

@@ -212,6 +212,8 @@ pub struct Graph {
     pub name: String,
     pub file: PathBuf,
     plan: Box<dyn Plan>,
+    /// The backbone's pixel order when it is planned as products over a Morton-ordered input (morton.rs).
+    order: Option<crate::morton::Order>,
     input_names: Vec<String>,
     input_shapes: Vec<Vec<usize>>,
     output_names: Vec<String>,
@@ -274,8 +276,20 @@ impl Graph {
         for (i, io) in ins.iter().enumerate() {
             model.set_input_fact(i, InferenceFact::dt_shape(io.dtype, io.shape.as_slice()))?;
         }
-        let typed = optimize(model, name)
-            .map_err(|e| anyhow::anyhow!("{}: tract cannot plan it with the manifest's input shapes ({}): {e}", file.display(), field("inputs")))?;
+        // A backbone of 2x2 stride-2 convolutions runs as products over a Morton-ordered input (morton.rs); any other
+        // graph, and every graph of the native peer, as the file says.
+        let morton = match (name, engine, ins.first().map(|i| i.shape.as_slice())) {
+            ("backbone", Engine::Tract, Some(&[v, 3, h, w])) => crate::morton::plan(&file, v, h, w)?.map(|(typed, order)| (typed, order, v * h * w / 4)),
+            _ => None,
+        };
+        let (typed, order, plan_ins) = match morton {
+            Some((typed, order, rows)) => (typed, Some(order), vec![Io { name: ins[0].name.clone(), dtype: f32::datum_type(), shape: vec![rows, 12] }]),
+            None => {
+                let typed = optimize(model, name)
+                    .map_err(|e| anyhow::anyhow!("{}: tract cannot plan it with the manifest's input shapes ({}): {e}", file.display(), field("inputs")))?;
+                (typed, None, Vec::new())
+            }
+        };
         for (i, io) in outs.iter().enumerate() {
             let fact = typed.output_fact(i)?;
             let got = fact.shape.as_concrete().map(|s| s.to_vec());
@@ -288,7 +302,7 @@ impl Graph {
             }
         }
         let plan: Box<dyn Plan> = match engine {
-            Engine::Tract => Box::new(TractPlan::new(typed, &file, &ins)?),
+            Engine::Tract => Box::new(TractPlan::new(typed, &file, if order.is_some() { &plan_ins } else { &ins })?),
             // The graph was checked above; onnxruntime plans it from the file on its own.
             #[cfg(feature = "ort")]
             Engine::Ort(o) => Box::new(o.plan(&file, &ins, &outs, batch)?),
@@ -297,6 +311,7 @@ impl Graph {
             name: name.to_string(),
             file,
             plan,
+            order,
             input_names: ins.iter().map(|i| i.name.clone()).collect(),
             input_shapes: ins.into_iter().map(|i| i.shape).collect(),
             output_names: outs.into_iter().map(|o| o.name).collect(),
@@ -549,7 +564,7 @@ impl Model {
         ensure!(out.len() == 4 * f, "feature buffer of {} for 4 x {f} features", out.len());
         let mut call = BackboneCall::default();
         let t0 = std::time::Instant::now();
-        preprocess(frames, img, bb.input_f32(0)?);
+        preprocess(frames, img, bb.order.as_ref(), bb.plan.input_f32(0)?);
         let t1 = std::time::Instant::now();
         call.preprocess = t1 - t0;
         let (a0, b0) = crate::probe::allocs();
@@ -564,10 +579,24 @@ impl Model {
     }
 }
 
-/// u8 [view, H, W, RGB] → f32 [view, RGB, H, W], (x · scale − mean) / std per channel.
-pub fn preprocess(frames: &[u8], img: &ImageSpec, out: &mut [f32]) {
+/// u8 [view, H, W, RGB] → f32 [view, RGB, H, W], (x · scale − mean) / std per channel; with an `order`, f32
+/// [view, its row of the pixel, RGB] instead (morton.rs).
+pub fn preprocess(frames: &[u8], img: &ImageSpec, order: Option<&crate::morton::Order>, out: &mut [f32]) {
     use tract_ndarray::{ArrayView4, ArrayViewMut4, Axis, Zip};
     let (h, w) = (img.height, img.width);
+    if let Some(order) = order {
+        let n = h * w;
+        for v in 0..4 {
+            let (src, dst) = (&frames[v * n * 3..(v + 1) * n * 3], &mut out[v * n * 3..(v + 1) * n * 3]);
+            for (px, &row) in src.chunks_exact(3).zip(&order.rows) {
+                let o = &mut dst[row as usize * 3..row as usize * 3 + 3];
+                for c in 0..3 {
+                    o[c] = (px[c] as f32 * img.scale - img.mean[c]) / img.std[c];
+                }
+            }
+        }
+        return;
+    }
     let src = ArrayView4::from_shape((4, h, w, 3), frames).expect("checked by the caller: 4 views of H x W x 3");
     let mut dst = ArrayViewMut4::from_shape((4, 3, h, w), out).expect("the backbone's input is [4, 3, H, W]");
     for c in 0..3 {
