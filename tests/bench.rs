@@ -267,7 +267,7 @@ fn the_small_rungs_run_the_kernels_that_tile_their_rows_exactly() {
         }
     }
     assert_eq!(seen.into_iter().collect::<Vec<_>>(), [2, 4, 8], "the decoder's products run on its rows");
-    // The backbone's fourth convolution multiplies over its 16 output positions.
+    // The backbone's last product (morton.rs) multiplies over its 16 positions: four views of 2 x 2.
     let v = profile_json("models/vg-jelly", 1);
     let bb = v["graphs"].as_array().unwrap().iter().find(|g| g["graph"] == "backbone").unwrap();
     let infos: Vec<String> = bb["nodes"].as_array().unwrap().iter().filter(|n| n["op"] == "OptMatMul")
@@ -277,7 +277,8 @@ fn the_small_rungs_run_the_kernels_that_tile_their_rows_exactly() {
 
 #[test]
 fn the_backbone_s_products_apply_its_relus_as_they_store() {
-    // tract leaves each ReLU a pass of its own behind the convolution's reshape (model.rs, ConvThenRelu).
+    // The products apply the ReLUs: in the Morton plan (morton.rs) directly; in tract's plan of convolutions, whose
+    // reshape would leave each ReLU a pass of its own, through model.rs's ConvThenRelu.
     let v = profile_json("models/vg-jelly", 1);
     let bb = v["graphs"].as_array().unwrap().iter().find(|g| g["graph"] == "backbone").unwrap();
     let nodes = bb["nodes"].as_array().unwrap();

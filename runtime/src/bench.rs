@@ -306,6 +306,67 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
 
 /// The robot's step loop (or the backbone alone) on one engine: the model loaded on it, then
 /// `opts.warmup + opts.steps` steps over the test half's episodes in file order.
+/// One step of `run_steps`, as the caller sees it after the step.
+pub struct StepDone {
+    pub action: crate::world::Action,
+    /// The four views in the navigator's buffer (their copy from the rendered map), from the step's start.
+    pub t_recv: Duration,
+    /// The whole step, frames included.
+    pub wall: Duration,
+    /// Allocations (count, bytes) during the step, when a counter is installed (`probe`).
+    pub allocs: (u64, u64),
+    /// The episode's first step.
+    pub first: bool,
+}
+
+/// The robot's loop as `bench --latency` and `bench --soak` time it: the episodes in turn, cycling, each begun and
+/// stepped until it stops, with four live frames at the robot's pose and the atlas for imagined poses (no frames for
+/// a language-only model). `each` sees every step and says whether to go on. Its buffers are made before the first
+/// step, so a loop of any length runs in the fixed heap.
+pub fn run_steps(
+    nav: &mut Navigator,
+    episodes: &[crate::world::Episode],
+    frames: Option<&MapFrameSet>,
+    mut atlas: Option<&mut Atlas>,
+    map: &crate::sail::Map,
+    idle: Duration,
+    mut each: impl FnMut(&Navigator, &StepDone) -> Result<bool>,
+) -> Result<()> {
+    if episodes.is_empty() {
+        bail!("no episodes to run");
+    }
+    let mut live = vec![0u8; frames.map_or(0, |f| 4 * f.size * f.size * 3)];
+    let world = World::Known(map);
+    for ep in episodes.iter().cycle() {
+        if !idle.is_zero() {
+            std::thread::sleep(idle);
+        }
+        nav.begin(&ep.text, ep.start).with_context(|| format!("episode {} ({})", ep.id, ep.map))?;
+        let mut first = true;
+        while !nav.stopped() {
+            let pose = nav.pose();
+            let a0 = crate::probe::allocs();
+            let t0 = Instant::now();
+            let (action, t_recv) = match frames {
+                Some(f) => {
+                    f.pose_into(pose, &mut live)?;
+                    let t_recv = t0.elapsed();
+                    let mut robot = LiveWithAtlas { pose, frames: &live, atlas: atlas.as_deref_mut() };
+                    (nav.step(world, &mut robot)?, t_recv)
+                }
+                None => (nav.step(world, &mut Blind)?, Duration::ZERO),
+            };
+            let wall = t0.elapsed();
+            let a1 = crate::probe::allocs();
+            if !each(nav, &StepDone { action, t_recv, wall, allocs: (a1.0 - a0.0, a1.1 - a0.1), first })? {
+                return Ok(());
+            }
+            first = false;
+        }
+    }
+    unreachable!("a cycle over episodes that are not empty never ends")
+}
+
 fn measure(setup: &Setup, engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
     let (dir, beam, heldout, map) = (setup.dir.as_path(), setup.beam, setup.heldout, setup.map);
     let mut nav = Navigator::new(Model::load_on(dir, setup.manifest.clone(), beam, engine)?)?;
@@ -352,52 +413,29 @@ fn measure(setup: &Setup, engine: &Engine, opts: &BenchOptions) -> Result<BenchR
     } else {
         // Each engine imagines other poses through its own backbone, as it would on the robot.
         let mut atlas = if beam > 1 && setup.frames.is_some() { Some(Atlas::build(&mut nav.model, map)?) } else { None };
-        let world = World::Known(map);
         let mut done = 0usize;
-        'episodes: for ep in setup.episodes.iter().cycle() {
-            if !opts.idle.is_zero() {
-                std::thread::sleep(opts.idle);
+        run_steps(&mut nav, &setup.episodes, setup.frames.as_ref(), atlas.as_mut(), map, opts.idle, |nav, step| {
+            if step.first {
+                actions.push(Vec::with_capacity(32));
             }
-            nav.begin(&ep.text, ep.start).with_context(|| format!("episode {} ({})", ep.id, ep.map))?;
-            let mut taken: Vec<&'static str> = Vec::with_capacity(32);
-            while !nav.stopped() {
-                let pose = nav.pose();
-                let a0 = crate::probe::allocs();
-                let t0 = Instant::now();
-                let (action, t_recv) = match &setup.frames {
-                    Some(frames) => {
-                        frames.pose_into(pose, &mut live)?;
-                        let t_recv = t0.elapsed();
-                        let mut robot = LiveWithAtlas { pose, frames: &live, atlas: atlas.as_mut() };
-                        (nav.step(world, &mut robot)?, t_recv)
-                    }
-                    None => (nav.step(world, &mut Blind)?, Duration::ZERO),
-                };
-                let wall = t0.elapsed();
-                let a1 = crate::probe::allocs();
-                taken.push(action.name());
-                if done >= opts.warmup {
-                    let st = nav.stats();
-                    let rest = st.total.saturating_sub(st.preprocess + st.backbone + st.head);
-                    for (s, d) in samples.iter_mut().zip([t_recv, st.preprocess, st.backbone, st.head, st.decoder, rest, t_recv + st.total]) {
-                        s.push(d);
-                    }
-                    measured_wall += wall;
-                    allocs.push((a1.0 - a0.0, a1.1 - a0.1, st.tract_allocs.0));
-                    rounds += nav.beam.rounds();
-                    head_rows += st.head_rows as usize;
-                    decoder_rows += st.decoder_rows as usize;
-                    runs += st.backbone_runs as usize;
-                    reused += st.backbone_reused as usize;
+            actions.last_mut().expect("pushed at the episode's first step").push(step.action.name());
+            if done >= opts.warmup {
+                let st = nav.stats();
+                let rest = st.total.saturating_sub(st.preprocess + st.backbone + st.head);
+                for (s, d) in samples.iter_mut().zip([step.t_recv, st.preprocess, st.backbone, st.head, st.decoder, rest, step.t_recv + st.total]) {
+                    s.push(d);
                 }
-                done += 1;
-                if done >= total_steps {
-                    actions.push(taken);
-                    break 'episodes;
-                }
+                measured_wall += step.wall;
+                allocs.push((step.allocs.0, step.allocs.1, st.tract_allocs.0));
+                rounds += nav.beam.rounds();
+                head_rows += st.head_rows as usize;
+                decoder_rows += st.decoder_rows as usize;
+                runs += st.backbone_runs as usize;
+                reused += st.backbone_reused as usize;
             }
-            actions.push(taken);
-        }
+            done += 1;
+            Ok(done < total_steps)
+        })?;
     }
 
     let n = opts.steps as f64;

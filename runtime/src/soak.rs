@@ -6,15 +6,14 @@
 
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 
-use crate::atlas::{Atlas, LiveWithAtlas};
-use crate::beam::World;
-use crate::bench::{default_model, peak_rss_mib, proc_status_mib, BenchOptions};
+use crate::atlas::Atlas;
+use crate::bench::{default_model, peak_rss_mib, proc_status_mib, run_steps, BenchOptions};
 use crate::dataset::split_episodes;
 use crate::model::{Kind, Model};
 use crate::navigator::Navigator;
-use crate::observe::{Blind, MapFrames};
+use crate::observe::MapFrames;
 use crate::probe::percentile;
 use crate::sail::Sail;
 use crate::world::Split;
@@ -75,63 +74,43 @@ pub fn soak(sail: &Sail, opts: &BenchOptions, steps: u64, window_steps: usize, p
     let mut nav = Navigator::new(Model::load_with(&dir, manifest.clone(), beam)?)?;
     let mut atlas = if beam > 1 && frames.is_some() { Some(Atlas::build(&mut nav.model, map)?) } else { None };
     nav.model.run_every_plan()?;
-    let mut live = vec![0u8; frames.as_ref().map_or(0, |f| 4 * f.size * f.size * 3)];
     let mut window: Vec<Duration> = Vec::with_capacity(window_steps);
     let mut windows: Vec<SoakWindow> = Vec::with_capacity((steps as usize).div_ceil(window_steps));
-    let world = World::Known(map);
     let (mut done, mut instructions, mut faults_at) = (0u64, 0u64, crate::heap::minor_faults());
     let total = opts.warmup as u64 + steps;
     let t_start = Instant::now();
-    'run: for ep in episodes.iter().cycle() {
-        nav.begin(&ep.text, ep.start).with_context(|| format!("episode {} ({})", ep.id, ep.map))?;
-        instructions += 1;
-        while !nav.stopped() {
-            let t0 = Instant::now();
-            match &frames {
-                Some(f) => {
-                    let pose = nav.pose();
-                    f.pose_into(pose, &mut live)?;
-                    let mut robot = LiveWithAtlas { pose, frames: &live, atlas: atlas.as_mut() };
-                    nav.step(world, &mut robot)?;
-                }
-                None => {
-                    nav.step(world, &mut Blind)?;
-                }
-            }
-            let dt = t0.elapsed();
-            done += 1;
-            if done == opts.warmup as u64 {
-                faults_at = crate::heap::minor_faults();
-            }
-            if done > opts.warmup as u64 {
-                window.push(dt);
-                if window.len() == window_steps || done == total {
-                    window.sort_unstable();
-                    let h = crate::heap::report();
-                    let mib = |b: usize| b as f64 / (1 << 20) as f64;
-                    let faults = crate::heap::minor_faults();
-                    let w = SoakWindow {
-                        steps: done - opts.warmup as u64,
-                        p50_ms: ms(&window, 0.5),
-                        p99_ms: ms(&window, 0.99),
-                        max_ms: ms(&window, 1.0),
-                        heap_high_water_mib: mib(h.high_water_since_start),
-                        heap_in_use_mib: mib(h.in_use),
-                        rss_mib: proc_status_mib("VmRSS:"),
-                        peak_rss_mib: peak_rss_mib(),
-                        minor_faults: faults - faults_at,
-                    };
-                    faults_at = faults;
-                    progress(&w);
-                    windows.push(w);
-                    window.clear();
-                }
-            }
-            if done == total {
-                break 'run;
+    run_steps(&mut nav, &episodes, frames.as_ref(), atlas.as_mut(), map, std::time::Duration::ZERO, |_, step| {
+        instructions += step.first as u64;
+        done += 1;
+        if done == opts.warmup as u64 {
+            faults_at = crate::heap::minor_faults();
+        }
+        if done > opts.warmup as u64 {
+            window.push(step.wall);
+            if window.len() == window_steps || done == total {
+                window.sort_unstable();
+                let h = crate::heap::report();
+                let mib = |b: usize| b as f64 / (1 << 20) as f64;
+                let faults = crate::heap::minor_faults();
+                let w = SoakWindow {
+                    steps: done - opts.warmup as u64,
+                    p50_ms: ms(&window, 0.5),
+                    p99_ms: ms(&window, 0.99),
+                    max_ms: ms(&window, 1.0),
+                    heap_high_water_mib: mib(h.high_water_since_start),
+                    heap_in_use_mib: mib(h.in_use),
+                    rss_mib: proc_status_mib("VmRSS:"),
+                    peak_rss_mib: peak_rss_mib(),
+                    minor_faults: faults - faults_at,
+                };
+                faults_at = faults;
+                progress(&w);
+                windows.push(w);
+                window.clear();
             }
         }
-    }
+        Ok(done < total)
+    })?;
     Ok(SoakReport {
         model: dir.display().to_string(),
         heldout: heldout.to_string(),
