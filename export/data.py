@@ -169,21 +169,25 @@ def position_success(final, goal):
 
 # ---------------------------------------------------------------- frames
 
-def frames_dir(m, size=64):
-    return ROOT / "build" / "frames" / (m if size == 64 else f"{m}-{size}")
+def frames_dir(m, size=64, camera=None):
+    """camera: the seed of a random camera per frame (`render --perturb random`), None for the clean frames."""
+    name = m if size == 64 else f"{m}-{size}"
+    return ROOT / "build" / "frames" / (name if camera is None else f"{name}-camera{camera}")
 
 
-def render(m, out, size=64, augment=0, seed=0):
+def render(m, out, size=64, augment=0, seed=0, camera=None):
     cmd = [str(runtime_bin()), "render", "--map", m, "--out", str(out), "--size", str(size)]
     if augment:
         cmd += ["--augment", str(augment), "--seed", str(seed)]
+    if camera is not None:
+        cmd += ["--perturb", "random", "--seed", str(camera)]
     subprocess.run(cmd, check=True, cwd=ROOT)
 
 
-def ensure_frames(m, size=64):
-    d = frames_dir(m, size)
+def ensure_frames(m, size=64, camera=None):
+    d = frames_dir(m, size, camera)
     if not (d / "labels.json").exists():
-        render(m, d, size)
+        render(m, d, size, camera=camera)
     return d
 
 

@@ -84,6 +84,12 @@ CONFIGS = {
     "oracle-swap-md-nohead-kdvl": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
                                    "--modality-dropout", "0.3", "--no-heading", "--distill-from", "models/vg@f7eedd7",
                                    "models/lo@f7eedd7", "--distill", "0.5"],
+    # the shipped recipe and teachers, half the batches on the features of random-camera renders of the training maps
+    # (render --perturb random: the generated worlds' camera ranges, not the five changes it is tested on)
+    "px-patch-swap-md-nohead-kdvl-cam": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
+                                         "--swap", "1", "--modality-dropout", "0.3", "--no-heading", "--distill-from",
+                                         "models/vg@f7eedd7", "models/lo@f7eedd7", "--distill", "0.5", "--camera",
+                                         "0.5"],
     # the fair baseline for kdvl: language only taught by the same two teachers (the grounded one reads its pixels)
     "lo-kdvl": ["--kind", "lo", *SHIPPED, "--distill-from", "models/vg@f7eedd7", "models/lo@f7eedd7",
                 "--distill", "0.5"],

@@ -253,6 +253,37 @@ def load_features(heldout, worlds, features="cnn", cnn="compact", perception_wor
     return Features({m: z[m] for m in data.MAPS}, worlds, columns=None)
 
 
+CAMERAS = 8  # random-camera renders of the SAIL maps (render --perturb random --seed 1..8) behind --camera
+
+
+def camera_features(cnn="compact", perception_worlds=400, cameras=None):
+    """The perception backbone's tables of the SAIL maps' node frames, each frame through a random camera (drawn per
+    frame as the generated worlds' views are), one table per seed 1..cameras: what `--camera` trains on. Cached next
+    to the clean tables. cameras: CAMERAS unless given."""
+    cameras = cameras or CAMERAS
+    ck_path, table_path = perception_files(cnn, perception_worlds)
+    path = table_path.with_name(table_path.name.replace("-features.npz", f"-camera{cameras}-features.npz"))
+    worlds = data.load_worlds()
+    if not path.exists():
+        if not ck_path.exists():
+            raise SystemExit(f"{ck_path} is missing: run `python -m export.train perception --restore models/vg-grid` first")
+        ck = torch.load(ck_path, weights_only=False)
+        net = Perception(ck["head_sizes"], kernel=CNN_KERNEL[ck["cnn"]])
+        net.load_state_dict(ck["model"])
+        net.eval()
+        mean, std = ck["image"]["mean"], ck["image"]["std"]
+        table = {}
+        for k in range(1, cameras + 1):
+            for m in data.MAPS:
+                x, _, lab = load_frames(data.ensure_frames(m, camera=k), PERCEPTION_HEADS)
+                with torch.no_grad():
+                    table[f"{m}/{k}"] = node_table(worlds[m], lab, net(torch.from_numpy(normalise(x, mean, std))).numpy())
+        np.savez(path, **table)
+    z = np.load(path)
+    cols = label_columns(PERCEPTION_HEADS)
+    return [Features({m: z[f"{m}/{k}"] for m in data.MAPS}, worlds, columns=cols) for k in range(1, cameras + 1)]
+
+
 def oracle_features(worlds, heads=None):
     heads = heads or LABEL_HEADS
     cols = label_columns(heads)
@@ -352,11 +383,12 @@ class EntitySwap:
 def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=0.0, word_dropout=0.0,
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
               features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0,
-              ema=0.0, distill_from=None, distill=0.5, perception_worlds=400):
+              ema=0.0, distill_from=None, distill=0.5, perception_worlds=400, camera=0.0):
     """ema > 0: dev selection, best.pt and the exported model use an exponential moving average of the weights
     (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
     that best-of-epochs selection on a small dev half otherwise picks up.
-    distill_from: sweep configurations whose seeds on this fold are the teachers (nav_loss), weight `distill`."""
+    distill_from: sweep configurations whose seeds on this fold are the teachers (nav_loss), weight `distill`.
+    camera: share of batches whose features are a random camera's (camera_features; teachers and dev stay clean)."""
     set_seed(seed)
     name = name or f"{kind}-{heldout}"
     out = Path(out_dir) / name
@@ -375,6 +407,9 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         vocab.encode(e["text"])  # asserts 1..64 tokens
     feats = load_features(heldout, worlds, features, cnn, perception_worlds) if kind == "vg" else None
     feat_dim = feats.table[data.MAPS[0]].shape[-1] if feats else 0
+    if camera > 0 and features != "perception":
+        raise SystemExit("--camera trains on the perception backbone's tables of other cameras: it needs --features perception")
+    cameras = camera_features(cnn, perception_worlds) if camera > 0 else []
     model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout, heading=heading,
                       late=late)
     student = feature_spec(dict(kind=kind, features=features, cnn=cnn, perception_worlds=perception_worlds))
@@ -407,6 +442,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
             cfg.update(perception_worlds=perception_worlds)
     if ema > 0:
         cfg.update(ema=ema)
+    if camera > 0:
+        cfg.update(camera=camera, cameras=len(cameras))
     if teachers:
         cfg.update(distill=distill, teachers=teacher_paths)
     if state["epoch"] == 0:
@@ -418,7 +455,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         tot, nb = 0.0, 0
         for i in range(0, len(order), batch):
             eps = [train[j] for j in order[i:i + batch]]
-            loss = nav_loss(model, vocab, worlds, feats, eps, word_dropout, rng, swap, modality_dropout, teachers, distill)
+            seen = cameras[rng.integers(len(cameras))] if camera > 0 and rng.random() < camera else feats
+            loss = nav_loss(model, vocab, worlds, seen, eps, word_dropout, rng, swap, modality_dropout, teachers, distill)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -758,6 +796,8 @@ def main():
     ap.add_argument("--cnn", choices=list(CNN_KERNEL), default="compact",
                     help="the perception backbone's convolutions: 3x3 (compact) or 2x2 tiles (patch)")
     ap.add_argument("--swap", type=float, default=0.0, help="share of batches trained on an entity swap")
+    ap.add_argument("--camera", type=float, default=0.0,
+                    help="share of batches trained on the features of random-camera renders (perception features)")
     ap.add_argument("--modality-dropout", type=float, default=0.0, help="share of sequences trained blind")
     ap.add_argument("--no-heading", action="store_true", help="drop the absolute heading from the decoder input")
     ap.add_argument("--late", action="store_true", help="the decoder input also scores the actions (bilinear with ĥ)")
@@ -795,7 +835,7 @@ def main():
                   out_dir=a.out_dir, feat_dropout=a.feat_dropout, features=a.features, swap=a.swap,
                   modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn,
                   templates=a.templates, ema=a.ema, distill_from=a.distill_from, distill=a.distill,
-                  perception_worlds=a.perception_worlds)
+                  perception_worlds=a.perception_worlds, camera=a.camera)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 

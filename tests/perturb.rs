@@ -92,7 +92,7 @@ fn noise_is_deterministic_per_seed_and_frame_and_has_sigma_12() {
     let sd = (a.iter().map(|&b| (b as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
     assert!((mean - 128.0).abs() < 0.5 && (sd - 12.0).abs() < 0.7, "mean {mean:.2}, sd {sd:.2}");
     // The other changes ignore the seed.
-    for &k in Perturbation::ALL.iter().filter(|k| **k != Perturbation::Noise) {
+    for &k in Perturbation::CHANGES.iter().filter(|k| **k != Perturbation::Noise) {
         let f = grey(&[10, 90, 180]);
         assert_eq!(apply(k, 1, &f, 4), apply(k, 2, &f, 4), "{k}");
     }
@@ -103,9 +103,10 @@ fn names_parse_and_all_points_to_robustness() {
     for &k in Perturbation::ALL {
         assert_eq!(Perturbation::from_arg(k.name()).unwrap(), k);
     }
-    assert_eq!(Perturbation::ALL.iter().map(|k| k.name()).collect::<Vec<_>>(), ["dark", "bright", "tint", "blur", "noise"]);
+    assert_eq!(Perturbation::CHANGES.iter().map(|k| k.name()).collect::<Vec<_>>(), ["dark", "bright", "tint", "blur", "noise"]);
+    assert_eq!(Perturbation::ALL.len(), 6, "the five changes and random");
     let e = format!("{:#}", Perturbation::from_arg("fog").unwrap_err());
-    assert!(e.contains("\"fog\"") && e.contains("dark, bright, tint, blur, noise"), "{e}");
+    assert!(e.contains("\"fog\"") && e.contains("dark, bright, tint, blur, noise, random"), "{e}");
     assert!(format!("{:#}", Perturbation::from_arg("all").unwrap_err()).contains("runtime robustness"));
 }
 
@@ -246,4 +247,28 @@ fn robustness_runs_every_vg_folder_clean_and_under_each_change() {
     let err = sailnav::robustness::robustness(&sail, &o).unwrap_err();
     assert!(format!("{err:#}").contains("--split dev or test"), "{err:#}");
     let _ = std::fs::remove_dir_all(&models);
+}
+
+/// `random` draws a whole camera per frame from (seed, frame): the same again for the same pair, another for another
+/// frame or seed, and within the generated worlds' ranges (a mid-grey frame stays within brightness x contrast of
+/// them, plus noise).
+#[test]
+fn random_draws_a_camera_per_frame_and_seed() {
+    let size = 16u32;
+    let mid = vec![128u8; (size * size * 3) as usize];
+    let at = |seed: u64, x: i32| {
+        let mut f = mid.clone();
+        Perturb::new(Perturbation::Random, seed).apply_node(&mut f, size, "grid", x, 1, 0);
+        f
+    };
+    assert_eq!(at(5, 1), at(5, 1), "same seed, same frame: same bytes");
+    let mean = |f: &[u8]| f.iter().map(|&b| b as f64).sum::<f64>() / f.len() as f64;
+    let means: Vec<f64> = (0..12).map(|x| mean(&at(5, x))).collect();
+    let spread = means.iter().cloned().fold(f64::MIN, f64::max) - means.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(spread > 10.0, "frames of one seed share one camera: means {means:?}");
+    assert_ne!(at(5, 1), at(6, 1), "another seed: another camera");
+    for m in means {
+        // 128 x brightness 0.6..1.4 (contrast leaves mid-grey; tint 0.85..1.15 per channel averages within it)
+        assert!((0.6 * 0.85 * 128.0 - 3.0..=1.4 * 1.15 * 128.0 + 3.0).contains(&m), "mean {m} outside the ranges");
+    }
 }

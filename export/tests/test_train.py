@@ -316,3 +316,30 @@ def test_restoring_the_shipped_perception_backbone_gives_the_recognition_pretrai
     assert feats.table["grid"].shape[-1] == sum(rec["head_sizes"])
     with pytest.raises(SystemExit, match=r"lo-grid has no perception backbone"):
         train.restore_perception(data.ROOT / "models" / "lo-grid")
+
+
+def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(episodes, tmp_path, monkeypatch):
+    """--camera trains on the perception backbone's tables of the maps rendered through a random camera per frame:
+    the same labels' evidence, blurred by the camera (not the clean tables, not equal to each other), cached, and
+    refused without perception features."""
+    monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)
+    train.restore_perception(data.ROOT / "models" / "vg-grid")
+    worlds = data.load_worlds()
+    clean = train.load_features("grid", worlds, "perception", "patch")
+    cams = train.camera_features("patch", cameras=2)
+    assert len(cams) == 2 and cams[0].columns == clean.columns
+    for m in data.MAPS:
+        a, b, c = clean.table[m], cams[0].table[m], cams[1].table[m]
+        assert a.shape == b.shape == c.shape
+        assert not np.array_equal(a, b) and not np.array_equal(b, c)
+        # a camera changes how sure the backbone is more often than what it sees: most posteriors move less than 0.5
+        agree = np.mean(np.abs(a - b) < 0.5)
+        assert agree > 0.8, f"{m}: the camera changed {1 - agree:.0%} of the posteriors by more than 0.5"
+    again = train.camera_features("patch", cameras=2)
+    assert all(np.array_equal(x.table[m], y.table[m]) for x, y in zip(cams, again) for m in data.MAPS)
+    with pytest.raises(SystemExit, match="--camera .* needs --features perception"):
+        train.train_nav("vg", "grid", epochs=1, max_train=8, out_dir=tmp_path, quiet=True, features="oracle", camera=0.5)
+    monkeypatch.setattr(train, "CAMERAS", 2)  # the cached tables above
+    *_, state, cfg, _ = train.train_nav("vg", "grid", epochs=1, batch=4, max_train=8, out_dir=tmp_path, quiet=True,
+                                        features="perception", cnn="patch", camera=1.0, name="cam")
+    assert state["epoch"] == 1 and cfg["camera"] == 1.0 and cfg["cameras"] == 2

@@ -12,6 +12,10 @@
 //! | `tint` | R × 1.15, G × 1, B × 0.85 |
 //! | `blur` | Gaussian blur, σ = 1 px (separable, edges clamped) |
 //! | `noise` | Gaussian noise, σ = 12 on 0–255, seeded per frame |
+//! | `random` | a random camera per frame, drawn as the generated worlds' views are (`Photometric::random`) |
+//!
+//! The first five are the robustness table's changes (`Perturbation::CHANGES`); `random` is for training the
+//! navigator on what other cameras show (`render --perturb random --seed S`), not one of the changes it is tested on.
 //!
 //! The noise of a frame depends on the seed and on which frame it is (map, node, absolute
 //! direction), never on the order frames are read in: the live frames of a pose and the atlas's
@@ -25,10 +29,13 @@ use crate::sail::named_enum;
 
 named_enum!(
     /// A named camera change.
-    Perturbation { Dark = "dark", Bright = "bright", Tint = "tint", Blur = "blur", Noise = "noise" }
+    Perturbation { Dark = "dark", Bright = "bright", Tint = "tint", Blur = "blur", Noise = "noise", Random = "random" }
 );
 
 impl Perturbation {
+    /// The camera changes of the robustness table (`runtime robustness`), in its order.
+    pub const CHANGES: [Perturbation; 5] = [Perturbation::Dark, Perturbation::Bright, Perturbation::Tint, Perturbation::Blur, Perturbation::Noise];
+
     /// Parses a name, with an error that lists the names.
     pub fn from_arg(s: &str) -> Result<Perturbation> {
         Perturbation::parse(&s.to_ascii_lowercase()).ok_or_else(|| {
@@ -46,11 +53,15 @@ impl Perturbation {
             Perturbation::Tint => "R x1.15, G x1, B x0.85",
             Perturbation::Blur => "Gaussian blur, sigma 1 px",
             Perturbation::Noise => "Gaussian noise, sigma 12",
+            Perturbation::Random => "a random camera per frame (the generated worlds' ranges)",
         }
     }
 
-    /// The photometric setting; `noise_seed` only matters for `Noise`.
+    /// The photometric setting; `noise_seed` only matters for `Noise` and `Random` (which draws all of it).
     pub fn photometric(self, noise_seed: u64) -> Photometric {
+        if self == Perturbation::Random {
+            return Photometric::random(noise_seed);
+        }
         let mut p = Photometric::IDENTITY;
         match self {
             Perturbation::Dark => p.brightness = 0.6,
@@ -64,6 +75,7 @@ impl Perturbation {
                 p.noise_sigma = 12.0;
                 p.noise_seed = noise_seed;
             }
+            Perturbation::Random => unreachable!("drawn above"),
         }
         p
     }
@@ -121,7 +133,7 @@ impl Perturb {
     /// "noise (seed 3)" or "dark".
     pub fn label(&self) -> String {
         match self.kind {
-            Perturbation::Noise => format!("noise (seed {})", self.seed),
+            Perturbation::Noise | Perturbation::Random => format!("{} (seed {})", self.kind.name(), self.seed),
             k => k.name().to_string(),
         }
     }

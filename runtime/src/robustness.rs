@@ -63,7 +63,7 @@ pub struct ModelRobustness {
     pub folder: String,
     pub heldout: String,
     pub episodes: usize,
-    /// Clean first, then `Perturbation::ALL` in order.
+    /// Clean first, then `Perturbation::CHANGES` in order.
     pub conditions: Vec<Condition>,
 }
 
@@ -145,7 +145,7 @@ pub fn robustness(sail: &Sail, o: &RobustnessOptions) -> Result<RobustnessReport
         total += o.limit.map_or(n, |l| l.min(n));
         heldouts.push(h);
     }
-    let runs = 1 + Perturbation::ALL.len();
+    let runs = 1 + Perturbation::CHANGES.len();
     let bar = if o.progress { indicatif::ProgressBar::new((total * runs) as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(indicatif::ProgressStyle::with_template("{msg:<28} [{bar:40}] {pos}/{len} ({elapsed_precise}, eta {eta})").unwrap());
     let mut models = Vec::new();
@@ -170,7 +170,7 @@ pub fn robustness(sail: &Sail, o: &RobustnessOptions) -> Result<RobustnessReport
         let t = Instant::now();
         let clean = eval_model_with(sail, &opts, &bar, false)?;
         let mut conditions = vec![condition("clean".into(), "unchanged frames".into(), &clean, None, t.elapsed().as_secs_f64())];
-        for &kind in Perturbation::ALL {
+        for kind in Perturbation::CHANGES {
             bar.set_message(format!("{name} {kind}"));
             opts.perturb = Some(Perturb::new(kind, o.seed));
             let t = Instant::now();
@@ -195,7 +195,7 @@ pub fn robustness(sail: &Sail, o: &RobustnessOptions) -> Result<RobustnessReport
 /// Model × change: success in %, and under each change the drop from clean in points.
 pub fn table(r: &RobustnessReport) -> String {
     let mut s = String::new();
-    let names: Vec<&str> = std::iter::once("clean").chain(Perturbation::ALL.iter().map(|p| p.name())).collect();
+    let names: Vec<&str> = std::iter::once("clean").chain(Perturbation::CHANGES.iter().map(|p| p.name())).collect();
     s.push_str(&format!("{} success %, beam {} ({}; noise seed {}); in parentheses the change from clean in points (negative: a drop)\n", split_name(r.split), r.beam, r.observations, r.noise_seed));
     s.push_str(&format!("{:<12} {:>5} {:>6}", "model", "held", "n"));
     for n in &names {

@@ -60,7 +60,7 @@ pub enum Job {
         #[arg(long)]
         frames: Option<PathBuf>,
         /// Camera change on every frame: dark, bright, tint, blur or noise (all of them:
-        /// `runtime robustness`). Language-only models ignore it.
+        /// `runtime robustness`), or random (a random camera per frame). Language-only models ignore it.
         #[arg(long)]
         perturb: Option<String>,
         /// Seed of --perturb noise.
@@ -120,7 +120,8 @@ pub enum Job {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Camera change on every frame written: dark, bright, tint, blur or noise (as
-        /// `eval --perturb` applies it).
+        /// `eval --perturb` applies it), or random (a random camera per frame, drawn as the
+        /// generated worlds' views are: training the navigator on other cameras).
         #[arg(long)]
         perturb: Option<String>,
     },
