@@ -283,11 +283,11 @@ impl Graph {
             _ => None,
         };
         let (typed, order, plan_ins) = match morton {
-            Some((typed, order, rows)) => (typed, Some(order), vec![Io { name: ins[0].name.clone(), dtype: f32::datum_type(), shape: vec![rows, 12] }]),
+            Some((typed, order, rows)) => (typed, Some(order), Some(vec![Io { name: ins[0].name.clone(), dtype: f32::datum_type(), shape: vec![rows, 12] }])),
             None => {
                 let typed = optimize(model, name)
                     .map_err(|e| anyhow::anyhow!("{}: tract cannot plan it with the manifest's input shapes ({}): {e}", file.display(), field("inputs")))?;
-                (typed, None, Vec::new())
+                (typed, None, None)
             }
         };
         for (i, io) in outs.iter().enumerate() {
@@ -302,7 +302,7 @@ impl Graph {
             }
         }
         let plan: Box<dyn Plan> = match engine {
-            Engine::Tract => Box::new(TractPlan::new(typed, &file, if order.is_some() { &plan_ins } else { &ins })?),
+            Engine::Tract => Box::new(TractPlan::new(typed, &file, plan_ins.as_deref().unwrap_or(&ins))?),
             // The graph was checked above; onnxruntime plans it from the file on its own.
             #[cfg(feature = "ort")]
             Engine::Ort(o) => Box::new(o.plan(&file, &ins, &outs, batch)?),

@@ -86,10 +86,10 @@ fn layers(proto: &pb::ModelProto, file: &Path) -> Result<Option<Vec<Layer>>> {
             && conv.attribute.iter().all(|a| a.name != "auto_pad" || a.s.is_empty() || a.s == b"NOTSET")
             && relu.op_type == "Relu"
             && relu.input.first() == conv.output.first();
-        let (Some(w), Some(b)) = (plain.then(|| init(&conv.input[1])).transpose()?.flatten(), plain.then(|| init(&conv.input[2])).transpose()?.flatten())
-        else {
+        if !plain {
             return Ok(None);
-        };
+        }
+        let (Some(w), Some(b)) = (init(&conv.input[1])?, init(&conv.input[2])?) else { return Ok(None) };
         let [cout, cin, 2, 2] = *w.shape() else { return Ok(None) };
         if cin != channels || b.shape() != [cout] || w.datum_type() != f32::datum_type() || b.datum_type() != f32::datum_type() {
             return Ok(None);
