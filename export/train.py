@@ -388,7 +388,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
     that best-of-epochs selection on a small dev half otherwise picks up.
     distill_from: sweep configurations whose seeds on this fold are the teachers (nav_loss), weight `distill`.
-    camera: share of batches whose features are a random camera's (camera_features; teachers and dev stay clean)."""
+    camera: share of batches whose features are a random camera's (camera_features). Dev selection stays clean; a
+    teacher that reads the student's features (nav_loss) reads the camera's too."""
     set_seed(seed)
     name = name or f"{kind}-{heldout}"
     out = Path(out_dir) / name
