@@ -259,9 +259,15 @@ impl Graph {
             }
         }
 
-        let mut model = tract_onnx::onnx()
-            .model_for_path(&file)
-            .map_err(|e| anyhow::anyhow!("cannot load {} as ONNX: {e}", file.display()))?;
+        // The proto is read once: tract's model is made from it, and so is the backbone's product plan (morton.rs).
+        let onnx = tract_onnx::onnx();
+        let cannot = |e: anyhow::Error| anyhow::anyhow!("cannot load {} as ONNX: {e}", file.display());
+        let proto = onnx.proto_model_for_path(&file).map_err(cannot)?;
+        let parsed = onnx.parse(&proto, file.parent().and_then(|d| d.to_str())).map_err(cannot)?;
+        if !parsed.unresolved_inputs.is_empty() {
+            return Err(cannot(anyhow::anyhow!("inputs {:?} are used but never defined", parsed.unresolved_inputs)));
+        }
+        let mut model = parsed.model;
         let names: Vec<String> = model.input_outlets()?.iter().map(|o| model.node(o.node).name.clone()).collect();
         let want: Vec<&String> = ins.iter().map(|i| &i.name).collect();
         if names.iter().collect::<Vec<_>>() != want {
@@ -279,7 +285,7 @@ impl Graph {
         // A backbone of 2x2 stride-2 convolutions runs as products over a Morton-ordered input (morton.rs); any other
         // graph, and every graph of the native peer, as the file says.
         let morton = match (name, engine, ins.first().map(|i| i.shape.as_slice())) {
-            ("backbone", Engine::Tract, Some(&[v, 3, h, w])) => crate::morton::plan(&file, v, h, w)?.map(|(typed, order)| (typed, order, v * h * w / 4)),
+            ("backbone", Engine::Tract, Some(&[v, 3, h, w])) => crate::morton::plan(&proto, &file, v, h, w)?.map(|(typed, order)| (typed, order, v * h * w / 4)),
             _ => None,
         };
         let (typed, order, plan_ins) = match morton {

@@ -109,11 +109,10 @@ fn layers(proto: &pb::ModelProto, file: &Path) -> Result<Option<Vec<Layer>>> {
     Ok(mean.then_some(out))
 }
 
-/// The plan and the pixel order when the graph at `file` is such a backbone for `views` × 3 × `h` × `w` images (its
-/// input is then [views · h · w / 4, 12]: each row one 2×2 patch of pixels, RGB), else `None`.
-pub fn plan(file: &Path, views: usize, h: usize, w: usize) -> Result<Option<(TypedModel, Order)>> {
-    let proto = tract_onnx::onnx().proto_model_for_path(file).map_err(|e| anyhow::anyhow!("cannot load {} as ONNX: {e}", file.display()))?;
-    let Some(layers) = layers(&proto, file)? else { return Ok(None) };
+/// The plan and the pixel order when `proto` (read from `file`) is such a backbone for `views` × 3 × `h` × `w` images
+/// (its input is then [views · h · w / 4, 12]: each row one 2×2 patch of pixels, RGB), else `None`.
+pub fn plan(proto: &pb::ModelProto, file: &Path, views: usize, h: usize, w: usize) -> Result<Option<(TypedModel, Order)>> {
+    let Some(layers) = layers(proto, file)? else { return Ok(None) };
     let levels = layers.len() as u32;
     if levels > 15 || h % (1 << levels) != 0 || w % (1 << levels) != 0 {
         return Ok(None);

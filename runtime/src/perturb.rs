@@ -59,25 +59,15 @@ impl Perturbation {
 
     /// The photometric setting; `noise_seed` only matters for `Noise` and `Random` (which draws all of it).
     pub fn photometric(self, noise_seed: u64) -> Photometric {
-        if self == Perturbation::Random {
-            return Photometric::random(noise_seed);
-        }
-        let mut p = Photometric::IDENTITY;
+        let base = Photometric::IDENTITY;
         match self {
-            Perturbation::Dark => p.brightness = 0.6,
-            Perturbation::Bright => {
-                p.brightness = 1.3;
-                p.offset = 20.0;
-            }
-            Perturbation::Tint => p.tint = [1.15, 1.0, 0.85],
-            Perturbation::Blur => p.blur_sigma = 1.0,
-            Perturbation::Noise => {
-                p.noise_sigma = 12.0;
-                p.noise_seed = noise_seed;
-            }
-            Perturbation::Random => unreachable!("drawn above"),
+            Perturbation::Dark => Photometric { brightness: 0.6, ..base },
+            Perturbation::Bright => Photometric { brightness: 1.3, offset: 20.0, ..base },
+            Perturbation::Tint => Photometric { tint: [1.15, 1.0, 0.85], ..base },
+            Perturbation::Blur => Photometric { blur_sigma: 1.0, ..base },
+            Perturbation::Noise => Photometric { noise_sigma: 12.0, noise_seed, ..base },
+            Perturbation::Random => Photometric::random(noise_seed),
         }
-        p
     }
 }
 
