@@ -27,8 +27,8 @@ fn navigator(dir: &Path, width: usize, engine: &Engine, sail: &Sail) -> (Navigat
     (nav, atlases)
 }
 
-#[test]
-fn onnxruntime_takes_tracts_actions_on_every_fixture() {
+/// The onnxruntime library, or None (said) when it is not installed.
+fn library() -> Option<std::path::PathBuf> {
     // The default is relative to the project root (where the runtime runs); tests run elsewhere.
     let lib = lib_path(None);
     let lib = if lib.is_relative() { root().join(lib) } else { lib };
@@ -37,8 +37,50 @@ fn onnxruntime_takes_tracts_actions_on_every_fixture() {
             "SKIPPED: no onnxruntime library at {} (install the pinned wheel: .venv/bin/pip install -r export/requirements.txt, or set ORT_DYLIB_PATH)",
             lib.display()
         );
-        return;
+        return None;
     }
+    Some(lib)
+}
+
+#[test]
+fn bench_runs_both_engines_in_turns_over_the_same_episodes() {
+    let Some(lib) = library() else { return };
+    // A process of its own per run: onnxruntime allows one environment per process.
+    for (model, mode) in [("vg-jelly", None), ("vg-jelly", Some("--backbone-only")), ("lo-grid", None)] {
+        let what = format!("{model} {}", mode.unwrap_or("steps"));
+        let out = std::env::temp_dir().join(format!("sailnav-native-bench-{}-{model}-{}.json", std::process::id(), mode.is_some()));
+        let st = std::process::Command::new(env!("CARGO_BIN_EXE_runtime"))
+            .current_dir(root())
+            .args(["bench", "--ort", "--steps", "60", "--warmup", "5", "--model", &format!("models/{model}")])
+            .args(["--ort-lib", lib.to_str().unwrap(), "--json", out.to_str().unwrap()])
+            .args(mode)
+            .output()
+            .unwrap();
+        assert!(st.status.success(), "{what}: bench failed: {}", String::from_utf8_lossy(&st.stderr));
+        let rt: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+        let _ = std::fs::remove_file(&out);
+        let ort = &rt["native"];
+        let num = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("{what}: no number {k} in {v}"));
+        assert!(ort["engine"].as_str().unwrap().starts_with("onnxruntime"), "{what}: {}", ort["engine"]);
+        assert_eq!((num(&rt, "steps"), num(ort, "steps")), (60.0, 60.0), "{what}");
+        // Taking turns, each engine's measured span overlaps the other's: neither ran all its steps first.
+        let span = |v: &serde_json::Value| (num(v, "measured_from_s"), num(v, "measured_to_s"));
+        let (a, b) = (span(&rt), span(ort));
+        assert!(a.0 < b.1 && b.0 < a.1, "{what}: the runtime measured {a:?} s, onnxruntime {b:?} s");
+        if mode.is_none() {
+            // The same episodes in the same order, cut at the same step, with the same actions.
+            assert_eq!(rt["actions"], ort["actions"], "{what}");
+            let steps: usize = rt["actions"].as_array().unwrap().iter().map(|e| e.as_array().unwrap().len()).sum();
+            assert_eq!(steps, 65, "{what}: warm-up and measured steps");
+            assert!(num(ort, "episodes_compared") >= 3.0, "{what}");
+            assert_eq!(ort["episodes_differ"].as_array().map(Vec::len), Some(0), "{what}");
+        }
+    }
+}
+
+#[test]
+fn onnxruntime_takes_tracts_actions_on_every_fixture() {
+    let Some(lib) = library() else { return };
     let ort = Engine::Ort(Ort::load(&lib, 1).unwrap());
     let sail = Sail::load(&sail_dir(None)).unwrap();
     let mut names: Vec<String> = std::fs::read_dir(root().join("fixtures")).unwrap().flatten().filter(|e| e.path().is_dir()).map(|e| e.file_name().to_string_lossy().to_string()).collect();

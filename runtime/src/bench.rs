@@ -10,9 +10,9 @@
 //! frames, preprocessing, backbone or head: decoder calls, atlas look-ups, beam bookkeeping),
 //! total.
 //!
-//! `--ort` (feature `ort`) runs the same loop, navigator, beam and episodes a second time with
-//! the graphs on onnxruntime's C API (`native.rs`), and puts the two side by side with the
-//! episodes whose actions differ.
+//! `--ort` (feature `ort`) runs the same loop, navigator, beam and episodes on a second navigator
+//! with the graphs on onnxruntime's C API (`native.rs`), the two engines taking turns episode by
+//! episode, and puts the two side by side with the episodes whose actions differ.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -178,12 +178,16 @@ pub struct BenchReport {
     pub backbone_runs_per_step: f64,
     pub backbone_reused_per_step: f64,
     pub view_reuse: bool,
+    /// Seconds from the bench's start (both engines' models loaded) to the end of the first and the last measured
+    /// step: with `--ort` the two engines' spans overlap, as they take turns.
+    pub measured_from_s: f64,
+    pub measured_to_s: f64,
     pub allocations: Allocations,
     pub peak_rss_mib: f64,
     pub machine: Machine,
     /// The committed action sequence of every episode run (names), to compare engines.
     pub actions: Vec<Vec<&'static str>>,
-    /// The same run on onnxruntime (`--ort`), after this one, in the same process.
+    /// The same run on onnxruntime (`--ort`), taking turns with this one episode by episode, in the same process.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub native: Option<Box<Peer>>,
 }
@@ -293,9 +297,42 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     let episodes = split_episodes(sail, heldout, Split::Test)?;
     let frames = manifest.image.as_ref().filter(|_| manifest.kind == Kind::Vg).map(|img| MapFrames::rendered(map, img.width).read()).transpose()?;
     let setup = Setup { dir, manifest, beam, heldout, map, episodes, frames };
-    let mut report = measure(&setup, &Engine::Tract, opts)?;
-    if let Some(engine) = native {
-        let peer = measure(&setup, &engine, opts)?;
+    if setup.episodes.is_empty() {
+        bail!("the {heldout} test half has no episodes to run");
+    }
+    let start = Instant::now();
+    let mut meters = vec![Meter::new(&setup, &Engine::Tract, opts, start)?];
+    if let Some(engine) = &native {
+        meters.push(Meter::new(&setup, engine, opts, start)?);
+    }
+    // The engines take turns, an episode (backbone-only: a call) each, so both are timed in the same minutes: on a
+    // shared VM the machine drifts more between two runs in a row than the engines differ (the eleventh session saw
+    // onnxruntime's own step spread 1.68-2.66 ms between rounds run one after the other).
+    if opts.backbone_only {
+        let frames = setup.frames.as_ref().context("a language-only model has no frames")?;
+        // Distinct poses in a cycle: every call sees new frames.
+        let poses: Vec<Pose> = map.nodes.iter().flat_map(|n| Heading::ALL.map(|h| Pose::new(n.x, n.y, h))).collect();
+        for &pose in poses.iter().cycle() {
+            if meters.iter().all(|m| m.finished(opts)) {
+                break;
+            }
+            for m in meters.iter_mut().filter(|m| !m.finished(opts)) {
+                m.backbone_call(frames, pose, opts)?;
+            }
+        }
+    } else {
+        for ep in setup.episodes.iter().cycle() {
+            if meters.iter().all(|m| m.finished(opts)) {
+                break;
+            }
+            for m in meters.iter_mut().filter(|m| !m.finished(opts)) {
+                m.episode(&setup, ep, opts)?;
+            }
+        }
+    }
+    let mut reports = meters.into_iter().map(|m| m.report(&setup, opts));
+    let mut report = reports.next().expect("the runtime's meter is the first");
+    if let Some(peer) = reports.next() {
         // Episodes run in the same order on both; only the last of each run may be cut short.
         let complete = report.actions.len().min(peer.actions.len()).saturating_sub(1);
         let differ = (0..complete).filter(|&i| report.actions[i] != peer.actions[i]).collect();
@@ -304,8 +341,6 @@ pub fn bench_latency(sail: &Sail, opts: &BenchOptions) -> Result<BenchReport> {
     Ok(report)
 }
 
-/// The robot's step loop (or the backbone alone) on one engine: the model loaded on it, then
-/// `opts.warmup + opts.steps` steps over the test half's episodes in file order.
 /// One step of `run_steps`, as the caller sees it after the step.
 pub struct StepDone {
     pub action: crate::world::Action,
@@ -336,159 +371,235 @@ pub fn run_steps(
         bail!("no episodes to run");
     }
     let mut live = vec![0u8; frames.map_or(0, |f| 4 * f.size * f.size * 3)];
-    let world = World::Known(map);
     for ep in episodes.iter().cycle() {
-        if !idle.is_zero() {
-            std::thread::sleep(idle);
-        }
-        nav.begin(&ep.text, ep.start).with_context(|| format!("episode {} ({})", ep.id, ep.map))?;
-        let mut first = true;
-        while !nav.stopped() {
-            let pose = nav.pose();
-            let a0 = crate::probe::allocs();
-            let t0 = Instant::now();
-            let (action, t_recv) = match frames {
-                Some(f) => {
-                    f.pose_into(pose, &mut live)?;
-                    let t_recv = t0.elapsed();
-                    let mut robot = LiveWithAtlas { pose, frames: &live, atlas: atlas.as_deref_mut() };
-                    (nav.step(world, &mut robot)?, t_recv)
-                }
-                None => (nav.step(world, &mut Blind)?, Duration::ZERO),
-            };
-            let wall = t0.elapsed();
-            let a1 = crate::probe::allocs();
-            if !each(nav, &StepDone { action, t_recv, wall, allocs: (a1.0 - a0.0, a1.1 - a0.1), first })? {
-                return Ok(());
-            }
-            first = false;
+        if !run_episode(nav, ep, frames, atlas.as_deref_mut(), map, idle, &mut live, &mut each)? {
+            return Ok(());
         }
     }
     unreachable!("a cycle over episodes that are not empty never ends")
 }
 
-fn measure(setup: &Setup, engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
-    let (dir, beam, heldout, map) = (setup.dir.as_path(), setup.beam, setup.heldout, setup.map);
-    let mut nav = Navigator::new(Model::load_on(dir, setup.manifest.clone(), beam, engine)?)?;
-    nav.set_view_reuse(opts.view_reuse && !opts.backbone_only);
-    let img = nav.model.image().cloned();
-    let (arch, weights) = model_info(&nav.model);
-    let bytes = setup.frames.as_ref().map_or(0, |f| 4 * f.size * f.size * 3);
-    let mut live = vec![0u8; bytes];
-    let total_steps = opts.warmup + opts.steps;
-
-    let mut samples: [Vec<Duration>; 7] = Default::default();
-    for s in samples.iter_mut() {
-        s.reserve(total_steps);
+/// One episode of `run_steps`, begun and stepped until it stops (true) or `each` says to stop (false). `live`: the
+/// four views' buffer (4 · size² · 3 bytes; empty without frames).
+#[allow(clippy::too_many_arguments)]
+pub fn run_episode(
+    nav: &mut Navigator,
+    ep: &crate::world::Episode,
+    frames: Option<&MapFrameSet>,
+    mut atlas: Option<&mut Atlas>,
+    map: &crate::sail::Map,
+    idle: Duration,
+    live: &mut [u8],
+    each: &mut impl FnMut(&Navigator, &StepDone) -> Result<bool>,
+) -> Result<bool> {
+    if !idle.is_zero() {
+        std::thread::sleep(idle);
     }
-    let mut allocs: Vec<(u64, u64, u64)> = Vec::with_capacity(total_steps);
-    let (mut rounds, mut runs, mut reused, mut head_rows, mut decoder_rows) = (0usize, 0usize, 0usize, 0usize, 0usize);
-    let mut actions: Vec<Vec<&'static str>> = Vec::new();
-    let mut measured_wall = Duration::ZERO;
-    let counted = crate::probe::allocs() != (0, 0);
-
-    if opts.backbone_only {
-        let frames = setup.frames.as_ref().context("a language-only model has no frames")?;
-        let f4 = 4 * nav.model.feature_width();
-        let mut out = vec![0.0f32; f4];
-        // Distinct poses in a cycle: every call sees new frames.
-        let poses: Vec<Pose> = map.nodes.iter().flat_map(|n| Heading::ALL.map(|h| Pose::new(n.x, n.y, h))).collect();
-        for i in 0..total_steps {
-            let t0 = Instant::now();
-            frames.pose_into(poses[i % poses.len()], &mut live)?;
-            let t_recv = t0.elapsed();
-            let a0 = crate::probe::allocs();
-            let call = nav.model.backbone_features(&live, &mut out)?;
-            let a1 = crate::probe::allocs();
-            let total = t0.elapsed();
-            if i >= opts.warmup {
-                measured_wall += total;
-                for (s, d) in samples.iter_mut().zip([t_recv, call.preprocess, call.backbone, Duration::ZERO, Duration::ZERO, Duration::ZERO, total]) {
-                    s.push(d);
-                }
-                allocs.push((a1.0 - a0.0, a1.1 - a0.1, call.tract_allocs.0));
-                runs += 1;
+    let world = World::Known(map);
+    nav.begin(&ep.text, ep.start).with_context(|| format!("episode {} ({})", ep.id, ep.map))?;
+    let mut first = true;
+    while !nav.stopped() {
+        let pose = nav.pose();
+        let a0 = crate::probe::allocs();
+        let t0 = Instant::now();
+        let (action, t_recv) = match frames {
+            Some(f) => {
+                f.pose_into(pose, live)?;
+                let t_recv = t0.elapsed();
+                let mut robot = LiveWithAtlas { pose, frames: live, atlas: atlas.as_deref_mut() };
+                (nav.step(world, &mut robot)?, t_recv)
             }
+            None => (nav.step(world, &mut Blind)?, Duration::ZERO),
+        };
+        let wall = t0.elapsed();
+        let a1 = crate::probe::allocs();
+        if !each(nav, &StepDone { action, t_recv, wall, allocs: (a1.0 - a0.0, a1.1 - a0.1), first })? {
+            return Ok(false);
         }
-    } else {
+        first = false;
+    }
+    Ok(true)
+}
+
+/// One engine's side of a bench run: its navigator (and atlas) and what its steps have measured so far.
+struct Meter {
+    engine: String,
+    nav: Navigator,
+    atlas: Option<Atlas>,
+    live: Vec<u8>,
+    /// The backbone's features (backbone-only).
+    features: Vec<f32>,
+    /// Steps (backbone-only: calls) run, warm-up included.
+    done: usize,
+    /// Per measured step, in `STAGES` order.
+    samples: [Vec<Duration>; 7],
+    /// Per measured step: allocations, bytes, of which inside tract.
+    allocs: Vec<(u64, u64, u64)>,
+    counts: Counts,
+    actions: Vec<Vec<&'static str>>,
+    measured_wall: Duration,
+    /// The bench's start (the same for both engines), and the first and last measured step's end since then.
+    start: Instant,
+    window: Option<(Duration, Duration)>,
+}
+
+/// Sums over the measured steps.
+#[derive(Default)]
+struct Counts {
+    rounds: usize,
+    backbone_runs: usize,
+    reused: usize,
+    head_rows: usize,
+    decoder_rows: usize,
+}
+
+/// A measured span `window` extended to `at`.
+fn seen(window: Option<(Duration, Duration)>, at: Duration) -> (Duration, Duration) {
+    (window.map_or(at, |w| w.0), at)
+}
+
+impl Meter {
+    /// The model loaded on `engine`, and its atlas when the beam imagines poses.
+    fn new(setup: &Setup, engine: &Engine, opts: &BenchOptions, start: Instant) -> Result<Meter> {
+        let mut nav = Navigator::new(Model::load_on(&setup.dir, setup.manifest.clone(), setup.beam, engine)?)?;
+        nav.set_view_reuse(opts.view_reuse && !opts.backbone_only);
         // Each engine imagines other poses through its own backbone, as it would on the robot.
-        let mut atlas = if beam > 1 && setup.frames.is_some() { Some(Atlas::build(&mut nav.model, map)?) } else { None };
-        let mut done = 0usize;
-        run_steps(&mut nav, &setup.episodes, setup.frames.as_ref(), atlas.as_mut(), map, opts.idle, |nav, step| {
+        let atlas = if !opts.backbone_only && setup.beam > 1 && setup.frames.is_some() { Some(Atlas::build(&mut nav.model, setup.map)?) } else { None };
+        let total = opts.warmup + opts.steps;
+        let features = if opts.backbone_only { vec![0.0f32; 4 * nav.model.feature_width()] } else { Vec::new() };
+        Ok(Meter {
+            engine: engine.name(),
+            nav,
+            atlas,
+            live: vec![0u8; setup.frames.as_ref().map_or(0, |f| 4 * f.size * f.size * 3)],
+            features,
+            done: 0,
+            samples: std::array::from_fn(|_| Vec::with_capacity(total)),
+            allocs: Vec::with_capacity(total),
+            counts: Counts::default(),
+            actions: Vec::new(),
+            measured_wall: Duration::ZERO,
+            start,
+            window: None,
+        })
+    }
+
+    fn finished(&self, opts: &BenchOptions) -> bool {
+        self.done >= opts.warmup + opts.steps
+    }
+
+    /// One backbone call on the four views at `pose` (backbone-only).
+    fn backbone_call(&mut self, frames: &MapFrameSet, pose: Pose, opts: &BenchOptions) -> Result<()> {
+        let t0 = Instant::now();
+        frames.pose_into(pose, &mut self.live)?;
+        let t_recv = t0.elapsed();
+        let a0 = crate::probe::allocs();
+        let call = self.nav.model.backbone_features(&self.live, &mut self.features)?;
+        let a1 = crate::probe::allocs();
+        let total = t0.elapsed();
+        if self.done >= opts.warmup {
+            self.measured_wall += total;
+            for (s, d) in self.samples.iter_mut().zip([t_recv, call.preprocess, call.backbone, Duration::ZERO, Duration::ZERO, Duration::ZERO, total]) {
+                s.push(d);
+            }
+            self.allocs.push((a1.0 - a0.0, a1.1 - a0.1, call.tract_allocs.0));
+            self.counts.backbone_runs += 1;
+            self.window = Some(seen(self.window, self.start.elapsed()));
+        }
+        self.done += 1;
+        Ok(())
+    }
+
+    /// One episode of the robot's loop, or as much of it as the step budget leaves.
+    fn episode(&mut self, setup: &Setup, ep: &crate::world::Episode, opts: &BenchOptions) -> Result<()> {
+        let total = opts.warmup + opts.steps;
+        let Meter { nav, atlas, live, done, samples, allocs, counts, actions, measured_wall, start, window, .. } = self;
+        run_episode(nav, ep, setup.frames.as_ref(), atlas.as_mut(), setup.map, opts.idle, live, &mut |nav, step| {
             if step.first {
                 actions.push(Vec::with_capacity(32));
             }
             actions.last_mut().expect("pushed at the episode's first step").push(step.action.name());
-            if done >= opts.warmup {
+            if *done >= opts.warmup {
                 let st = nav.stats();
                 let rest = st.total.saturating_sub(st.preprocess + st.backbone + st.head);
                 for (s, d) in samples.iter_mut().zip([step.t_recv, st.preprocess, st.backbone, st.head, st.decoder, rest, step.t_recv + st.total]) {
                     s.push(d);
                 }
-                measured_wall += step.wall;
+                *measured_wall += step.wall;
                 allocs.push((step.allocs.0, step.allocs.1, st.tract_allocs.0));
-                rounds += nav.beam.rounds();
-                head_rows += st.head_rows as usize;
-                decoder_rows += st.decoder_rows as usize;
-                runs += st.backbone_runs as usize;
-                reused += st.backbone_reused as usize;
+                counts.rounds += nav.beam.rounds();
+                counts.head_rows += st.head_rows as usize;
+                counts.decoder_rows += st.decoder_rows as usize;
+                counts.backbone_runs += st.backbone_runs as usize;
+                counts.reused += st.backbone_reused as usize;
+                *window = Some(seen(*window, start.elapsed()));
             }
-            done += 1;
-            Ok(done < total_steps)
+            *done += 1;
+            Ok(*done < total)
         })?;
+        Ok(())
     }
 
-    let n = opts.steps as f64;
-    let [frame_receive, preprocess, backbone, head, decoder, decoder_beam, total] = samples.map(|s| Stage::of(&s));
-    let allocations = Allocations {
-        counted,
-        per_step_mean: allocs.iter().map(|a| a.0).sum::<u64>() as f64 / n,
-        per_step_min: allocs.iter().map(|a| a.0).min().unwrap_or(0),
-        per_step_max: allocs.iter().map(|a| a.0).max().unwrap_or(0),
-        bytes_per_step_mean: allocs.iter().map(|a| a.1).sum::<u64>() as f64 / n,
-        tract_per_step_mean: allocs.iter().map(|a| a.2).sum::<u64>() as f64 / n,
-        own_per_step_max: allocs.iter().map(|a| a.0 - a.2.min(a.0)).max().unwrap_or(0),
-    };
-    Ok(BenchReport {
-        schema: SCHEMA,
-        engine: engine.name(),
-        threads: opts.threads,
-        model: nav.model.manifest.name.clone(),
-        model_dir: dir.display().to_string(),
-        backbone: arch,
-        backbone_weights: weights,
-        image: img.as_ref().map_or([0, 0], |i| [i.height, i.width]),
-        mode: if opts.backbone_only { "backbone-only" } else { "step" }.to_string(),
-        observation: if opts.backbone_only {
-            "4 live frames per call".to_string()
-        } else if setup.frames.is_none() {
-            format!("no frames (language only), receding-horizon beam {beam} over the known map")
-        } else if beam > 1 {
-            format!("live frames at the robot's pose, atlas elsewhere (receding-horizon beam {beam})")
-        } else {
-            "live frames (greedy)".to_string()
-        },
-        beam,
-        heldout: heldout.to_string(),
-        split: "test".to_string(),
-        episodes: actions.len(),
-        warmup_steps: opts.warmup,
-        idle_ms_before_instruction: opts.idle.as_secs_f64() * 1e3,
-        steps: opts.steps,
-        stages: Stages { frame_receive, preprocess, backbone, head, decoder, decoder_beam, total },
-        steps_per_s: n / measured_wall.as_secs_f64().max(1e-9),
-        rounds_per_step: rounds as f64 / n,
-        head_rows_per_step: head_rows as f64 / n,
-        decoder_rows_per_step: decoder_rows as f64 / n,
-        backbone_runs_per_step: runs as f64 / n,
-        backbone_reused_per_step: reused as f64 / n,
-        view_reuse: opts.view_reuse && !opts.backbone_only,
-        allocations,
-        peak_rss_mib: peak_rss_mib(),
-        machine: machine(),
-        actions,
-        native: None,
-    })
+    fn report(self, setup: &Setup, opts: &BenchOptions) -> BenchReport {
+        let (dir, beam, heldout) = (setup.dir.as_path(), setup.beam, setup.heldout);
+        let Meter { engine, nav, samples, allocs, counts, actions, measured_wall, window, .. } = self;
+        let img = nav.model.image().cloned();
+        let (arch, weights) = model_info(&nav.model);
+        let counted = crate::probe::allocs() != (0, 0);
+        let n = opts.steps as f64;
+        let [frame_receive, preprocess, backbone, head, decoder, decoder_beam, total] = samples.map(|s| Stage::of(&s));
+        let allocations = Allocations {
+            counted,
+            per_step_mean: allocs.iter().map(|a| a.0).sum::<u64>() as f64 / n,
+            per_step_min: allocs.iter().map(|a| a.0).min().unwrap_or(0),
+            per_step_max: allocs.iter().map(|a| a.0).max().unwrap_or(0),
+            bytes_per_step_mean: allocs.iter().map(|a| a.1).sum::<u64>() as f64 / n,
+            tract_per_step_mean: allocs.iter().map(|a| a.2).sum::<u64>() as f64 / n,
+            own_per_step_max: allocs.iter().map(|a| a.0 - a.2.min(a.0)).max().unwrap_or(0),
+        };
+        BenchReport {
+            schema: SCHEMA,
+            engine,
+            threads: opts.threads,
+            model: nav.model.manifest.name.clone(),
+            model_dir: dir.display().to_string(),
+            backbone: arch,
+            backbone_weights: weights,
+            image: img.as_ref().map_or([0, 0], |i| [i.height, i.width]),
+            mode: if opts.backbone_only { "backbone-only" } else { "step" }.to_string(),
+            observation: if opts.backbone_only {
+                "4 live frames per call".to_string()
+            } else if setup.frames.is_none() {
+                format!("no frames (language only), receding-horizon beam {beam} over the known map")
+            } else if beam > 1 {
+                format!("live frames at the robot's pose, atlas elsewhere (receding-horizon beam {beam})")
+            } else {
+                "live frames (greedy)".to_string()
+            },
+            beam,
+            heldout: heldout.to_string(),
+            split: "test".to_string(),
+            episodes: actions.len(),
+            warmup_steps: opts.warmup,
+            idle_ms_before_instruction: opts.idle.as_secs_f64() * 1e3,
+            steps: opts.steps,
+            stages: Stages { frame_receive, preprocess, backbone, head, decoder, decoder_beam, total },
+            steps_per_s: n / measured_wall.as_secs_f64().max(1e-9),
+            rounds_per_step: counts.rounds as f64 / n,
+            head_rows_per_step: counts.head_rows as f64 / n,
+            decoder_rows_per_step: counts.decoder_rows as f64 / n,
+            backbone_runs_per_step: counts.backbone_runs as f64 / n,
+            backbone_reused_per_step: counts.reused as f64 / n,
+            view_reuse: opts.view_reuse && !opts.backbone_only,
+            measured_from_s: window.map_or(0.0, |w| w.0.as_secs_f64()),
+            measured_to_s: window.map_or(0.0, |w| w.1.as_secs_f64()),
+            allocations,
+            peak_rss_mib: peak_rss_mib(),
+            machine: machine(),
+            actions,
+            native: None,
+        }
+    }
 }
 
 impl std::fmt::Display for BenchReport {
@@ -527,7 +638,8 @@ impl std::fmt::Display for BenchReport {
         } else {
             writeln!(f, "heap allocations: not counted (no counting allocator installed)")?;
         }
-        writeln!(f, "peak RSS {:.1} MiB; {} ({} cores)", r.peak_rss_mib, r.machine.cpu, r.machine.cores)?;
+        let both = if r.native.is_some() { " (the process's, both engines loaded)" } else { "" };
+        writeln!(f, "peak RSS {:.1} MiB{both}; {} ({} cores)", r.peak_rss_mib, r.machine.cpu, r.machine.cores)?;
         if let Some(p) = &r.native {
             side_by_side(f, r, p)?;
         }
@@ -539,7 +651,7 @@ impl std::fmt::Display for BenchReport {
 /// `export.bench --compare`).
 fn side_by_side(f: &mut std::fmt::Formatter<'_>, rt: &BenchReport, peer: &Peer) -> std::fmt::Result {
     let ort = &peer.report;
-    writeln!(f, "native peer, same process, run after the runtime: {}", ort.engine)?;
+    writeln!(f, "native peer, same process, the engines taking turns episode by episode: {}", ort.engine)?;
     writeln!(f, "{:<14} {:>20} {:>20} {:>11}", "stage", "tract p50/p99 ms", "ort p50/p99 ms", "tract/ort")?;
     let (a, b) = (&rt.stages, &ort.stages);
     let pairs = [
