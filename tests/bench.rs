@@ -237,6 +237,28 @@ fn the_recurrent_graphs_keep_one_matrix_product_per_lstm_input_not_one_per_gate_
 }
 
 #[test]
+fn the_decoder_packs_the_encoder_states_and_reads_the_mask_once_per_instruction_not_per_call() {
+    for model in ["models/vg-jelly", "models/lo-jelly"] {
+        let v = profile_json(model, 2);
+        for g in v["graphs"].as_array().unwrap() {
+            let once: Vec<&str> = g["once_per_instruction"].as_array().unwrap().iter().map(|n| n["name"].as_str().unwrap()).collect();
+            if g["graph"] != "decoder" {
+                assert!(once.is_empty(), "{model} {}: {once:?}", g["graph"]);
+                continue;
+            }
+            // the attention's two products read the states packed once; the mask's sum and its scores offset too
+            assert_eq!(once.iter().filter(|n| n.contains(".pack_")).count(), 2, "{model}: {once:?}");
+            assert!(once.iter().any(|n| n.contains("ReduceSum")), "{model}: {once:?}");
+            // in the per-call plan the prelude's values arrive as inputs (sources named after the nodes that made them)
+            let per_run: Vec<(&str, &str)> = g["nodes"].as_array().unwrap().iter().map(|n| (n["name"].as_str().unwrap(), n["op"].as_str().unwrap())).collect();
+            let computed_twice: Vec<_> = per_run.iter().filter(|(name, op)| once.contains(name) && *op != "Source").collect();
+            assert!(computed_twice.is_empty(), "{model}: computed per call as well: {computed_twice:?}");
+            assert!(!per_run.iter().any(|(name, _)| *name == "states" || *name == "mask"), "{model}: the per-call plan still takes the states or the mask: {per_run:?}");
+        }
+    }
+}
+
+#[test]
 fn the_small_rungs_run_the_kernels_that_tile_their_rows_exactly() {
     // tract's AMD cost model would pick 16x5 for 2 and 4 rows and 8x8 for 8 (runtime/src/kernels.rs).
     #[cfg(target_arch = "x86_64")]

@@ -887,6 +887,8 @@ pub struct GraphProfile {
     /// Sum of the nodes' mean times, seconds per run.
     pub seconds: f64,
     pub nodes: Vec<crate::plan::NodeTime>,
+    /// The nodes that run once per instruction instead (the decoder's work on the encoder states and mask alone).
+    pub once_per_instruction: Vec<crate::plan::NodeTime>,
 }
 
 impl GraphProfile {
@@ -944,9 +946,10 @@ pub fn profile(dir: &Path, graph: Option<&str>, rows: usize, tokens: Option<usiz
             continue;
         };
         g.profile(runs / 10)?;
-        let nodes = g.profile(runs)?;
+        let (once_per_instruction, nodes): (Vec<_>, Vec<_>) = g.profile(runs)?.into_iter().partition(|n| n.once_per_instruction);
         let tokens = (*name == "decoder").then_some(plan_tokens);
-        graphs.push(GraphProfile { graph: name.to_string(), rows: plan_rows, tokens, seconds: nodes.iter().map(|n| n.seconds).sum(), nodes });
+        let seconds = nodes.iter().map(|n| n.seconds).sum();
+        graphs.push(GraphProfile { graph: name.to_string(), rows: plan_rows, tokens, seconds, nodes, once_per_instruction });
     }
     Ok(ProfileReport { model: dir.display().to_string(), runs, graphs })
 }
@@ -964,6 +967,11 @@ impl std::fmt::Display for ProfileReport {
             slow.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
             for n in slow.iter().take(5) {
                 writeln!(f, "    #{:<3} {:<24} {:8.1} us  {}", n.id, n.op, n.seconds * 1e6, n.name)?;
+            }
+            if !g.once_per_instruction.is_empty() {
+                let once = &g.once_per_instruction;
+                let names: Vec<&str> = once.iter().map(|n| n.name.as_str()).collect();
+                writeln!(f, "  once per instruction instead: {:.1} us over {} nodes ({})", once.iter().map(|n| n.seconds).sum::<f64>() * 1e6, once.len(), names.join(", "))?;
             }
         }
         Ok(())

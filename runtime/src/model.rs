@@ -308,7 +308,12 @@ impl Graph {
             }
         }
         let plan: Box<dyn Plan> = match engine {
-            Engine::Tract => Box::new(TractPlan::new(typed, &file, plan_ins.as_deref().unwrap_or(&ins))?),
+            Engine::Tract => {
+                // The decoder's encoder states and mask are written once per instruction (Navigator::begin).
+                let per_instruction: Vec<usize> =
+                    if name == "decoder" { ins.iter().enumerate().filter(|(_, io)| PER_INSTRUCTION.contains(&io.name.as_str())).map(|(ix, _)| ix).collect() } else { Vec::new() };
+                Box::new(TractPlan::new(typed, &file, plan_ins.as_deref().unwrap_or(&ins), &per_instruction)?)
+            }
             // The graph was checked above; onnxruntime plans it from the file on its own.
             #[cfg(feature = "ort")]
             Engine::Ort(o) => Box::new(o.plan(&file, &ins, &outs, batch)?),
@@ -346,6 +351,11 @@ impl Graph {
         self.plan.run()
     }
 
+    /// The per-instruction inputs (`PER_INSTRUCTION`) are written: do now the work that depends on them alone.
+    pub fn prepare(&mut self) -> Result<()> {
+        self.plan.prepare()
+    }
+
     /// Each node's mean time over `runs` runs on the current inputs (tract only).
     pub fn profile(&mut self, runs: usize) -> Result<Vec<crate::plan::NodeTime>> {
         self.plan.profile(runs)
@@ -361,6 +371,9 @@ impl Graph {
 /// softmax run over the axis; a masked token's attention is exactly 0), so one ONNX file plans at any
 /// length and gives the same numbers for the instruction's own tokens.
 pub const TOKEN_AXES: [&str; 3] = ["states", "mask", "attention"];
+
+/// The decoder's inputs that hold for a whole instruction: the encoder's states and the tokens' mask.
+pub const PER_INSTRUCTION: [&str; 2] = ["states", "mask"];
 
 /// Token lengths the decoder is also planned for, below max_tokens: 93-95 % of SAIL's instructions
 /// have at most 16 tokens, and the attention's products and the packing of the states scale with it.

@@ -468,6 +468,8 @@ impl Navigator {
             let mask = dec.input_f32(self.core.ix.mask)?;
             mask.fill(0.0);
             mask[..n].fill(1.0);
+            // once per instruction, so that the step loop's decoder calls allocate alike
+            dec.prepare()?;
         }
         self.core.token_rung = tr;
         self.core.t_plan = tp;

@@ -18,6 +18,11 @@ pub trait Plan: Send {
     /// Runs the graph on the current inputs. Outputs stay readable until an input is written.
     fn run(&mut self) -> Result<()>;
     fn output_f32(&self, ix: usize) -> Result<&[f32]>;
+    /// The inputs that change once per instruction have been written: compute now what depends on them alone, so the
+    /// runs that follow do not (tract's `Prelude`; a no-op where the engine has none).
+    fn prepare(&mut self) -> Result<()> {
+        Ok(())
+    }
     /// Runs the graph `runs` times on the current inputs, timing each node (`runtime profile`).
     fn profile(&mut self, _runs: usize) -> Result<Vec<NodeTime>> {
         anyhow::bail!("per-node profiles are tract's: this engine has none")
@@ -33,6 +38,37 @@ pub struct NodeTime {
     /// tract's description of the node (for a matrix product: its m, k, n and the kernel it runs).
     pub info: Vec<String>,
     pub seconds: f64,
+    /// The node runs once per instruction (a prelude's, see `TractPlan`), not in every run.
+    pub once_per_instruction: bool,
+}
+
+/// Each node's summed time over a profile's runs, by node id.
+#[derive(Default)]
+struct Timings(Vec<Option<(String, String, Vec<String>, f64)>>);
+
+impl Timings {
+    fn eval(
+        &mut self,
+        session: &tract_onnx::tract_core::plan::EvalContext,
+        op_state: Option<&mut (dyn tract_onnx::tract_core::ops::OpState + 'static)>,
+        node: &TypedNode,
+        inputs: TVec<TValue>,
+    ) -> TractResult<TVec<TValue>> {
+        let t = std::time::Instant::now();
+        let out = tract_onnx::tract_core::plan::eval(session, op_state, node, inputs);
+        if self.0.len() <= node.id {
+            self.0.resize(node.id + 1, None);
+        }
+        let e = self.0[node.id].get_or_insert_with(|| (node.name.clone(), node.op.name().to_string(), node.op.info().unwrap_or_default(), 0.0));
+        e.3 += t.elapsed().as_secs_f64();
+        out
+    }
+
+    fn nodes(self, runs: usize, once_per_instruction: bool) -> impl Iterator<Item = NodeTime> {
+        self.0.into_iter().enumerate().filter_map(move |(id, n)| {
+            n.map(|(name, op, info, s)| NodeTime { id, name, op, info, seconds: s / runs.max(1) as f64, once_per_instruction })
+        })
+    }
 }
 
 /// A graph input or output as the manifest declares it, with B resolved to the plan's rows.
@@ -49,11 +85,116 @@ pub struct TractPlan {
     file: PathBuf,
     state: TypedSimpleState,
     inputs: Vec<Arc<Tensor>>,
+    /// The inputs the plan reads, by index, in its input order (all of them, unless a prelude reads some alone).
+    feeds: Vec<usize>,
     ran: bool,
+    prelude: Option<Prelude>,
+}
+
+/// The nodes of a graph that read only inputs written once per instruction (and constants), planned apart: in the
+/// decoder, packing the encoder states for the attention's two products and the mask's arithmetic, 11-12 µs of a
+/// 72 µs call at two rows (`runtime profile --graph decoder --rows 2 --tokens 16`), which every call of the
+/// instruction would otherwise repeat. Its values are the rest's last inputs, after the graph's own.
+struct Prelude {
+    state: TypedSimpleState,
+    /// The graph's inputs it reads, by index.
+    reads: Vec<usize>,
+    values: Vec<Arc<Tensor>>,
+    /// An input it reads was written since it last ran.
+    stale: bool,
+    /// Times it ran.
+    runs: u64,
+}
+
+impl Prelude {
+    /// Its inputs: copies (a few KiB), as a packed value may keep its input and the graph's own inputs must stay
+    /// writable.
+    fn inputs(&self, graph_inputs: &[Arc<Tensor>]) -> TVec<TValue> {
+        self.reads.iter().map(|&ix| TValue::from_const(Arc::new(graph_inputs[ix].as_ref().clone()))).collect()
+    }
+
+    fn run(&mut self, inputs: &[Arc<Tensor>]) -> Result<()> {
+        // The last instruction's values go first: the new ones take their place in the heap.
+        self.values.clear();
+        let ins = self.inputs(inputs);
+        self.values.extend(self.state.run(ins)?.into_iter().map(|v| v.into_arc_tensor()));
+        self.stale = false;
+        self.runs += 1;
+        Ok(())
+    }
+}
+
+/// Splits `model` at the values that depend only on the inputs `fixed` (by index) and constants: the prelude
+/// computing them, and the rest, whose inputs are the graph's inputs it still reads (their indices returned) and
+/// then those values. None when no node but those inputs depends on them alone.
+fn split(model: &TypedModel, fixed: &[usize]) -> Result<Option<(TypedModel, TypedModel, Vec<usize>)>> {
+    #[derive(Clone, Copy, PartialEq, PartialOrd)]
+    enum Dep {
+        Constant,
+        Fixed,
+        Varying,
+    }
+    let inputs = model.input_outlets()?.to_vec();
+    let mut dep = vec![Dep::Constant; model.nodes().len()];
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        dep[id] = match inputs.iter().position(|o| o.node == id) {
+            Some(ix) if fixed.contains(&ix) => Dep::Fixed,
+            Some(_) => Dep::Varying,
+            None => node.inputs.iter().map(|o| dep[o.node]).fold(Dep::Constant, |a, b| if b > a { b } else { a }),
+        };
+    }
+    let is_input = |id: usize| inputs.iter().any(|o| o.node == id);
+    let outputs = model.output_outlets()?;
+    let mut cut: Vec<OutletId> = Vec::new();
+    for node in model.nodes().iter().filter(|n| dep[n.id] == Dep::Fixed && !is_input(n.id)) {
+        for (slot, out) in node.outputs.iter().enumerate() {
+            let outlet = OutletId::new(node.id, slot);
+            if out.successors.iter().any(|s| dep[s.node] == Dep::Varying) || outputs.contains(&outlet) {
+                // compact() makes a cut node a source of its first output: only single-output nodes can be cut
+                if node.outputs.len() != 1 || outputs.contains(&outlet) {
+                    return Ok(None);
+                }
+                cut.push(outlet);
+            }
+        }
+    }
+    if cut.is_empty() {
+        return Ok(None);
+    }
+    let mut prelude = model.clone();
+    prelude.set_input_outlets(&fixed.iter().map(|&ix| inputs[ix]).collect::<Vec<_>>())?;
+    prelude.select_output_outlets(&cut)?;
+    let mut rest = model.clone();
+    // A cut node becomes a source: its edges from the prelude go, and compact() drops what only the prelude needs.
+    for outlet in &cut {
+        let from = rest.node(outlet.node).inputs.clone();
+        for (slot, prev) in from.into_iter().enumerate() {
+            let inlet = InletId::new(outlet.node, slot);
+            rest.node_mut(prev.node).outputs[prev.slot].successors.retain(|s| *s != inlet);
+        }
+    }
+    rest.set_input_outlets(&inputs.iter().chain(cut.iter()).copied().collect::<Vec<_>>())?;
+    let mut rest = rest.into_compact()?;
+    // An input only the prelude reads is no input of the rest: tract would hold its value (nothing it runs frees it).
+    let now = rest.input_outlets()?.to_vec();
+    let rest_outputs = rest.output_outlets()?.to_vec();
+    let reads: Vec<usize> = (0..inputs.len()).filter(|&ix| !rest.outlet_successors(now[ix]).is_empty() || rest_outputs.contains(&now[ix])).collect();
+    rest.set_input_outlets(&reads.iter().map(|&ix| now[ix]).chain(now[inputs.len()..].iter().copied()).collect::<Vec<_>>())?;
+    Ok(Some((prelude.into_compact()?, rest.into_compact()?, reads)))
 }
 
 impl TractPlan {
-    pub fn new(typed: TypedModel, file: &Path, ins: &[Io]) -> Result<TractPlan> {
+    /// `per_instruction`: the inputs (by index) that change once per instruction, whose work is done once
+    /// (`Prelude`) when `prepare` is called after they are written.
+    pub fn new(typed: TypedModel, file: &Path, ins: &[Io], per_instruction: &[usize]) -> Result<TractPlan> {
+        let (typed, prelude, feeds) = match split(&typed, per_instruction).with_context(|| format!("{}: splitting off the per-instruction work", file.display()))? {
+            Some((prelude, rest, feeds)) => {
+                let state = TypedSimpleState::new(&prelude.into_runnable()?)?;
+                (rest, Some(Prelude { state, reads: per_instruction.to_vec(), values: Vec::new(), stale: true, runs: 0 }), feeds)
+            }
+            None => (typed, None, (0..ins.len()).collect()),
+        };
         let plan = typed.into_runnable()?;
         let state = TypedSimpleState::new(&plan)?;
         let inputs = ins
@@ -63,7 +204,7 @@ impl TractPlan {
                 Ok(Arc::new(t))
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(TractPlan { file: file.to_path_buf(), state, inputs, ran: false })
+        Ok(TractPlan { file: file.to_path_buf(), state, inputs, feeds, ran: false, prelude })
     }
 
     fn release(&mut self) {
@@ -77,25 +218,46 @@ impl TractPlan {
     /// Hands the current inputs to tract for one run (a pointer each, no copy).
     fn feed(&mut self) -> Result<()> {
         self.release();
-        for (ix, t) in self.inputs.iter().enumerate() {
-            self.state.set_input(ix, TValue::from_const(t.clone()))?;
+        self.prepare()?;
+        for (j, &ix) in self.feeds.iter().enumerate() {
+            self.state.set_input(j, TValue::from_const(self.inputs[ix].clone()))?;
+        }
+        if let Some(p) = &self.prelude {
+            for (j, v) in p.values.iter().enumerate() {
+                self.state.set_input(self.feeds.len() + j, TValue::from_const(v.clone()))?;
+            }
         }
         self.ran = true;
         Ok(())
+    }
+
+    /// Marks the prelude stale when it reads input `ix`, which is about to be written.
+    fn writing(&mut self, ix: usize) {
+        self.release();
+        if let Some(p) = self.prelude.as_mut().filter(|p| p.reads.contains(&ix)) {
+            p.stale = true;
+        }
     }
 }
 
 impl Plan for TractPlan {
     fn input_f32(&mut self, ix: usize) -> Result<&mut [f32]> {
-        self.release();
+        self.writing(ix);
         let t = Arc::get_mut(&mut self.inputs[ix]).context("graph input still shared with tract")?;
         t.to_plain_array_view_mut::<f32>()?.into_slice().context("graph input is not contiguous")
     }
 
     fn input_i64(&mut self, ix: usize) -> Result<&mut [i64]> {
-        self.release();
+        self.writing(ix);
         let t = Arc::get_mut(&mut self.inputs[ix]).context("graph input still shared with tract")?;
         t.to_plain_array_view_mut::<i64>()?.into_slice().context("graph input is not contiguous")
+    }
+
+    fn prepare(&mut self) -> Result<()> {
+        match self.prelude.as_mut().filter(|p| p.stale) {
+            Some(p) => p.run(&self.inputs).with_context(|| format!("running {}'s per-instruction prelude", self.file.display())),
+            None => Ok(()),
+        }
     }
 
     fn run(&mut self) -> Result<()> {
@@ -109,26 +271,70 @@ impl Plan for TractPlan {
     }
 
     fn profile(&mut self, runs: usize) -> Result<Vec<NodeTime>> {
-        let mut total: Vec<Option<(String, String, Vec<String>, f64)>> = Vec::new();
+        let (mut per_run, mut once) = (Timings::default(), Timings::default());
         for _ in 0..runs {
+            if let Some(p) = self.prelude.as_mut() {
+                let ins = p.inputs(&self.inputs);
+                p.state
+                    .run_plan_with_eval(ins, |session, op_state, node, inputs| once.eval(session, op_state, node, inputs))
+                    .with_context(|| format!("profiling {}'s prelude", self.file.display()))?;
+            }
             self.feed()?;
             self.state
-                .exec_plan_with_eval(|session, op_state, node, inputs| {
-                    let t = std::time::Instant::now();
-                    let out = tract_onnx::tract_core::plan::eval(session, op_state, node, inputs);
-                    if total.len() <= node.id {
-                        total.resize(node.id + 1, None);
-                    }
-                    let e = total[node.id].get_or_insert_with(|| (node.name.clone(), node.op.name().to_string(), node.op.info().unwrap_or_default(), 0.0));
-                    e.3 += t.elapsed().as_secs_f64();
-                    out
-                })
+                .exec_plan_with_eval(|session, op_state, node, inputs| per_run.eval(session, op_state, node, inputs))
                 .with_context(|| format!("profiling {}", self.file.display()))?;
         }
-        Ok(total
-            .into_iter()
-            .enumerate()
-            .filter_map(|(id, n)| n.map(|(name, op, info, s)| NodeTime { id, name, op, info, seconds: s / runs.max(1) as f64 }))
-            .collect())
+        Ok(per_run.nodes(runs, false).chain(once.nodes(runs, true)).collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tract_onnx::tract_core::ops::math;
+
+    /// out = (fixed · 2 + 1) · varying: the product by 2 and the sum are the prelude's, the last product the rest's.
+    fn graph() -> TypedModel {
+        let mut m = TypedModel::default();
+        let fixed = m.add_source("fixed", f32::fact([3])).unwrap();
+        let varying = m.add_source("varying", f32::fact([3])).unwrap();
+        let two = m.add_const("two", tensor1(&[2f32])).unwrap();
+        let one = m.add_const("one", tensor1(&[1f32])).unwrap();
+        let x = m.wire_node("double", math::mul(), &[fixed, two]).unwrap()[0];
+        let x = m.wire_node("plus_one", math::add(), &[x, one]).unwrap()[0];
+        let out = m.wire_node("times", math::mul(), &[x, varying]).unwrap()[0];
+        m.select_output_outlets(&[out]).unwrap();
+        m
+    }
+
+    fn io(name: &str) -> Io {
+        Io { name: name.to_string(), dtype: f32::datum_type(), shape: vec![3] }
+    }
+
+    #[test]
+    fn the_prelude_runs_once_per_write_of_its_inputs_and_the_rest_reads_its_values() {
+        let mut plan = TractPlan::new(graph(), Path::new("test"), &[io("fixed"), io("varying")], &[0]).unwrap();
+        assert!(plan.prelude.is_some(), "the two nodes on `fixed` alone are a prelude");
+        assert_eq!(plan.feeds, vec![1], "the rest reads `varying` only");
+        plan.input_f32(0).unwrap().copy_from_slice(&[1.0, 2.0, 3.0]);
+        plan.prepare().unwrap();
+        for (k, v) in [1.0f32, 10.0, -1.0].into_iter().enumerate() {
+            plan.input_f32(1).unwrap().fill(v);
+            plan.run().unwrap();
+            assert_eq!(plan.output_f32(0).unwrap(), &[3.0 * v, 5.0 * v, 7.0 * v], "call {k}");
+        }
+        assert_eq!(plan.prelude.as_ref().unwrap().runs, 1, "writing `varying` does not run the prelude again");
+        // a new value of `fixed` is seen by the next run, even without prepare
+        plan.input_f32(0).unwrap().fill(0.0);
+        plan.run().unwrap();
+        assert_eq!(plan.output_f32(0).unwrap(), &[-1.0, -1.0, -1.0]);
+        assert_eq!(plan.prelude.as_ref().unwrap().runs, 2);
+    }
+
+    #[test]
+    fn a_graph_whose_fixed_inputs_feed_only_the_varying_part_has_no_prelude() {
+        let plan = TractPlan::new(graph(), Path::new("test"), &[io("fixed"), io("varying")], &[1]).unwrap();
+        assert!(plan.prelude.is_none(), "nothing depends on `varying` alone");
+        assert_eq!(plan.feeds, vec![0, 1]);
     }
 }
