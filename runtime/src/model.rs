@@ -288,6 +288,8 @@ impl Graph {
             ("backbone", Engine::Tract, Some(&[v, 3, h, w])) => crate::morton::plan(&proto, &file, v, h, w)?.map(|(typed, order)| (typed, order, v * h * w / 4)),
             _ => None,
         };
+        // Not held while tract optimises: beside the model, the file's bytes raised the load's heap peak by 6 MiB.
+        drop(proto);
         let (typed, order, plan_ins) = match morton {
             Some((typed, order, rows)) => (typed, Some(order), Some(vec![Io { name: ins[0].name.clone(), dtype: f32::datum_type(), shape: vec![rows, 12] }])),
             None => {

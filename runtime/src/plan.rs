@@ -124,10 +124,10 @@ impl Prelude {
     }
 }
 
-/// Splits `model` at the values that depend only on the inputs `fixed` (by index) and constants: the prelude
-/// computing them, and the rest, whose inputs are the graph's inputs it still reads (their indices returned) and
-/// then those values. None when no node but those inputs depends on them alone.
-fn split(model: &TypedModel, fixed: &[usize]) -> Result<Option<(TypedModel, TypedModel, Vec<usize>)>> {
+/// Splits `model` at the values that depend only on the inputs `fixed` (by index) and constants: the rest, whose
+/// inputs are the graph's inputs it still reads and then those values, and the prelude computing them with the
+/// indices the rest reads. The model whole and None when no node but those inputs depends on them alone.
+fn split(model: TypedModel, fixed: &[usize]) -> Result<(TypedModel, Option<(TypedModel, Vec<usize>)>)> {
     #[derive(Clone, Copy, PartialEq, PartialOrd)]
     enum Dep {
         Constant,
@@ -153,19 +153,20 @@ fn split(model: &TypedModel, fixed: &[usize]) -> Result<Option<(TypedModel, Type
             if out.successors.iter().any(|s| dep[s.node] == Dep::Varying) || outputs.contains(&outlet) {
                 // compact() makes a cut node a source of its first output: only single-output nodes can be cut
                 if node.outputs.len() != 1 || outputs.contains(&outlet) {
-                    return Ok(None);
+                    return Ok((model, None));
                 }
                 cut.push(outlet);
             }
         }
     }
     if cut.is_empty() {
-        return Ok(None);
+        return Ok((model, None));
     }
     let mut prelude = model.clone();
     prelude.set_input_outlets(&fixed.iter().map(|&ix| inputs[ix]).collect::<Vec<_>>())?;
     prelude.select_output_outlets(&cut)?;
-    let mut rest = model.clone();
+    let prelude = prelude.into_compact()?;
+    let mut rest = model;
     // A cut node becomes a source: its edges from the prelude go, and compact() drops what only the prelude needs.
     for outlet in &cut {
         let from = rest.node(outlet.node).inputs.clone();
@@ -181,19 +182,20 @@ fn split(model: &TypedModel, fixed: &[usize]) -> Result<Option<(TypedModel, Type
     let rest_outputs = rest.output_outlets()?.to_vec();
     let reads: Vec<usize> = (0..inputs.len()).filter(|&ix| !rest.outlet_successors(now[ix]).is_empty() || rest_outputs.contains(&now[ix])).collect();
     rest.set_input_outlets(&reads.iter().map(|&ix| now[ix]).chain(now[inputs.len()..].iter().copied()).collect::<Vec<_>>())?;
-    Ok(Some((prelude.into_compact()?, rest.into_compact()?, reads)))
+    Ok((rest.into_compact()?, Some((prelude, reads))))
 }
 
 impl TractPlan {
     /// `per_instruction`: the inputs (by index) that change once per instruction, whose work is done once
     /// (`Prelude`) when `prepare` is called after they are written.
     pub fn new(typed: TypedModel, file: &Path, ins: &[Io], per_instruction: &[usize]) -> Result<TractPlan> {
-        let (typed, prelude, feeds) = match split(&typed, per_instruction).with_context(|| format!("{}: splitting off the per-instruction work", file.display()))? {
-            Some((prelude, rest, feeds)) => {
+        let (typed, prelude) = split(typed, per_instruction).with_context(|| format!("{}: splitting off the per-instruction work", file.display()))?;
+        let (prelude, feeds) = match prelude {
+            Some((prelude, feeds)) => {
                 let state = TypedSimpleState::new(&prelude.into_runnable()?)?;
-                (rest, Some(Prelude { state, reads: per_instruction.to_vec(), values: Vec::new(), stale: true, runs: 0 }), feeds)
+                (Some(Prelude { state, reads: per_instruction.to_vec(), values: Vec::new(), stale: true, runs: 0 }), feeds)
             }
-            None => (typed, None, (0..ins.len()).collect()),
+            None => (None, (0..ins.len()).collect()),
         };
         let plan = typed.into_runnable()?;
         let state = TypedSimpleState::new(&plan)?;
