@@ -191,6 +191,12 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
     mean = np.array(img["mean"], np.float32).reshape(1, 3, 1, 1)
     std = np.array(img["std"], np.float32).reshape(1, 3, 1, 1)
     scale = np.float32(img["scale"])
+    t_start = time.perf_counter()  # before the model loads, as the runtime's bench counts
+    span = []  # the ends of the first and the last measured step, seconds since t_start
+
+    def measured(t):
+        span[:] = [span[0] if span else t - t_start, t - t_start]
+
     eng = (OrtEngine if engine == "ort" else TorchEngine)(model_dir, manifest, threads)
     world = data.load_worlds()[heldout]
     frames = load_frames(heldout, H)
@@ -230,6 +236,7 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
                     samples[k].append(v)
                 wall += t3 - t0
                 runs += 1
+                measured(t3)
         report.update(mode="backbone-only", observation="4 live frames per call", episodes=0)
     else:
         # The atlas: features of every node x direction with this engine's backbone, 4 at a time.
@@ -330,6 +337,7 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
                     for k in STAGES:
                         samples[k].append(tm[k])
                     wall += t2 - t0
+                    measured(t2)
                     rounds += n_rounds
                     head_rows += n_head_rows
                     decoder_rows += n_dec_rows
@@ -348,6 +356,7 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
     report["decoder_rows_per_step"] = decoder_rows / steps
     report["backbone_runs_per_step"] = runs / steps
     report["backbone_reused_per_step"] = 0.0
+    report["measured_from_s"], report["measured_to_s"] = span or [0.0, 0.0]
     report["allocations"] = {"counted": False, "per_step_mean": None, "per_step_min": None, "per_step_max": None,
                              "bytes_per_step_mean": None, "tract_per_step_mean": None, "own_per_step_max": None}
     report["peak_rss_mib"] = peak_rss_mib()

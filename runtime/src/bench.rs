@@ -178,8 +178,8 @@ pub struct BenchReport {
     pub backbone_runs_per_step: f64,
     pub backbone_reused_per_step: f64,
     pub view_reuse: bool,
-    /// Seconds from the bench's start (both engines' models loaded) to the end of the first and the last measured
-    /// step: with `--ort` the two engines' spans overlap, as they take turns.
+    /// Seconds from the bench's start (before the models load) to the end of the first and the last measured step:
+    /// with `--ort` the two engines' spans overlap, as they take turns.
     pub measured_from_s: f64,
     pub measured_to_s: f64,
     pub allocations: Allocations,
