@@ -84,6 +84,11 @@ CONFIGS = {
     "oracle-swap-md-nohead-kdvl": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
                                    "--modality-dropout", "0.3", "--no-heading", "--distill-from", "models/vg@f7eedd7",
                                    "models/lo@f7eedd7", "--distill", "0.5"],
+    # the oracle taught by the teachers shipped since 840d35e (models/vg-*: the kdvl recipe's best seeds, test 70.59; the
+    # same language-only models): stronger teachers than oracle-swap-md-nohead-kdvl's
+    "oracle-swap-md-nohead-kdvl2": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
+                                    "--modality-dropout", "0.3", "--no-heading", "--distill-from", "models/vg@840d35e",
+                                    "models/lo@840d35e", "--distill", "0.5"],
     # the shipped recipe and teachers, half the batches on the features of random-camera renders of the training maps
     # (render --perturb random: the generated worlds' camera ranges, not the five changes it is tested on)
     "px-patch-swap-md-nohead-kdvl-cam": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
