@@ -95,6 +95,12 @@ CONFIGS = {
                                          "--swap", "1", "--modality-dropout", "0.3", "--no-heading", "--distill-from",
                                          "models/vg@f7eedd7", "models/lo@f7eedd7", "--distill", "0.5", "--camera",
                                          "0.5"],
+    # the same, the grounded teacher reading the clean features in a camera batch (its target does not move with the
+    # camera: the student learns to act on the camera's features as the teacher does on clean ones)
+    "px-patch-swap-md-nohead-kdvl-camct": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
+                                           "--swap", "1", "--modality-dropout", "0.3", "--no-heading", "--distill-from",
+                                           "models/vg@f7eedd7", "models/lo@f7eedd7", "--distill", "0.5", "--camera",
+                                           "0.5", "--clean-teacher"],
     # the fair baseline for kdvl: language only taught by the same two teachers (the grounded one reads its pixels)
     "lo-kdvl": ["--kind", "lo", *SHIPPED, "--distill-from", "models/vg@f7eedd7", "models/lo@f7eedd7",
                 "--distill", "0.5"],

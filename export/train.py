@@ -118,14 +118,15 @@ def batched_greedy(model, vocab, worlds, feats, eps):
 # ---------------------------------------------------------------- navigation training
 
 def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=0.0, modality_dropout=0.0,
-             teachers=(), distill=0.0):
+             teachers=(), distill=0.0, teacher_feats=None):
     """swap: share of batches trained on a random entity swap (features and words); modality_dropout: share of
     sequences trained with the features zeroed, so the model also learns to follow the words alone.
     teachers: (model, features) pairs of trained models whose mean action distribution the loss also matches,
     with weight `distill` (ensemble distillation: one model learns what several seeds agree on); features None:
     the teacher reads the student's. They see the same episode, swapped alike, but clean: every word and the
     features; a language-only teacher reads the words as written (it knows the training maps by their names: a
-    swapped instruction would send it elsewhere)."""
+    swapped instruction would send it elsewhere). teacher_feats: what a teacher that reads the student's features
+    reads instead (the clean table in a camera batch, so that its target does not move with the camera)."""
     as_written, sw = eps, None
     if feats is not None and swap > 0 and rng.random() < swap:
         sw = EntitySwap(rng)
@@ -151,6 +152,7 @@ def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=
             if t.kind == "lo":
                 lps.append(t.teacher_forcing(plain, pmask, None, hd, pa))
                 continue
+            tf = teacher_feats if tf is None else tf
             tu = u if tf is None else step_batch(eps, worlds, sw.features(tf) if sw else tf, "vg")[0]
             lps.append(t.teacher_forcing(clean, cmask, tu, hd, pa))
         target = (torch.logsumexp(torch.stack(lps), 0) - math.log(len(teachers))).exp()  # the teachers' mean probabilities
@@ -383,13 +385,15 @@ class EntitySwap:
 def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=0.0, word_dropout=0.0,
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
               features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0,
-              ema=0.0, distill_from=None, distill=0.5, perception_worlds=400, camera=0.0):
+              ema=0.0, distill_from=None, distill=0.5, perception_worlds=400, camera=0.0,
+              clean_teacher=False):
     """ema > 0: dev selection, best.pt and the exported model use an exponential moving average of the weights
     (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
     that best-of-epochs selection on a small dev half otherwise picks up.
     distill_from: sweep configurations whose seeds on this fold are the teachers (nav_loss), weight `distill`.
     camera: share of batches whose features are a random camera's (camera_features). Dev selection stays clean; a
-    teacher that reads the student's features (nav_loss) reads the camera's too."""
+    teacher that reads the student's features (nav_loss) reads the camera's too, or with clean_teacher the clean
+    ones."""
     set_seed(seed)
     name = name or f"{kind}-{heldout}"
     out = Path(out_dir) / name
@@ -410,6 +414,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     feat_dim = feats.table[data.MAPS[0]].shape[-1] if feats else 0
     if camera > 0 and features != "perception":
         raise SystemExit("--camera trains on the perception backbone's tables of other cameras: it needs --features perception")
+    if clean_teacher and not (camera > 0 and distill_from):
+        raise SystemExit("--clean-teacher gives the teachers the clean features in camera batches: it needs --camera and --distill-from")
     cameras = camera_features(cnn, perception_worlds) if camera > 0 else []
     model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout, heading=heading,
                       late=late)
@@ -445,6 +451,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         cfg.update(ema=ema)
     if camera > 0:
         cfg.update(camera=camera, cameras=len(cameras))
+    if clean_teacher:
+        cfg.update(clean_teacher=True)
     if teachers:
         cfg.update(distill=distill, teachers=teacher_paths)
     if state["epoch"] == 0:
@@ -457,7 +465,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         for i in range(0, len(order), batch):
             eps = [train[j] for j in order[i:i + batch]]
             seen = cameras[rng.integers(len(cameras))] if camera > 0 and rng.random() < camera else feats
-            loss = nav_loss(model, vocab, worlds, seen, eps, word_dropout, rng, swap, modality_dropout, teachers, distill)
+            loss = nav_loss(model, vocab, worlds, seen, eps, word_dropout, rng, swap, modality_dropout, teachers, distill,
+                            teacher_feats=feats if clean_teacher and seen is not feats else None)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -799,6 +808,8 @@ def main():
     ap.add_argument("--swap", type=float, default=0.0, help="share of batches trained on an entity swap")
     ap.add_argument("--camera", type=float, default=0.0,
                     help="share of batches trained on the features of random-camera renders (perception features)")
+    ap.add_argument("--clean-teacher", action="store_true",
+                    help="with --camera: a teacher that reads the student's features reads the clean ones in camera batches")
     ap.add_argument("--modality-dropout", type=float, default=0.0, help="share of sequences trained blind")
     ap.add_argument("--no-heading", action="store_true", help="drop the absolute heading from the decoder input")
     ap.add_argument("--late", action="store_true", help="the decoder input also scores the actions (bilinear with ĥ)")
@@ -836,7 +847,8 @@ def main():
                   out_dir=a.out_dir, feat_dropout=a.feat_dropout, features=a.features, swap=a.swap,
                   modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn,
                   templates=a.templates, ema=a.ema, distill_from=a.distill_from, distill=a.distill,
-                  perception_worlds=a.perception_worlds, camera=a.camera)
+                  perception_worlds=a.perception_worlds, camera=a.camera,
+                  clean_teacher=a.clean_teacher)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 

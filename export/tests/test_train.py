@@ -248,6 +248,18 @@ def test_shipped_models_are_teachers_and_a_language_only_teacher_reads_the_words
     assert not torch.equal(vg.seen[0], as_written)  # the vg teacher reads the swapped words, as the student does
 
 
+class _FeatureSpy(torch.nn.Module):  # a grounded teacher that records the features it is given
+    kind = "vg"
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def teacher_forcing(self, tok, mask, u, hd, pa):
+        self.seen.append(u.clone())
+        return torch.log_softmax(torch.zeros(*pa.shape), -1)
+
+
 def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students(episodes, tmp_path, monkeypatch):
     """An oracle student taught by the shipped pixel model: the teacher reads its perception posteriors, under
     the same entity swap as the student's labels and words."""
@@ -268,21 +280,10 @@ def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students
     with pytest.raises(SystemExit, match=r"models/vg-grid/reference\.pt at commit nope"):
         train.load_teachers(["models/vg@nope"], "grid", vocab)
 
-    class Spy(torch.nn.Module):  # a teacher that records the features it is given
-        kind = "vg"
-
-        def __init__(self):
-            super().__init__()
-            self.seen = []
-
-        def teacher_forcing(self, tok, mask, u, hd, pa):
-            self.seen.append(u.clone())
-            return torch.log_softmax(torch.zeros(*pa.shape), -1)
-
     feats = train.oracle_features(worlds)
     eps = [e for e in episodes["jelly"] if any(w in train.LEXICON for w in data.tokenize(e["text"]))][:8]
     student = Navigator("vg", len(vocab), feats.table["grid"].shape[-1])
-    spy = Spy()
+    spy = _FeatureSpy()
     train.nav_loss(student, vocab, worlds, feats, eps, rng=np.random.default_rng(0), swap=1.0,
                    teachers=[(spy, tf)], distill=0.5)
     rng = np.random.default_rng(0)  # the same draws: the swap decision, the swap, the words
@@ -291,6 +292,10 @@ def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students
     swapped = [dict(e, text=sw.text(e["text"], rng)) for e in eps]
     assert torch.equal(spy.seen[0], train.step_batch(swapped, worlds, sw.features(tf), "vg")[0])
     assert not torch.equal(spy.seen[0], train.step_batch(eps, worlds, tf, "vg")[0])
+    clean_spy = _FeatureSpy()  # teacher_feats (the clean table in a camera batch) stands in for "the student's"
+    train.nav_loss(student, vocab, worlds, feats, eps, rng=np.random.default_rng(0), swap=1.0,
+                   teachers=[(clean_spy, None)], distill=0.5, teacher_feats=tf)
+    assert torch.equal(clean_spy.seen[0], spy.seen[0])
 
 
 def test_an_ensemble_of_shipped_models_mixes_kinds_and_names_an_unknown_prefix():
@@ -343,3 +348,27 @@ def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(
     *_, state, cfg, _ = train.train_nav("vg", "grid", epochs=1, batch=4, max_train=8, out_dir=tmp_path, quiet=True,
                                         features="perception", cnn="patch", camera=1.0, name="cam")
     assert state["epoch"] == 1 and cfg["camera"] == 1.0 and cfg["cameras"] == 2
+    # --clean-teacher: in a camera batch a teacher that reads the student's features gets the clean table instead
+    calls = []
+    real_loss = train.nav_loss
+
+    def spying_loss(model, vocab, worlds, seen, *a, teacher_feats=None, **k):
+        calls.append((seen, teacher_feats))
+        return real_loss(model, vocab, worlds, seen, *a, teacher_feats=teacher_feats, **k)
+
+    def is_clean(f):
+        return all(np.array_equal(f.table[m], clean.table[m]) for m in data.MAPS)
+
+    monkeypatch.setattr(train, "nav_loss", spying_loss)
+    monkeypatch.setattr(train, "load_teachers", lambda *a, **k: ([(_FeatureSpy(), None)], ["spy"]))
+    with pytest.raises(SystemExit, match="--clean-teacher .* needs --camera and --distill-from"):
+        train.train_nav("vg", "grid", epochs=1, max_train=8, out_dir=tmp_path, quiet=True, features="perception",
+                        cnn="patch", camera=0.5, clean_teacher=True)
+    *_, cfg, _ = train.train_nav("vg", "grid", epochs=1, batch=1, max_train=8, out_dir=tmp_path, quiet=True,
+                                 features="perception", cnn="patch", camera=0.5, clean_teacher=True,
+                                 distill_from=["spy"], name="cam-ct")
+    assert cfg["clean_teacher"] is True and len(calls) == 8
+    on_camera = [tf for seen, tf in calls if not is_clean(seen)]
+    assert 0 < len(on_camera) < 8, "camera 0.5 over eight batches drew batches of one kind only"
+    assert all(tf is not None and is_clean(tf) for tf in on_camera)
+    assert all(tf is None for seen, tf in calls if is_clean(seen))
