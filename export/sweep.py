@@ -209,9 +209,11 @@ def ship(config, prefix, models=data.ROOT / "models"):
         best = max(runs, key=lambda r: (r["dev_beam"], -r["seed"]))
         ck = run_dir(config, fold, best["seed"]) / "final.pt"
         if not ck.exists():
-            raise SystemExit(f"{ck} is missing (oracle runs are never shipped)")
+            raise SystemExit(f"{ck} is missing: train it first (python -m export.sweep run {config} --folds {fold})")
         import torch
         c = torch.load(ck, map_location="cpu", weights_only=False)
+        if c.get("arch") == "oracle":
+            raise SystemExit(f"{config} reads ground-truth labels (an upper bound, no camera): oracle runs are never shipped")
         c["name"] = f"{prefix}-{fold}"
         c["training"]["name"] = c["name"]
         c["training"]["selection"] += (f"; seed {best['seed']} of seeds {sorted(r['seed'] for r in runs)} by dev beam "

@@ -517,13 +517,14 @@ def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, b
     }
     if backbone_rec:
         training["backbone"] = backbone_rec
-    if cfg.get("features", "").startswith("oracle"):  # an upper bound, never a model the robot runs: no final checkpoint
-        (out / "results.json").write_text(json.dumps(training, indent=1))
-        return training
     ck = {"name": f"{kind}-{heldout}", "kind": kind, "heldout": heldout, "vocab": vocab.words,
           "feat_dim": model.feat_dim, "model": model.state_dict(), "training": training,
           "heading": model.use_heading, "late": model.decoder.late is not None}
-    if kind == "vg" and cfg.get("features") == "perception":
+    if cfg.get("features", "").startswith("oracle"):
+        # an upper bound, never a model the robot runs (no backbone: sweep ship refuses it), but a teacher and an
+        # ensemble member for other oracle runs
+        ck.update(arch="oracle")
+    elif kind == "vg" and cfg.get("features") == "perception":
         bb = torch.load(perception_files(cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400))[0],
                         weights_only=False)
         ck.update(arch="perception", cnn=bb.get("cnn", "compact"), backbone=bb["model"], image=bb["image"],
@@ -540,6 +541,27 @@ def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, b
     torch.save(ck, out / "final.pt")
     (out / "results.json").write_text(json.dumps(training, indent=1))
     return training
+
+
+def oracle_final(out):
+    """Writes the final.pt that `finish` writes for an oracle run (since 13th session) for one finished before: the
+    best epoch's weights, the fold's vocabulary and the run's results.json; the same dict finish would have saved.
+    Returns its path."""
+    out = Path(out)
+    training = json.loads((out / "results.json").read_text())
+    cfg = training["config"]
+    if not cfg.get("features", "").startswith("oracle"):
+        raise SystemExit(f"{out}: not an oracle run ({cfg.get('features')}); its final.pt comes from training")
+    heldout = training["heldout"]
+    vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), heldout)[0])
+    feats = load_features(heldout, data.load_worlds(), cfg["features"])
+    model = Navigator("vg", len(vocab), feats.table[data.MAPS[0]].shape[-1], heading=cfg["heading"], late=cfg["late"])
+    model.load_state_dict(torch.load(out / "best.pt", weights_only=False)["model"])
+    ck = {"name": training["name"], "kind": "vg", "heldout": heldout, "vocab": vocab.words,
+          "feat_dim": model.feat_dim, "model": model.state_dict(), "training": training,
+          "heading": model.use_heading, "late": model.decoder.late is not None, "arch": "oracle"}
+    torch.save(ck, out / "final.pt")
+    return out / "final.pt"
 
 
 # ---------------------------------------------------------------- backbone pretraining

@@ -372,3 +372,38 @@ def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(
     assert 0 < len(on_camera) < 8, "camera 0.5 over eight batches drew batches of one kind only"
     assert all(tf is not None and is_clean(tf) for tf in on_camera)
     assert all(tf is None for seen, tf in calls if is_clean(seen))
+
+
+def test_an_oracle_run_keeps_a_final_checkpoint_to_teach_with_that_is_never_shipped(tmp_path, episodes, monkeypatch):
+    """finish writes an oracle run's final.pt (arch oracle); oracle_final writes the same for a run finished before
+    it did; an oracle student's teacher of it reads the student's labels; sweep ship refuses it."""
+    from export import sweep
+    worlds = data.load_worlds()
+    train_eps, dev, test = data.splits(data.load_episodes(), "grid")
+    vocab = data.Vocab.build(e["text"] for e in train_eps)
+    feats = train.oracle_features(worlds)
+    model = Navigator("vg", len(vocab), feats.table["grid"].shape[-1], heading=False)
+    out = tmp_path / "oracle-grid-s1"
+    out.mkdir()
+    torch.save({"model": model.state_dict(), "epoch": 1}, out / "best.pt")
+    cfg = dict(kind="vg", heldout="grid", seed=1, features="oracle", heading=False, late=False)
+    state = {"best_epoch": 1, "epoch": 1, "wall": 0.0, "history": []}
+    train.finish("vg", "grid", model, vocab, worlds, feats, ([], dev[:2], test[:2]), state, cfg, out)
+    made = torch.load(out / "final.pt", weights_only=False)
+    (out / "final.pt").unlink()
+    again = torch.load(train.oracle_final(out), weights_only=False)
+    assert made["arch"] == again["arch"] == "oracle" and made["vocab"] == again["vocab"] == vocab.words
+    assert made["model"].keys() == again["model"].keys()
+    assert all(torch.equal(made["model"][k], again["model"][k]) for k in made["model"])
+    assert {k: v for k, v in made.items() if k != "model"} == {k: v for k, v in again.items() if k != "model"}
+    (teacher, tf), = train.load_teachers(["oracle"], "grid", vocab, runs=tmp_path, worlds=worlds,
+                                         student=("oracle", "compact", 400))[0]
+    assert tf is None and not teacher.use_heading
+    monkeypatch.setattr(sweep, "RUNS", tmp_path)
+    monkeypatch.setattr(sweep, "recorded", lambda: {("oracle", f, 1): {"dev_beam": 0.5, "seed": 1} for f in data.MAPS})
+    with pytest.raises(SystemExit, match="oracle runs are never shipped"):
+        sweep.ship("oracle", "vg", models=tmp_path / "models")
+    record = json.loads((out / "results.json").read_text())
+    (out / "results.json").write_text(json.dumps(dict(record, config=dict(cfg, features="perception"))))
+    with pytest.raises(SystemExit, match="not an oracle run"):
+        train.oracle_final(out)
