@@ -260,6 +260,8 @@ def compact_to_perception(ck):
 
 def export_checkpoint(ckpt_path, out):
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    if ck.get("arch") == "oracle":
+        raise SystemExit(f"{ckpt_path}: an oracle run reads ground-truth labels, not a camera; it has no backbone to export")
     vocab = data.Vocab(ck["vocab"])
     if ck.get("arch") == "perception":
         ck = perception_to_compact(ck)

@@ -403,6 +403,9 @@ def test_an_oracle_run_keeps_a_final_checkpoint_to_teach_with_that_is_never_ship
     monkeypatch.setattr(sweep, "recorded", lambda: {("oracle", f, 1): {"dev_beam": 0.5, "seed": 1} for f in data.MAPS})
     with pytest.raises(SystemExit, match="oracle runs are never shipped"):
         sweep.ship("oracle", "vg", models=tmp_path / "models")
+    from export.export import export_checkpoint
+    with pytest.raises(SystemExit, match="an oracle run .* has no backbone to export"):
+        export_checkpoint(out / "final.pt", tmp_path / "vg-grid")
     record = json.loads((out / "results.json").read_text())
     (out / "results.json").write_text(json.dumps(dict(record, config=dict(cfg, features="perception"))))
     with pytest.raises(SystemExit, match="not an oracle run"):
