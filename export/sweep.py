@@ -89,6 +89,12 @@ CONFIGS = {
     "oracle-swap-md-nohead-kdvl2": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
                                     "--modality-dropout", "0.3", "--no-heading", "--distill-from", "models/vg@840d35e",
                                     "models/lo@840d35e", "--distill", "0.5"],
+    # the same teachers and kdvl2's own three seeds, the mean of five distributions (kdvl2's three deciding together
+    # gain on dev over the seeds' mean: grid 73.91 against 72.46, l 73.83 against 73.02)
+    "oracle-swap-md-nohead-kdvl3": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
+                                    "--modality-dropout", "0.3", "--no-heading", "--distill-from",
+                                    "oracle-swap-md-nohead-kdvl2", "models/vg@840d35e", "models/lo@840d35e",
+                                    "--distill", "0.5"],
     # the shipped recipe and teachers, half the batches on the features of random-camera renders of the training maps
     # (render --perturb random: the generated worlds' camera ranges, not the five changes it is tested on)
     "px-patch-swap-md-nohead-kdvl-cam": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
