@@ -496,6 +496,13 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     return shadow, vocab, worlds, feats, (train, dev, test), state, cfg, out
 
 
+def checkpoint(training, model, vocab):
+    """The final.pt fields every run has; finish adds the backbone (or marks an oracle)."""
+    return {"name": training["name"], "kind": training["kind"], "heldout": training["heldout"], "vocab": vocab.words,
+            "feat_dim": model.feat_dim, "model": model.state_dict(), "training": training,
+            "heading": model.use_heading, "late": model.decoder.late is not None}
+
+
 def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, backbone_rec=None, quick=False):
     """Load the best epoch, evaluate dev/test greedy + beam (spec implementation), write final checkpoint."""
     train, dev, test = split
@@ -517,9 +524,7 @@ def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, b
     }
     if backbone_rec:
         training["backbone"] = backbone_rec
-    ck = {"name": f"{kind}-{heldout}", "kind": kind, "heldout": heldout, "vocab": vocab.words,
-          "feat_dim": model.feat_dim, "model": model.state_dict(), "training": training,
-          "heading": model.use_heading, "late": model.decoder.late is not None}
+    ck = checkpoint(training, model, vocab)
     if cfg.get("features", "").startswith("oracle"):
         # an upper bound, never a model the robot runs (no backbone: sweep ship refuses it), but a teacher and an
         # ensemble member for other oracle runs
@@ -557,10 +562,7 @@ def oracle_final(out):
     feats = load_features(heldout, data.load_worlds(), cfg["features"])
     model = Navigator("vg", len(vocab), feats.table[data.MAPS[0]].shape[-1], heading=cfg["heading"], late=cfg["late"])
     model.load_state_dict(torch.load(out / "best.pt", weights_only=False)["model"])
-    ck = {"name": training["name"], "kind": "vg", "heldout": heldout, "vocab": vocab.words,
-          "feat_dim": model.feat_dim, "model": model.state_dict(), "training": training,
-          "heading": model.use_heading, "late": model.decoder.late is not None, "arch": "oracle"}
-    torch.save(ck, out / "final.pt")
+    torch.save(dict(checkpoint(training, model, vocab), arch="oracle"), out / "final.pt")
     return out / "final.pt"
 
 
