@@ -107,6 +107,13 @@ CONFIGS = {
                                            "--swap", "1", "--modality-dropout", "0.3", "--no-heading", "--distill-from",
                                            "models/vg@f7eedd7", "models/lo@f7eedd7", "--distill", "0.5", "--camera",
                                            "0.5", "--clean-teacher"],
+    # the camera recipe with the stronger teachers shipped since 840d35e (the kdvl recipe's best seeds) and a quarter of
+    # the batches on random-camera features: camct at half lost 1.94 points of clean dev on l, and the stronger teachers
+    # lifted the oracle's mean dev by 0.38
+    "px-patch-swap-md-nohead-kdvl2-camct25": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
+                                              "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
+                                              "--distill-from", "models/vg@840d35e", "models/lo@840d35e", "--distill",
+                                              "0.5", "--camera", "0.25", "--clean-teacher"],
     # the fair baseline for kdvl: language only taught by the same two teachers (the grounded one reads its pixels)
     "lo-kdvl": ["--kind", "lo", *SHIPPED, "--distill-from", "models/vg@f7eedd7", "models/lo@f7eedd7",
                 "--distill", "0.5"],
