@@ -95,6 +95,10 @@ CONFIGS = {
                                     "--modality-dropout", "0.3", "--no-heading", "--distill-from",
                                     "oracle-swap-md-nohead-kdvl2", "models/vg@840d35e", "models/lo@840d35e",
                                     "--distill", "0.5"],
+    # kdvl2 with the teachers' distribution weighted 0.8 instead of 0.5 (their ensembles beat the students on dev)
+    "oracle-swap-md-nohead-kdvl2-d8": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
+                                       "--modality-dropout", "0.3", "--no-heading", "--distill-from",
+                                       "models/vg@840d35e", "models/lo@840d35e", "--distill", "0.8"],
     # the shipped recipe and teachers, half the batches on the features of random-camera renders of the training maps
     # (render --perturb random: the generated worlds' camera ranges, not the five changes it is tested on)
     "px-patch-swap-md-nohead-kdvl-cam": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
