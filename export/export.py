@@ -17,7 +17,7 @@ import onnxruntime as ort
 import torch
 
 from . import data
-from .model import (CNN_KERNEL, DEC_HIDDEN, ENC_HIDDEN, FC_HIDDEN, LITE0_IMAGE, VISUAL, DecoderGraphLO, DecoderGraphVG,
+from .model import (CNN_KERNEL, FC_HIDDEN, LITE0_IMAGE, VISUAL, DecoderGraphLO, DecoderGraphVG,
                     EncoderGraph, Navigator, fold_batchnorm, load_navigator, make_backbone)
 
 OPSET = 17
@@ -99,6 +99,7 @@ def export_folder(out, name, kind, model, vocab, backbone=None, arch="compact", 
     model = model.eval()
     rng = np.random.default_rng(seed)
     T = data.MAX_TOKENS
+    HD = model.decoder.hidden  # = the encoder's states, 2 * encoder_hidden
     diffs, graphs = {}, {}
 
     # encoder
@@ -107,8 +108,8 @@ def export_folder(out, name, kind, model, vocab, backbone=None, arch="compact", 
     n = min(12, T)
     tok[0, :n] = rng.integers(2, len(vocab), n)
     m = _export(enc, (torch.from_numpy(tok),), out / "encoder.onnx", ["tokens"], ["states", "h0", "c0"],
-                shapes={"tokens": [1, T], "states": [1, T, 2 * ENC_HIDDEN], "h0": [1, DEC_HIDDEN],
-                        "c0": [1, DEC_HIDDEN]})
+                shapes={"tokens": [1, T], "states": [1, T, HD], "h0": [1, HD],
+                        "c0": [1, HD]})
     graphs["encoder"] = graph_spec(m, "encoder.onnx")
     diffs["encoder"] = parity(enc, out / "encoder.onnx", {"tokens": tok})
     # also a one-word instruction and the longest real instructions of SAIL (47 tokens at most)
@@ -154,8 +155,8 @@ def export_folder(out, name, kind, model, vocab, backbone=None, arch="compact", 
             f["v"] = rng.standard_normal((b, VISUAL)).astype(np.float32)
             f["heading"] = np.eye(4, dtype=np.float32)[rng.integers(0, 4, b)]
         f["prev_action"] = np.eye(4, dtype=np.float32)[rng.integers(0, 4, b)]
-        f["h"] = np.tanh(rng.standard_normal((b, DEC_HIDDEN))).astype(np.float32)
-        f["c"] = rng.standard_normal((b, DEC_HIDDEN)).astype(np.float32)
+        f["h"] = np.tanh(rng.standard_normal((b, HD))).astype(np.float32)
+        f["c"] = rng.standard_normal((b, HD)).astype(np.float32)
         return f
     f = dec_feeds(B)
     in_names = list(f.keys())
@@ -163,9 +164,9 @@ def export_folder(out, name, kind, model, vocab, backbone=None, arch="compact", 
                 ["log_probs", "h_out", "c_out", "attention"],
                 dynamic=[k for k in in_names if k not in ("states", "mask")] + ["log_probs", "h_out", "c_out",
                                                                                  "attention"],
-                shapes={"states": [1, T, 2 * ENC_HIDDEN], "mask": [1, T], "v": ["B", VISUAL], "heading": ["B", 4],
-                        "prev_action": ["B", 4], "h": ["B", DEC_HIDDEN], "c": ["B", DEC_HIDDEN],
-                        "log_probs": ["B", 4], "h_out": ["B", DEC_HIDDEN], "c_out": ["B", DEC_HIDDEN],
+                shapes={"states": [1, T, HD], "mask": [1, T], "v": ["B", VISUAL], "heading": ["B", 4],
+                        "prev_action": ["B", 4], "h": ["B", HD], "c": ["B", HD],
+                        "log_probs": ["B", 4], "h_out": ["B", HD], "c_out": ["B", HD],
                         "attention": ["B", T]})
     graphs["decoder"] = graph_spec(m, "decoder.onnx")
     diffs["decoder"] = max(parity(dec, out / "decoder.onnx", dec_feeds(b)) for b in (1, B, 10))
@@ -180,7 +181,7 @@ def export_folder(out, name, kind, model, vocab, backbone=None, arch="compact", 
         "actions": data.ACTIONS, "headings": data.HEADINGS, "views": data.VIEWS,
         "tokenizer": {"lowercase": "ascii", "token": "[a-z0-9]+", "vocab": "vocab.json", "pad_id": 0, "unk_id": 1},
         "max_tokens": data.MAX_TOKENS, "max_steps": data.MAX_STEPS, "beam_width": 10,
-        "dims": {"encoder_hidden": ENC_HIDDEN, "decoder_hidden": DEC_HIDDEN, "states": 2 * ENC_HIDDEN,
+        "dims": {"encoder_hidden": model.encoder.hidden, "decoder_hidden": HD, "states": HD,
                  "feature": feat_dim, "fc_hidden": FC_HIDDEN, "visual": VISUAL},
         "graphs": graphs, "training": "training.json",
     }

@@ -96,6 +96,7 @@ class Encoder(nn.Module):
 class Decoder(nn.Module):
     def __init__(self, in_dim, hidden=DEC_HIDDEN, states=2 * ENC_HIDDEN, dropout=0.0, late=False):
         super().__init__()
+        self.hidden = hidden
         self.ih = nn.Linear(in_dim, 4 * hidden)
         self.hh = nn.Linear(hidden, 4 * hidden, bias=False)
         self.w_c = nn.Linear(states + hidden, hidden, bias=False)
@@ -165,15 +166,17 @@ class Navigator(nn.Module):
     """kind 'vg' (visually grounded) or 'lo' (language only). Backbone is separate (frozen)."""
 
     def __init__(self, kind, vocab_size, feat_dim=0, dropout=0.0, feat_dropout=0.0, heading=True, late=False,
-                 classes=None):
+                 classes=None, enc_hidden=ENC_HIDDEN):
         super().__init__()
         self.kind, self.feat_dim = kind, feat_dim
         # heading=False: the absolute heading is dropped (it names nothing an instruction says, and with v
         # it identifies the pose); the graph keeps its `heading` input, multiplied by 0.
         self.use_heading = heading
-        self.encoder = Encoder(vocab_size)
+        # the attention scores the encoder's states [fwd; bwd] against the decoder's h: its width is 2 * enc_hidden
+        self.encoder = Encoder(vocab_size, hidden=enc_hidden)
         in_dim = VISUAL + 4 + 4 if kind == "vg" else 4
-        self.decoder = Decoder(in_dim, dropout=dropout, late=late and kind == "vg")
+        self.decoder = Decoder(in_dim, hidden=2 * enc_hidden, states=2 * enc_hidden, dropout=dropout,
+                               late=late and kind == "vg")
         # classes: a shipped perception model, whose head holds the label classifiers (PerceptionHead)
         self.head = (PerceptionHead(feat_dim, classes) if classes else Head(feat_dim)) if kind == "vg" else None
         self.drop = nn.Dropout(dropout)
@@ -200,7 +203,7 @@ class Navigator(nn.Module):
 def load_navigator(ck):
     """The navigator of a checkpoint (a run's final.pt, a shipped reference.pt) with its weights, in eval mode."""
     nav = Navigator(ck["kind"], len(ck["vocab"]), ck["feat_dim"], heading=ck.get("heading", True),
-                    late=ck.get("late", False), classes=ck.get("classes"))
+                    late=ck.get("late", False), classes=ck.get("classes"), enc_hidden=ck.get("encoder_hidden", ENC_HIDDEN))
     nav.load_state_dict(ck["model"])
     return nav.eval()
 

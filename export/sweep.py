@@ -99,6 +99,15 @@ CONFIGS = {
     "oracle-swap-md-nohead-kdvl2-d8": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
                                        "--modality-dropout", "0.3", "--no-heading", "--distill-from",
                                        "models/vg@840d35e", "models/lo@840d35e", "--distill", "0.8"],
+    # kdvl2 with the encoder 150 wide each way and the decoder 300 (the paper's 100 and 200): kdvl2's three seeds
+    # deciding together beat them alone on dev (grid +1.45, l +0.81), and students taught by them (kdvl3) did not
+    # learn that gain; a wider student may hold more of what its teachers know
+    "oracle-swap-md-nohead-kdvl2-w150": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
+                                         "--modality-dropout", "0.3", "--no-heading", "--distill-from",
+                                         "models/vg@840d35e", "models/lo@840d35e", "--distill", "0.5",
+                                         "--encoder-hidden", "150"],
+    # its fair baseline: language only at the same width
+    "lo-w150": ["--kind", "lo", *SHIPPED, "--encoder-hidden", "150"],
     # the shipped recipe and teachers, half the batches on the features of random-camera renders of the training maps
     # (render --perturb random: the generated worlds' camera ranges, not the five changes it is tested on)
     "px-patch-swap-md-nohead-kdvl-cam": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,

@@ -23,7 +23,7 @@ from . import data
 from .data import MAX_STEPS, STOP
 from .agent import Agent, Features, evaluate, normalise, one_hot
 from .templates import episodes as templated
-from .model import CNN_KERNEL, CompactCNN, Navigator, Perception, load_navigator
+from .model import CNN_KERNEL, ENC_HIDDEN, CompactCNN, Navigator, Perception, load_navigator
 
 TRAIN_DIR = data.ROOT / "build" / "train"
 
@@ -386,7 +386,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
               features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0,
               ema=0.0, distill_from=None, distill=0.5, perception_worlds=400, camera=0.0,
-              clean_teacher=False):
+              clean_teacher=False, enc_hidden=ENC_HIDDEN):
     """ema > 0: dev selection, best.pt and the exported model use an exponential moving average of the weights
     (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
     that best-of-epochs selection on a small dev half otherwise picks up.
@@ -418,7 +418,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         raise SystemExit("--clean-teacher gives the teachers the clean features in camera batches: it needs --camera and --distill-from")
     cameras = camera_features(cnn, perception_worlds) if camera > 0 else []
     model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout, heading=heading,
-                      late=late)
+                      late=late, enc_hidden=enc_hidden)
     student = feature_spec(dict(kind=kind, features=features, cnn=cnn, perception_worlds=perception_worlds))
     teachers, teacher_paths = load_teachers(distill_from, heldout, vocab, worlds=worlds, student=student) \
         if distill_from else ((), [])
@@ -447,6 +447,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         cfg.update(cnn=cnn)
         if perception_worlds != 400:  # the runs before this option read the 400-world backbone and say nothing
             cfg.update(perception_worlds=perception_worlds)
+    if enc_hidden != ENC_HIDDEN:  # absent: the paper's width (runs recorded before the option)
+        cfg.update(enc_hidden=enc_hidden)
     if ema > 0:
         cfg.update(ema=ema)
     if camera > 0:
@@ -500,7 +502,7 @@ def checkpoint(training, model, vocab):
     """The final.pt fields every run has; finish adds the backbone (or marks an oracle)."""
     return {"name": training["name"], "kind": training["kind"], "heldout": training["heldout"], "vocab": vocab.words,
             "feat_dim": model.feat_dim, "model": model.state_dict(), "training": training,
-            "heading": model.use_heading, "late": model.decoder.late is not None}
+            "heading": model.use_heading, "late": model.decoder.late is not None, "encoder_hidden": model.encoder.hidden}
 
 
 def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, backbone_rec=None, quick=False):
@@ -560,7 +562,8 @@ def oracle_final(out):
     heldout = training["heldout"]
     vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), heldout)[0])
     feats = load_features(heldout, data.load_worlds(), cfg["features"])
-    model = Navigator("vg", len(vocab), feats.table[data.MAPS[0]].shape[-1], heading=cfg["heading"], late=cfg["late"])
+    model = Navigator("vg", len(vocab), feats.table[data.MAPS[0]].shape[-1], heading=cfg["heading"], late=cfg["late"],
+                      enc_hidden=cfg.get("enc_hidden", ENC_HIDDEN))
     model.load_state_dict(torch.load(out / "best.pt", weights_only=False)["model"])
     torch.save(dict(checkpoint(training, model, vocab), arch="oracle"), out / "final.pt")
     return out / "final.pt"
@@ -835,6 +838,8 @@ def main():
     ap.add_argument("--clean-teacher", action="store_true",
                     help="with --camera: a teacher that reads the student's features reads the clean ones in camera batches")
     ap.add_argument("--modality-dropout", type=float, default=0.0, help="share of sequences trained blind")
+    ap.add_argument("--encoder-hidden", type=int, default=ENC_HIDDEN,
+                    help="each direction's width in the encoder LSTM (the paper's 100); the decoder's is twice it")
     ap.add_argument("--no-heading", action="store_true", help="drop the absolute heading from the decoder input")
     ap.add_argument("--late", action="store_true", help="the decoder input also scores the actions (bilinear with ĥ)")
     ap.add_argument("--templates", type=int, default=0,
@@ -872,7 +877,7 @@ def main():
                   modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn,
                   templates=a.templates, ema=a.ema, distill_from=a.distill_from, distill=a.distill,
                   perception_worlds=a.perception_worlds, camera=a.camera,
-                  clean_teacher=a.clean_teacher)
+                  clean_teacher=a.clean_teacher, enc_hidden=a.encoder_hidden)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 
