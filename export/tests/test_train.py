@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from export import agent, data, train
-from export.model import Navigator
+from export.model import Navigator, load_navigator
 
 
 def test_two_epoch_smoke_training_lowers_loss(tmp_path, episodes):
@@ -410,3 +410,27 @@ def test_an_oracle_run_keeps_a_final_checkpoint_to_teach_with_that_is_never_ship
     (out / "results.json").write_text(json.dumps(dict(record, config=dict(cfg, features="perception"))))
     with pytest.raises(SystemExit, match="not an oracle run"):
         train.oracle_final(out)
+
+
+def test_a_wider_model_trains_resumes_teaches_and_exports_at_its_width(tmp_path, episodes):
+    """--encoder-hidden 150: the encoder 150 each way, the decoder 300; the width survives resuming, final.pt,
+    load_navigator (teachers) and the exporter, whose manifest and graphs carry it."""
+    from export.export import export_checkpoint
+    kw = dict(patience=5, batch=8, max_train=24, out_dir=tmp_path, quiet=True, enc_hidden=150, name="w")
+    model, vocab, worlds, feats, (tr, dev, test), state, cfg, out = train.train_nav("lo", "jelly", epochs=1, **kw)
+    assert model.encoder.hidden == 150 and model.decoder.hidden == 300 and cfg["enc_hidden"] == 150
+    model, vocab, worlds, feats, (tr, dev, test), state, cfg, out = train.train_nav("lo", "jelly", epochs=2, **kw)
+    assert state["epoch"] == 2  # resumed from last.pt at the same width
+    train.finish("lo", "jelly", model, vocab, worlds, feats, (tr, dev[:2], test[:2]), state, cfg, out)
+    ck = torch.load(out / "final.pt", weights_only=False)
+    again = load_navigator(ck)
+    assert again.decoder.hidden == 300
+    assert all(torch.equal(again.state_dict()[k], v) for k, v in model.state_dict().items())
+    diffs = export_checkpoint(out / "final.pt", tmp_path / "lo-jelly")
+    assert all(d <= 1e-5 for g, d in diffs.items() if g != "encoder_synthetic_T64"), diffs
+    man = json.loads((tmp_path / "lo-jelly" / "manifest.json").read_text())
+    assert man["dims"]["encoder_hidden"] == 150 and man["dims"]["decoder_hidden"] == man["dims"]["states"] == 300
+    assert man["graphs"]["decoder"]["inputs"]["h"]["shape"] == ["B", 300]
+    # the paper's width records nothing, as every run before the option
+    narrow = train.train_nav("lo", "jelly", epochs=1, **dict(kw, enc_hidden=100, name="n"))
+    assert "enc_hidden" not in narrow[6] and narrow[0].decoder.hidden == 200
