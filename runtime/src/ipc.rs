@@ -659,7 +659,7 @@ pub const FRAMES_FALLBACK: std::time::Duration = std::time::Duration::from_milli
 
 /// How long the daemon busy-waits for the next frame set after each action (and after accepting an
 /// instruction) before it sleeps in the listener (`daemon --spin-us`). A process that sleeps wakes
-/// late: on the idle 2-core VM of the README a listener's wake-up is 57 µs at p50 and 230–270 µs at
+/// late: on the idle 2-core VM of runtime/PERFORMANCE.md a listener's wake-up is 57 µs at p50 and 230–270 µs at
 /// p99, where a busy receiver has the frame set 10 / 26 µs after capture. A lockstep camera answers
 /// an action within this window. The cost: up to this much of one core per step while an
 /// instruction runs.
@@ -667,7 +667,7 @@ pub const FRAMES_SPIN: std::time::Duration = std::time::Duration::from_millis(5)
 
 /// How long the daemon stays awake (busy-waiting for a request or frames) after an instruction's
 /// last action (`daemon --idle-spin-ms`). On this VM a core that slept runs the next few steps
-/// 1.3-1.5x slower (README, "Seventh session"); a client that sends its next instruction within
+/// 1.3-1.5x slower (runtime/PERFORMANCE.md, "Seventh session"); a client that sends its next instruction within
 /// this window finds the daemon awake. The cost: up to this much of one core per instruction.
 pub const IDLE_SPIN: std::time::Duration = std::time::Duration::from_millis(50);
 

@@ -5,7 +5,7 @@
 //! an x86 kernel per product with a cost model fitted on one AMD part; on this project's AMD EPYC
 //! (AVX2, no AVX-512) it picks padded tiles for 2 and 4 rows (16x5: 5 lanes for 2 or 4 rows) and the
 //! load-bound 8x8 for 8, where tract's own kernels that tile the rows exactly (40x2; 24x4, once or
-//! twice) are faster. `runtime profile --rows R`, the two choices in turn, README "Ninth session".
+//! twice) are faster. `runtime profile --rows R`, the two choices in turn, runtime/PERFORMANCE.md "Ninth session".
 //! Products with 16 columns (n = 16) run 24x4 too, where tract picks 8x8: in the backbone's plan of
 //! the tenth session (Im2col, NCHW) its fourth convolution over 16 positions took 0.97-1.03 of the
 //! third's time against 1.06-1.22 (five rounds, `runtime profile --graph backbone`). In the Morton

@@ -630,7 +630,7 @@ pub fn preprocess(frames: &[u8], img: &ImageSpec, order: Option<&crate::morton::
 /// summed axis (`ConcatThenEinsum`: the LSTM's [v, heading, prev_action] input) and by the slices taken of its
 /// output (`PushSliceUp`: the four gates). Right for large products; for the LSTM cells' small ones every split
 /// product pays tract's fixed cost per product again, so the recurrent graphs keep one product per input and cell
-/// (decoder at 10 rows 218-229 -> 144-154 us a call, encoder 1.9-2.5 -> 1.2-1.4 ms: `runtime profile`, README).
+/// (decoder at 10 rows 218-229 -> 144-154 us a call, encoder 1.9-2.5 -> 1.2-1.4 ms: `runtime profile`, runtime/PERFORMANCE.md "Eighth session").
 /// The head and the backbone gain from them and keep them.
 const SPLITTING_PASSES: [&str; 2] = ["PushSliceUp", "ConcatThenEinsum"];
 
