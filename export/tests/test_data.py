@@ -34,3 +34,19 @@ def test_gold_actions_replay(episodes):
                     assert worlds[m].can_move(p)
                 p = worlds[m].step(p, a)
             assert p == e["goal_pose"] and e["gold"][-1] == data.STOP
+
+
+def test_breakdown_bins_a_sentence_by_entity_words_length_and_gold_actions():
+    import numpy as np
+    from export import breakdown
+    assert breakdown.kinds("go forward twice", 2) == {"entity words": "0", "words": "<=6", "gold actions": "<=3"}
+    assert breakdown.kinds("walk to the sofa on the blue hall then turn left", 4) == \
+        {"entity words": "2+", "words": "7-12", "gold actions": "4-7"}
+    assert breakdown.kinds(" ".join(["the lamp"] + ["go"] * 12), 8)["words"] == "13+"
+    test = [{"text": "go to the lamp", "gold": [0, 0]}, {"text": "turn left", "gold": [1, 3]}]
+    base = np.array([[True, True], [True, False]])
+    rest = np.array([[False, True], [False, True]])
+    lines = breakdown.table(base, rest, test)
+    assert lines[0].startswith("all: 2 episodes, baseline 75.00, others 50.00 (-25.00)")
+    assert any("entity words 1" in l and "baseline 100.00, others   0.00" in l for l in lines)
+    assert lines[-1].endswith("every other fails: 1; the baseline's all fail and every other succeeds: 0; all fail: 0")

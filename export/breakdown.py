@@ -1,0 +1,92 @@
+"""Where one group of models gains on another, episode by episode: success per kind of sentence.
+
+python -m export.breakdown models/lo oracle-swap-md-nohead-kdvl2 oracle-swap-md-nohead-kdvl3 --folds grid l
+
+The first name is the baseline, the rest are pooled (every trained seed of each configuration, or the shipped
+model of a `models/<prefix>`). Test halves, beam 10, each group's success averaged over its models. A sentence
+is described by how many of the entity swap's words it has (train.LEXICON: items, floors, paintings), its
+length in words and its gold length in actions.
+"""
+import argparse
+import re
+
+import numpy as np
+
+from . import data
+
+BINS = {"entity words": (0, 1, 2), "words": (6, 12), "gold actions": (3, 7)}
+
+
+def kinds(text, gold):
+    """The bins of one episode: {"entity words": "0" | "1" | "2+", "words": "<=6" | "7-12" | "13+", ...}."""
+    from .train import LEXICON
+    words = re.findall(r"[a-z0-9]+", text.lower())
+    n = sum(w in LEXICON for w in words)
+    def upto(v, edges):
+        lo = 0
+        for e in edges:
+            if v <= e:
+                return f"<={e}" if lo == 0 else f"{lo}-{e}"
+            lo = e + 1
+        return f"{lo}+"
+    return {"entity words": "0" if n == 0 else "1" if n == 1 else "2+", "words": upto(len(words), BINS["words"]),
+            "gold actions": upto(gold, BINS["gold actions"])}
+
+
+def outcomes(configs, fold, K=10):
+    """[models, test episodes] bool: each trained model of `configs` on this fold's test half."""
+    import torch
+    from .agent import Agent
+    from .model import load_navigator
+    from .train import load_features, trained_seeds
+    torch.set_num_threads(1)
+    worlds, (_, _, test) = data.load_worlds(), data.splits(data.load_episodes(), fold)
+    tables = {}
+    rows = []
+    for name, ck in trained_seeds(configs, fold):
+        feats = None
+        if ck["kind"] == "vg":
+            spec = tuple(ck["training"]["config"].get(k, d) for k, d in
+                         (("features", "cnn"), ("cnn", "compact"), ("perception_worlds", 400)))
+            if spec not in tables:
+                tables[spec] = load_features(fold, worlds, *spec)
+            feats = tables[spec]
+        agent = Agent(load_navigator(ck), data.Vocab(ck["vocab"]), worlds, feats)
+        rows.append([bool(data.success(agent.run(e, K).pose, e["goal_pose"])) for e in test])
+        print(f"  {fold} {name}: {100 * np.mean(rows[-1]):.2f}", flush=True)
+    return np.array(rows), test
+
+
+def table(base, rest, test):
+    """Lines: per bin, episodes, the baseline's and the others' mean success, the difference."""
+    b, r = base.mean(0), rest.mean(0)
+    ks = [kinds(e["text"], len(e["gold"])) for e in test]
+    out = [f"all: {len(test)} episodes, baseline {100 * b.mean():.2f}, others {100 * r.mean():.2f} "
+           f"({100 * (r.mean() - b.mean()):+.2f})"]
+    for key in BINS:
+        for v in sorted({k[key] for k in ks}, key=lambda s: int(re.match(r"<?=?(\d+)", s).group(1))):
+            ix = np.array([k[key] == v for k in ks])
+            out.append(f"  {key:12} {v:5} {ix.sum():4d} episodes: baseline {100 * b[ix].mean():6.2f}, "
+                       f"others {100 * r[ix].mean():6.2f} ({100 * (r[ix].mean() - b[ix].mean()):+6.2f})")
+    every = rest.all(0); none = ~rest.any(0)
+    out.append(f"  the baseline's models all succeed and every other fails: {(base.all(0) & none).sum()}; the "
+               f"baseline's all fail and every other succeeds: {(~base.any(0) & every).sum()}; all fail: "
+               f"{(~base.any(0) & none).sum()}")
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("base", help="the baseline: a sweep configuration or models/<prefix>")
+    ap.add_argument("others", nargs="+", help="configurations (or models/<prefix>) pooled against it")
+    ap.add_argument("--folds", nargs="+", choices=data.MAPS, default=list(data.MAPS))
+    a = ap.parse_args()
+    for fold in a.folds:
+        base, test = outcomes([a.base], fold)
+        rest, _ = outcomes(a.others, fold)
+        print(f"{fold}: {a.base} ({len(base)} models) against {' + '.join(a.others)} ({len(rest)} models)")
+        print("\n".join(table(base, rest, test)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
