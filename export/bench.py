@@ -11,8 +11,8 @@ python -m export.bench --model models/vg-jelly --flops              # FLOPs per 
 Stages of one step: frame_receive (the four views into the input buffer), preprocess (u8 -> normalised f32
 NCHW), backbone, head, decoder (summed over the beam rounds), decoder_beam (step minus preprocess, backbone
 and head: decoder calls, atlas look-ups, beam bookkeeping), total. The peer computes the live frames'
-features once per step (no view reuse) and, like the runtime, the head once per pose and instruction (the
-runtime's head cache); heap allocations are not counted in Python.
+features once per step (no view reuse) and, like the runtime, the head once per pose and features seen (the
+runtime's head cache, kept across instructions); heap allocations are not counted in Python.
 """
 import argparse
 import json
@@ -30,6 +30,7 @@ from .beam import beam_search
 
 SCHEMA = "sailnav-bench/1"
 STAGES = ["frame_receive", "preprocess", "backbone", "head", "decoder", "decoder_beam", "total"]
+HEAD_CACHE = 256  # entries before the head cache starts afresh (navigator.rs HeadCache: half its 512 slots)
 
 
 # ---------------------------------------------------------------- common
@@ -252,6 +253,7 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
         eye = np.eye(4, dtype=np.float32)
         done = 0
         ep_i = 0
+        seen = {}  # pose -> (features, head output), kept across instructions as navigator.rs HeadCache keeps it
         while done < total_steps:
             ep = test[ep_i % len(test)]
             ep_i += 1
@@ -263,7 +265,6 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
             tp = plan_tokens(len(ids), T)
             states, mask = states[:, :tp], mask[:, :tp]
             pose, prev, h, c, n_steps = ep["start_pose"], None, h0[0], c0[0], 0
-            seen = {}  # pose -> (features, head output) since this instruction began
             taken = []
             while True:
                 tm = dict.fromkeys(STAGES, 0.0)
@@ -292,7 +293,7 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
                             u[r] = np.concatenate([atlas[(p[0], p[1], dr)] for dr in data.view_directions(p[2])])
                     a = time.perf_counter()
                     # The runtime's head cache (navigator.rs HeadCache): the head runs once per pose whose
-                    # features were not seen at that pose since the instruction began.
+                    # features were not seen at that pose before, in this instruction or an earlier one.
                     v = np.empty((len(poses), V), np.float32)
                     fresh = {}
                     for r, p in enumerate(poses):
@@ -305,6 +306,8 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
                         out = eng.head(u[[rs[0] for rs in fresh.values()]])
                         for (p, rs), o in zip(fresh.items(), out):
                             v[rs] = o
+                            if p not in seen and len(seen) >= HEAD_CACHE:
+                                seen.clear()  # half of the runtime's 512 slots: it starts afresh too
                             seen[p] = (u[rs[0]].copy(), o)
                     n_head_rows += len(fresh)
                     n_dec_rows += len(poses)

@@ -91,11 +91,12 @@ fn bench_latency_json_has_every_field_and_sane_numbers() {
     assert!(num(&v, "beam") >= 1.0);
     assert!(num(&v, "episodes") >= 1.0);
     assert!(num(&v, "rounds_per_step") >= 1.0);
-    // every round scores at least one hypothesis; the head runs only on poses it has not seen since the
-    // instruction began (the beam revisits imagined poses), so on fewer rows than the decoder
+    // every round scores at least one hypothesis; the head runs only on poses whose features it has not
+    // seen there before (the beam revisits imagined poses, and instructions on one map revisit them again),
+    // so on fewer rows than the decoder, and at least once
     let (head, dec) = (num(&v, "head_rows_per_step"), num(&v, "decoder_rows_per_step"));
     assert!(dec >= num(&v, "rounds_per_step"), "decoder rows {dec} per step");
-    assert!(head >= 1.0 && head < dec, "head rows {head} per step against decoder rows {dec}: the head cache serves none");
+    assert!(head > 0.0 && head < dec, "head rows {head} per step against decoder rows {dec}");
     assert!(num(&v, "backbone_runs_per_step") + num(&v, "backbone_reused_per_step") >= 1.0, "the live frames are observed every step");
     assert!(v["view_reuse"].is_boolean());
     assert_eq!(num(&v, "allocations.own_per_step_max"), 0.0, "the runtime's own code allocated in the step loop");

@@ -267,3 +267,38 @@ fn the_backbone_runs_as_products_and_computes_what_its_onnx_file_computes() {
         assert!(scale > 0.0 && d <= 1e-5 * scale.max(1.0), "{name}: the products differ from the ONNX plan by {d:e} (features up to {scale})");
     }
 }
+
+#[test]
+fn the_head_cache_serves_later_instructions_and_other_maps_without_changing_an_answer() {
+    use sailnav::pose::{Heading, Pose};
+    let sail = Sail::load(&sail_dir(None)).unwrap();
+    let dir = root().join("models/vg-jelly");
+    let mut nav = Navigator::new(Model::load(&dir, 10).unwrap()).unwrap();
+    let maps = [sail.map("jelly").unwrap(), sail.map("grid").unwrap()];
+    let mut atlases: Vec<Atlas> = maps.iter().map(|m| Atlas::build(&mut nav.model, m).unwrap()).collect();
+    let starts: Vec<Pose> = maps.iter().map(|m| Pose::new(m.nodes[0].x, m.nodes[0].y, Heading::North)).collect();
+    let text = "go forward to the chair and turn left";
+    // (actions, head rows over the whole decode) of one instruction on map i
+    let mut decode = |nav: &mut Navigator, i: usize| {
+        nav.begin(text, starts[i]).unwrap();
+        let mut rows = 0;
+        while !nav.round(World::Known(maps[i]), &mut atlases[i]).unwrap() {
+            rows += nav.stats().head_rows;
+        }
+        rows += nav.stats().head_rows;
+        (nav.decode(text, starts[i], World::Known(maps[i]), &mut atlases[i]).unwrap().actions, rows)
+    };
+    let (first, rows1) = decode(&mut nav, 0);
+    let (again, rows2) = decode(&mut nav, 0);
+    assert!(rows1 > 0, "the first instruction runs the head");
+    assert_eq!(rows2, 0, "the same instruction again finds every pose's head output cached");
+    // Another map's atlas at poses the cache holds for jelly: its features differ, so the head runs
+    // again, and the answers equal a fresh navigator's.
+    let (other, rows3) = decode(&mut nav, 1);
+    assert!(rows3 > 0, "grid's poses are not jelly's");
+    let (back, _) = decode(&mut nav, 0);
+    let mut fresh = Navigator::new(Model::load(&dir, 10).unwrap()).unwrap();
+    assert_eq!(first, again);
+    assert_eq!(back, first);
+    assert_eq!(other, decode(&mut fresh, 1).0);
+}

@@ -1,7 +1,7 @@
 //! Fixed memory, on the runtime binary's own allocator: the TLSF heap (`sailnav::heap`) over a
-//! region reserved and faulted in at start. 10 000 navigator rounds per mode (greedy on live
-//! frames with and without view reuse, beam 10 over the atlas, language-only beam 10) after a
-//! warm-up; in the steady rounds:
+//! region reserved and faulted in at start. 10 000 navigator rounds per mode (greedy on a camera's
+//! frames and on frames that never change, beam 10 over the atlas alone and with a camera at the
+//! start pose, language-only beam 10) after a warm-up; in the steady rounds:
 //! - the region's high-water mark (bytes in use at most) and its furthest offset reached do not
 //!   move;
 //! - the runtime's own code allocates nothing;
@@ -21,7 +21,7 @@ use sailnav::beam::World;
 use sailnav::heap::{self, FixedHeap};
 use sailnav::model::{Kind, Model};
 use sailnav::navigator::Navigator;
-use sailnav::observe::{Live, Observer};
+use sailnav::observe::{Live, Observation, Observer};
 use sailnav::sail::{sail_dir, Sail};
 use sailnav::pose::{Heading, Pose};
 
@@ -44,6 +44,29 @@ struct Round {
     /// Minor page faults from the end of the previous round to the end of this one (the encoder
     /// run of a new instruction included).
     faults: u64,
+}
+
+/// A camera: its frames at `pose` are never twice the same (one byte moves per observation, as sensor
+/// noise moves them), so neither view reuse nor the head cache serves them, as on a robot. Elsewhere
+/// the atlas, if any, imagines the pose.
+struct Camera<'a> {
+    pose: Pose,
+    frames: Vec<u8>,
+    n: u8,
+    atlas: Option<&'a mut Atlas>,
+}
+
+impl Observer for Camera<'_> {
+    fn observe(&mut self, pose: Pose) -> anyhow::Result<Observation<'_>> {
+        match self.atlas.as_deref_mut() {
+            Some(a) if pose != self.pose => a.observe(pose),
+            _ => {
+                self.n = self.n.wrapping_add(1);
+                self.frames[0] = self.n;
+                Ok(Observation::Frames(&self.frames))
+            }
+        }
+    }
 }
 
 /// Runs WARMUP + STEPS rounds, restarting the instruction whenever the beam is done. Returns the
@@ -157,22 +180,28 @@ fn steady_state_loop_has_a_fixed_footprint() {
     let mut nav = Navigator::new(Model::load(&vg, 1).unwrap()).unwrap();
     let size = nav.model.image().unwrap().width as u32;
     let views = sailnav::render::render_pose(map, start, size);
+    // A camera's frames differ every step: the backbone and the head run on every step, the worst
+    // case. The same frames every step are reused without a backbone run, and their head output
+    // comes from the cache: the best case.
+    let mut camera = Camera { pose: start, frames: views.concat(), n: 0, atlas: None };
+    let l = "vg greedy, a camera, backbone and head every round";
+    check(l, &run(l, &mut nav, World::Unknown, &mut camera, start));
     let mut live = Live { frames: views.concat() };
-    // The same frames every step would be reused without a backbone run: measure the worst
-    // case, the backbone on every step, and then the reusing path.
-    nav.set_view_reuse(false);
-    let l = "vg greedy, live frames, backbone every round";
-    check(l, &run(l, &mut nav, World::Unknown, &mut live, start));
-    nav.set_view_reuse(true);
-    let l = "vg greedy, live frames, views reused";
+    let l = "vg greedy, the same frames, views reused";
     check(l, &run(l, &mut nav, World::Unknown, &mut live, start));
     drop(nav);
 
-    // Beam of 10 over the atlas: the paper's offline decoding.
+    // Beam of 10 over the atlas: the paper's offline decoding; then the robot's, a camera at the
+    // start pose and the atlas imagining the rest (the head runs in the rounds that reach the start).
     let mut nav = Navigator::new(Model::load(&vg, 10).unwrap()).unwrap();
     let mut atlas = Atlas::build(&mut nav.model, map).unwrap();
     let l = "vg beam 10, atlas";
     check(l, &run(l, &mut nav, World::Known(map), &mut atlas, start));
+    let mut camera = Camera { pose: start, frames: views.concat(), n: 0, atlas: Some(&mut atlas) };
+    let l = "vg beam 10, a camera at the start, atlas elsewhere";
+    let steady = run(l, &mut nav, World::Known(map), &mut camera, start);
+    check(l, &steady);
+    assert!(steady.iter().any(|r| r.rung.1.is_some()) && steady.iter().any(|r| r.rung.1.is_none()), "{l}: expected rounds with and without a head run");
     drop((nav, atlas));
 
     let lo = first_model(Kind::Lo).expect("models/ holds no language-only model");

@@ -79,7 +79,7 @@ struct Core {
     fresh: HVec<usize, MAX_BEAM>,
     slot_of_row: HVec<usize, MAX_BEAM>,
     rows: HVec<usize, MAX_BEAM>,
-    /// Head outputs of the poses seen since `begin`.
+    /// Head outputs of the poses seen, kept across instructions.
     seen: HeadCache,
     /// The last frame set the backbone ran on and its features.
     last_views: LastViews,
@@ -133,10 +133,12 @@ impl LastViews {
     }
 }
 
-/// The head's output v for the last features u seen at each pose since `begin`. A beam revisits
-/// the same imagined poses round after round and the atlas never changes, so most rounds need no
-/// head run. An entry serves only when its u is bit for bit the one observed now (a live frame set
-/// at a pose replaces the entry); when the table is full, new poses are computed and not kept.
+/// The head's output v for the last features u seen at each pose. A beam revisits the same imagined
+/// poses round after round, and instruction after instruction on one map, and the atlas never
+/// changes, so most rounds need no head run. v is a function of u alone, so an entry serves
+/// whenever its u is bit for bit the one observed now, whatever instruction or map it came from (a
+/// live frame set at a pose replaces the entry). The table lives as long as the navigator; when it
+/// is half full it starts afresh (another map's poses, a camera that drifts).
 struct HeadCache {
     poses: Vec<Option<Pose>>,
     u: Vec<f32>,
@@ -183,10 +185,11 @@ impl HeadCache {
     }
 
     fn put(&mut self, pose: Pose, u: &[f32], v: &[f32]) {
-        let k = self.slot(pose);
+        let mut k = self.slot(pose);
         if self.poses[k].is_none() {
             if self.len >= Self::SLOTS / 2 {
-                return;
+                self.clear();
+                k = self.slot(pose);
             }
             self.len += 1;
             self.poses[k] = Some(pose);
@@ -230,7 +233,7 @@ impl Scorer for Scoring<'_> {
         core.stats.tokens = tp;
         if model.kind() == Kind::Vg {
             // Each distinct pose of the round gets its features u (backbone or atlas), then its head
-            // output v from the cache when the same u was seen at that pose since `begin`; the head
+            // output v from the cache when the same u was seen at that pose before; the head
             // runs on the rest only, in one batch of the smallest rung that holds them.
             core.cache.clear();
             core.fresh.clear();
@@ -477,7 +480,6 @@ impl Navigator {
         self.core.h[..hd].copy_from_slice(enc.output_f32(hi)?);
         self.core.c[..hd].copy_from_slice(enc.output_f32(ci)?);
         self.core.n_tokens = n;
-        self.core.seen.clear();
         self.beam.max_steps = self.model.manifest.max_steps;
         self.beam.reset(start);
         self.live.pose = start;
