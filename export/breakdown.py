@@ -3,7 +3,8 @@
 python -m export.breakdown models/lo oracle-swap-md-nohead-kdvl2 oracle-swap-md-nohead-kdvl3 --folds grid l
 
 The first name is the baseline, the rest are pooled (every trained seed of each configuration, or the shipped
-model of a `models/<prefix>`). Test halves, beam 10, each group's success averaged over its models. A sentence
+model of a `models/<prefix>`). Test halves (`--split dev`: dev), beam 10, each group's success averaged over
+its models. A sentence
 is described by how many of the entity swap's words it has (train.LEXICON: items, floors, paintings), its
 length in words and its gold length in actions.
 """
@@ -33,14 +34,15 @@ def kinds(text, gold):
             "gold actions": upto(gold, BINS["gold actions"])}
 
 
-def outcomes(configs, fold, K=10):
-    """[models, test episodes] bool: each trained model of `configs` on this fold's test half."""
+def outcomes(configs, fold, split="test", K=10):
+    """[models, episodes] bool: each trained model of `configs` on this fold's dev or test half."""
     import torch
     from .agent import Agent
     from .model import load_navigator
     from .train import load_features, trained_seeds
     torch.set_num_threads(1)
-    worlds, (_, _, test) = data.load_worlds(), data.splits(data.load_episodes(), fold)
+    worlds, (_, dev, test) = data.load_worlds(), data.splits(data.load_episodes(), fold)
+    test = dev if split == "dev" else test
     tables = {}
     rows = []
     for name, ck in trained_seeds(configs, fold):
@@ -80,11 +82,12 @@ def main():
     ap.add_argument("base", help="the baseline: a sweep configuration or models/<prefix>")
     ap.add_argument("others", nargs="+", help="configurations (or models/<prefix>) pooled against it")
     ap.add_argument("--folds", nargs="+", choices=data.MAPS, default=list(data.MAPS))
+    ap.add_argument("--split", choices=["dev", "test"], default="test")
     a = ap.parse_args()
     for fold in a.folds:
-        base, test = outcomes([a.base], fold)
-        rest, _ = outcomes(a.others, fold)
-        print(f"{fold}: {a.base} ({len(base)} models) against {' + '.join(a.others)} ({len(rest)} models)")
+        base, test = outcomes([a.base], fold, a.split)
+        rest, _ = outcomes(a.others, fold, a.split)
+        print(f"{fold} {a.split}: {a.base} ({len(base)} models) against {' + '.join(a.others)} ({len(rest)} models)")
         print("\n".join(table(base, rest, test)), flush=True)
 
 
