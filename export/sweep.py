@@ -108,6 +108,11 @@ CONFIGS = {
                                          "--encoder-hidden", "150"],
     # its fair baseline: language only at the same width
     "lo-w150": ["--kind", "lo", *SHIPPED, "--encoder-hidden", "150"],
+    # kdvl2 with dropout 0.5 instead of the shipped 0.3 (chosen in the first session for the models without
+    # features): the oracle's training loss falls far below language only's, so it may want more regularising
+    "oracle-swap-md-nohead-kdvl2-do5": ["--kind", "vg", "--features", "oracle", "--dropout", "0.5", "--word-dropout",
+                                        "0.1", "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
+                                        "--distill-from", "models/vg@840d35e", "models/lo@840d35e", "--distill", "0.5"],
     # the shipped recipe and teachers, half the batches on the features of random-camera renders of the training maps
     # (render --perturb random: the generated worlds' camera ranges, not the five changes it is tested on)
     "px-patch-swap-md-nohead-kdvl-cam": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
