@@ -15,13 +15,14 @@ import numpy as np
 
 from . import data
 
-BINS = {"entity words": (0, 1, 2), "words": (6, 12), "gold actions": (3, 7)}
+BINS = {"words": (6, 12), "gold actions": (3, 7)}  # upper edges; entity words are binned 0, 1, 2+
+KINDS = ("entity words", *BINS)
 
 
 def kinds(text, gold):
     """The bins of one episode: {"entity words": "0" | "1" | "2+", "words": "<=6" | "7-12" | "13+", ...}."""
     from .train import LEXICON
-    words = re.findall(r"[a-z0-9]+", text.lower())
+    words = data.tokenize(text)
     n = sum(w in LEXICON for w in words)
     def upto(v, edges):
         lo = 0
@@ -39,7 +40,7 @@ def outcomes(configs, fold, split="test", K=10):
     import torch
     from .agent import Agent
     from .model import load_navigator
-    from .train import load_features, trained_seeds
+    from .train import feature_spec, load_features, trained_seeds
     torch.set_num_threads(1)
     worlds, (_, dev, test) = data.load_worlds(), data.splits(data.load_episodes(), fold)
     test = dev if split == "dev" else test
@@ -48,8 +49,7 @@ def outcomes(configs, fold, split="test", K=10):
     for name, ck in trained_seeds(configs, fold):
         feats = None
         if ck["kind"] == "vg":
-            spec = tuple(ck["training"]["config"].get(k, d) for k, d in
-                         (("features", "cnn"), ("cnn", "compact"), ("perception_worlds", 400)))
+            spec = feature_spec(ck["training"]["config"])
             if spec not in tables:
                 tables[spec] = load_features(fold, worlds, *spec)
             feats = tables[spec]
@@ -65,7 +65,7 @@ def table(base, rest, test):
     ks = [kinds(e["text"], len(e["gold"])) for e in test]
     out = [f"all: {len(test)} episodes, baseline {100 * b.mean():.2f}, others {100 * r.mean():.2f} "
            f"({100 * (r.mean() - b.mean()):+.2f})"]
-    for key in BINS:
+    for key in KINDS:
         for v in sorted({k[key] for k in ks}, key=lambda s: int(re.match(r"<?=?(\d+)", s).group(1))):
             ix = np.array([k[key] == v for k in ks])
             out.append(f"  {key:12} {v:5} {ix.sum():4d} episodes: baseline {100 * b[ix].mean():6.2f}, "

@@ -278,15 +278,18 @@ fn the_head_cache_serves_later_instructions_and_other_maps_without_changing_an_a
     let mut atlases: Vec<Atlas> = maps.iter().map(|m| Atlas::build(&mut nav.model, m).unwrap()).collect();
     let starts: Vec<Pose> = maps.iter().map(|m| Pose::new(m.nodes[0].x, m.nodes[0].y, Heading::North)).collect();
     let text = "go forward to the chair and turn left";
-    // (actions, head rows over the whole decode) of one instruction on map i
+    // (the answer's actions, head rows over all its rounds) of one instruction on map i
     let mut decode = |nav: &mut Navigator, i: usize| {
         nav.begin(text, starts[i]).unwrap();
         let mut rows = 0;
-        while !nav.round(World::Known(maps[i]), &mut atlases[i]).unwrap() {
+        loop {
+            let done = nav.round(World::Known(maps[i]), &mut atlases[i]).unwrap();
             rows += nav.stats().head_rows;
+            if done {
+                break;
+            }
         }
-        rows += nav.stats().head_rows;
-        (nav.decode(text, starts[i], World::Known(maps[i]), &mut atlases[i]).unwrap().actions, rows)
+        (nav.beam.answer().actions.to_vec(), rows)
     };
     let (first, rows1) = decode(&mut nav, 0);
     let (again, rows2) = decode(&mut nav, 0);

@@ -9,10 +9,7 @@ set -u
 cd "$(dirname "$0")/../.."
 A=$1; B=$2; N=${STEPS:-189}
 O=build/gap/$(date +%H%M%S); mkdir -p $O
-# The sweep first (it starts the next run when one ends), then every training process.
-pids=$(pgrep -f "export.sweep" | tr '\n' ' '); kill -STOP $pids 2>/dev/null; sleep 1
-pids="$pids $(pgrep -f "export.train" | tr '\n' ' ')"; kill -STOP $pids 2>/dev/null
-trap 'kill -CONT $pids 2>/dev/null' EXIT; sleep 2
+. runtime/probes/pause-training.sh; sleep 2
 echo "load $(cut -d' ' -f1-3 /proc/loadavg) $(date +%T)" | tee $O/log.txt
 for i in 1 2 3; do
   for which in before after; do

@@ -6,9 +6,7 @@
 set -u
 cd "$(dirname "$0")/../.."
 R=$1; O=build/native/$(date +%H%M%S); mkdir -p $O
-pids=$(pgrep -f "export.sweep" | tr '\n' ' '); kill -STOP $pids 2>/dev/null; sleep 1
-pids="$pids $(pgrep -f "export.train" | tr '\n' ' ')"; kill -STOP $pids 2>/dev/null
-trap 'kill -CONT $pids 2>/dev/null' EXIT; sleep 5
+. runtime/probes/pause-training.sh; sleep 5
 for m in vg-jelly:${VG_ROUNDS:-5} lo-jelly:${LO_ROUNDS:-3}; do
   M=${m%%:*}
   for r in $(seq ${m##*:}); do
@@ -26,7 +24,7 @@ for model in ("vg-jelly", "lo-jelly"):
     for s in ("preprocess", "backbone", "head", "decoder", "decoder_beam", "total"):
         v = [(d["stages"][s]["p50_ms"], d["native"]["stages"][s]["p50_ms"]) for d in runs]
         if not all(n for _, n in v):
-            continue  # a language-only model has no backbone or head
+            continue  # a language-only model has no backbone or head; a cached head runs in no step
         q = [t / n for t, n in v]
         print(f"  {s:13} {st.median(t for t, _ in v):.3f} {st.median(n for _, n in v):.3f} "
               f"{st.median(q):.2f} ({min(q):.2f}-{max(q):.2f})  {' / '.join(f'{x:.2f}' for x in q)}")
