@@ -151,6 +151,27 @@ def gold_poses(world, ep):
     return poses
 
 
+def chains(eps):
+    """Each sentence joined with the next of its paragraph ("P-k" and "P-k+1") where the first ends where the
+    second starts: one episode of both texts, the first's actions without its STOP, then the second's. SAIL's
+    sentences are mostly short; these teach the longer routes and the clause after clause that few single
+    sentences have. Pairs over MAX_STEPS actions or MAX_TOKENS words are left out."""
+    by_id = {(e["map"], e["id"]): e for e in eps}
+    out = []
+    for a in eps:
+        para, k = a["id"].rsplit("-", 1)
+        b = by_id.get((a["map"], f"{para}-{int(k) + 1}"))
+        if b is None or a["goal_pose"] != b["start_pose"]:
+            continue
+        text = f"{a['text']} {b['text']}"
+        gold = a["gold"][:-1] + b["gold"]
+        if len(gold) > MAX_STEPS or len(tokenize(text)) > MAX_TOKENS:
+            continue
+        out.append({**b, "id": f"{a['id']}+{int(k) + 1}", "text": text, "start": a["start"], "start_pose": a["start_pose"],
+                    "actions": [ACTIONS[x] for x in gold], "gold": gold})
+    return out
+
+
 def splits(episodes, heldout):
     """train = the two other maps; dev = first n//2 of heldout (file order); test = the rest."""
     train = [e for m in MAPS if m != heldout for e in episodes[m]]

@@ -113,6 +113,13 @@ CONFIGS = {
     "oracle-swap-md-nohead-kdvl2-do5": ["--kind", "vg", "--features", "oracle", "--dropout", "0.5", "--word-dropout",
                                         "0.1", "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
                                         "--distill-from", "models/vg@840d35e", "models/lo@840d35e", "--distill", "0.5"],
+    # kdvl2 also trained on each sentence joined with the next of its paragraph (data.chains): no model solves a
+    # route of 8+ gold actions on grid or l, and the training half has few (single sentences of 8+: 3 %)
+    "oracle-swap-md-nohead-kdvl2-ch": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
+                                       "--modality-dropout", "0.3", "--no-heading", "--distill-from",
+                                       "models/vg@840d35e", "models/lo@840d35e", "--distill", "0.5", "--chains"],
+    # its fair baseline: language only with the same joined sentences
+    "lo-ch": ["--kind", "lo", *SHIPPED, "--chains"],
     # the shipped recipe and teachers, half the batches on the features of random-camera renders of the training maps
     # (render --perturb random: the generated worlds' camera ranges, not the five changes it is tested on)
     "px-patch-swap-md-nohead-kdvl-cam": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,

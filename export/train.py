@@ -386,7 +386,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
               features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0,
               ema=0.0, distill_from=None, distill=0.5, perception_worlds=400, camera=0.0,
-              clean_teacher=False, enc_hidden=ENC_HIDDEN):
+              clean_teacher=False, enc_hidden=ENC_HIDDEN, chains=False):
     """ema > 0: dev selection, best.pt and the exported model use an exponential moving average of the weights
     (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
     that best-of-epochs selection on a small dev half otherwise picks up.
@@ -405,6 +405,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
     if max_train:
         train, dev = train[:max_train], dev[:max_train]
     vocab = data.Vocab.build(e["text"] for e in train)
+    if chains:  # after the vocabulary too (the same words); the training half only
+        train = train + data.chains(train)
     if templates:  # after the vocabulary: templated sentences add no word (export/templates.py)
         train = train + templated(worlds, [m for m in data.MAPS if m != heldout], templates,
                                   np.random.default_rng(10_000 + seed))
@@ -455,6 +457,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         cfg.update(camera=camera, cameras=len(cameras))
     if clean_teacher:
         cfg.update(clean_teacher=True)
+    if chains:
+        cfg.update(chains=True)
     if teachers:
         cfg.update(distill=distill, teachers=teacher_paths)
     if state["epoch"] == 0:
@@ -838,6 +842,8 @@ def main():
     ap.add_argument("--clean-teacher", action="store_true",
                     help="with --camera: a teacher that reads the student's features reads the clean ones in camera batches")
     ap.add_argument("--modality-dropout", type=float, default=0.0, help="share of sequences trained blind")
+    ap.add_argument("--chains", action="store_true",
+                    help="also train on each sentence joined with the next of its paragraph (data.chains)")
     ap.add_argument("--encoder-hidden", type=int, default=ENC_HIDDEN,
                     help="each direction's width in the encoder LSTM (the paper's 100); the decoder's is twice it")
     ap.add_argument("--no-heading", action="store_true", help="drop the absolute heading from the decoder input")
@@ -877,7 +883,7 @@ def main():
                   modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn,
                   templates=a.templates, ema=a.ema, distill_from=a.distill_from, distill=a.distill,
                   perception_worlds=a.perception_worlds, camera=a.camera,
-                  clean_teacher=a.clean_teacher, enc_hidden=a.encoder_hidden)
+                  clean_teacher=a.clean_teacher, enc_hidden=a.encoder_hidden, chains=a.chains)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 

@@ -36,6 +36,31 @@ def test_gold_actions_replay(episodes):
             assert p == e["goal_pose"] and e["gold"][-1] == data.STOP
 
 
+def test_chains_join_a_paragraphs_consecutive_sentences_into_one_route(episodes):
+    worlds = data.load_worlds()
+    eps = [e for m in data.MAPS for e in episodes[m]]
+    by_id = {(e["map"], e["id"]): e for e in eps}
+    got = data.chains(eps)
+    assert len(got) > len(eps) // 2  # most sentences have a next one that starts where they end
+    for c in got:
+        first, k = c["id"].split("+")
+        a = by_id[(c["map"], first)]
+        b = by_id[(c["map"], f"{first.rsplit('-', 1)[0]}-{k}")]
+        assert int(k) == int(first.rsplit("-", 1)[1]) + 1
+        assert c["text"] == f"{a['text']} {b['text']}"
+        assert c["gold"] == a["gold"][:-1] + b["gold"] and c["gold"].count(data.STOP) == 1
+        p = c["start_pose"]
+        assert p == a["start_pose"]
+        for x in c["gold"]:
+            p = worlds[c["map"]].step(p, x)
+        assert p == c["goal_pose"] == b["goal_pose"]
+        assert len(c["gold"]) <= data.MAX_STEPS and len(data.tokenize(c["text"])) <= data.MAX_TOKENS
+    # a pair whose first sentence does not end where the next starts is not joined
+    a, b = dict(eps[0]), dict(by_id[(eps[0]["map"], "2-2")])
+    b["start_pose"] = (99, 99, 0)
+    assert [c["id"] for c in data.chains([a, b])] == []
+
+
 def test_breakdown_bins_a_sentence_by_entity_words_length_and_gold_actions():
     import numpy as np
     from export import breakdown

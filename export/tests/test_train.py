@@ -434,3 +434,13 @@ def test_a_wider_model_trains_resumes_teaches_and_exports_at_its_width(tmp_path,
     # the paper's width records nothing, as every run before the option
     narrow = train.train_nav("lo", "jelly", epochs=1, **dict(kw, enc_hidden=100, name="n"))
     assert "enc_hidden" not in narrow[6] and narrow[0].decoder.hidden == 200
+
+
+def test_chains_join_the_training_half_only_and_are_recorded(tmp_path, episodes):
+    *_, (tr, dev, test), state, cfg, _ = train.train_nav("lo", "jelly", epochs=1, patience=5, batch=8,
+                                                         max_train=40, out_dir=tmp_path, quiet=True, chains=True)
+    plain, plain_dev, plain_test = data.splits(episodes, "jelly")
+    joined = data.chains(plain[:40])
+    assert joined and tr == plain[:40] + joined
+    assert dev == plain_dev[:40] and test == plain_test
+    assert cfg["chains"] is True and cfg["n_train"] == 40 + len(joined)
