@@ -59,12 +59,23 @@ def outcomes(configs, fold, split="test", K=10):
     return np.array(rows), test
 
 
+def paired_interval(base, rest, draws=20_000, seed=0):
+    """The difference in mean success (others − baseline, points) and its 95 % interval from a paired bootstrap over
+    the episodes: how far the half's own sample of sentences moves the difference (the seeds' spread comes on top)."""
+    d = rest.mean(0) - base.mean(0)
+    rng = np.random.default_rng(seed)
+    boots = d[rng.integers(0, len(d), (draws, len(d)))].mean(1)
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return 100 * d.mean(), 100 * lo, 100 * hi
+
+
 def table(base, rest, test):
     """Lines: per bin, episodes, the baseline's and the others' mean success, the difference."""
     b, r = base.mean(0), rest.mean(0)
     ks = [kinds(e["text"], len(e["gold"])) for e in test]
+    diff, lo, hi = paired_interval(base, rest)
     out = [f"all: {len(test)} episodes, baseline {100 * b.mean():.2f}, others {100 * r.mean():.2f} "
-           f"({100 * (r.mean() - b.mean()):+.2f})"]
+           f"({diff:+.2f}; 95 % interval over the episodes {lo:+.2f} to {hi:+.2f})"]
     for key in KINDS:
         for v in sorted({k[key] for k in ks}, key=lambda s: int(re.match(r"<?=?(\d+)", s).group(1))):
             ix = np.array([k[key] == v for k in ks])

@@ -61,6 +61,22 @@ def test_chains_join_a_paragraphs_consecutive_sentences_into_one_route(episodes)
     assert [c["id"] for c in data.chains([a, b])] == []
 
 
+def test_the_breakdowns_interval_is_paired_over_episodes_and_narrows_with_more_of_them():
+    import numpy as np
+    from export import breakdown
+    rng = np.random.default_rng(1)
+    base = rng.random((3, 400)) < 0.6
+    assert breakdown.paired_interval(base, base) == (0.0, 0.0, 0.0)  # the same outcomes: no difference, no spread
+    rest = base.copy()
+    rest[:, :40] = True  # 40 of 400 episodes won by every other model
+    diff, lo, hi = breakdown.paired_interval(base, rest)
+    assert abs(diff - 100 * (rest.mean() - base.mean())) < 1e-9 and lo < diff < hi
+    # four times the episodes with the same pattern: about half the width
+    big_base, big_rest = np.tile(base, 4), np.tile(rest, 4)
+    d4, lo4, hi4 = breakdown.paired_interval(big_base, big_rest)
+    assert abs(d4 - diff) < 1e-9 and 0.4 < (hi4 - lo4) / (hi - lo) < 0.6
+
+
 def test_breakdown_bins_a_sentence_by_entity_words_length_and_gold_actions():
     import numpy as np
     from export import breakdown
@@ -72,6 +88,6 @@ def test_breakdown_bins_a_sentence_by_entity_words_length_and_gold_actions():
     base = np.array([[True, True], [True, False]])
     rest = np.array([[False, True], [False, True]])
     lines = breakdown.table(base, rest, test)
-    assert lines[0].startswith("all: 2 episodes, baseline 75.00, others 50.00 (-25.00)")
+    assert lines[0].startswith("all: 2 episodes, baseline 75.00, others 50.00 (-25.00; 95 % interval over the episodes")
     assert any("entity words 1" in l and "baseline 100.00, others   0.00" in l for l in lines)
     assert lines[-1].endswith("every other fails: 1; the baseline's all fail and every other succeeds: 0; all fail: 0")
