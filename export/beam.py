@@ -1,4 +1,5 @@
-"""Beam search exactly as the shared spec (interfaces: "Beam search"); K = 1 is greedy.
+"""Beam search exactly as the shared spec (interfaces: "Beam search"), ending as soon as the answer is settled
+(`settled`, the same answer in fewer rounds); K = 1 is greedy.
 
 The scorer is any callable score(poses, prev_actions, h, c) -> (log_probs [n,4], h_out [n,...], c_out [n,...])
 (numpy float32 log-probs); `can_move(pose)` gives MOVE legality. Scores are summed in float32 in path order
@@ -15,6 +16,14 @@ class Hyp:
     def __init__(self, pose, h, c, prev, score, actions, finished):
         self.pose, self.h, self.c, self.prev = pose, h, c, prev
         self.score, self.actions, self.finished = score, actions, finished
+
+
+def settled(beam):
+    """The answer can no longer change: the best hypothesis (the beam is sorted) has finished and scores strictly
+    above every unfinished one. Scores only fall as actions are added (log-softmax ≤ 0), so no unfinished one can end
+    at or above it and it keeps its place: running on until the K best have all finished gives the same answer."""
+    open_ = next((hy for hy in beam if not hy.finished), None)
+    return open_ is not None and beam[0].finished and beam[0].score > open_.score
 
 
 def beam_search(score, can_move, step, start, h0, c0, K=10, max_steps=MAX_STEPS, prev=None):
@@ -42,7 +51,7 @@ def beam_search(score, can_move, step, start, h0, c0, K=10, max_steps=MAX_STEPS,
             j += 1
         cands.sort(key=lambda hy: -float(hy.score))  # stable: ties keep hypothesis then action order
         beam = cands[:K]
-        if all(hy.finished for hy in beam):
+        if all(hy.finished for hy in beam) or settled(beam):
             break
     for hy in beam:
         if hy.finished:

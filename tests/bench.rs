@@ -86,7 +86,8 @@ fn check_common(v: &Value, positive_stages: &[&str]) {
 #[test]
 fn bench_latency_json_has_every_field_and_sane_numbers() {
     let v = bench(&["--latency"]);
-    check_common(&v, &["frame_receive", "head", "decoder", "decoder_beam", "total"]);
+    // not the head: its cache serves most steps, so its median step can be 0 (its rows are checked below)
+    check_common(&v, &["frame_receive", "decoder", "decoder_beam", "total"]);
     assert_eq!(v["mode"], "step");
     assert!(num(&v, "beam") >= 1.0);
     assert!(num(&v, "episodes") >= 1.0);

@@ -48,3 +48,28 @@ def test_cut_at_max_steps():
     # the best unfinished hypothesis, cut at 30 actions
     hy = beam_search(never_stop, WORLD.can_move, WORLD.step, (0, 0, 0), None, None, K=3)
     assert len(hy.actions) == 30 and not hy.finished and all(a == data.LEFT for a in hy.actions)
+
+
+def table_scorer(table, calls):
+    """A scorer whose log-probs depend only on the actions so far: each hypothesis's h carries its path."""
+    def score(poses, prevs, hs, cs):
+        calls.append(len(poses))
+        paths = [tuple(h or ()) + ((p,) if p is not None else ()) for h, p in zip(hs, prevs)]
+        return np.array([table(p) for p in paths], dtype=np.float32), paths, cs
+    return score
+
+
+def test_the_search_ends_once_the_best_finished_hypothesis_cannot_be_overtaken():
+    # the same tables as runtime/src/beam.rs's test of the same name: the two implementations stop alike
+    M, L, S = data.MOVE, data.LEFT, data.STOP
+    def table(p):
+        return {(): [-0.1, -3.0, -3.0, -2.0], (M,): [-3.0, -3.0, -3.0, -0.05]}.get(p, [-1.0] * 4)
+    calls = []
+    hy = beam_search(table_scorer(table, calls), lambda p: True, lambda p, a: p, (0, 0, 90), None, None, K=4)
+    assert len(calls) == 2 and hy.actions == [M, S] and abs(hy.score - (-0.15)) < 1e-6
+    # a finished best that only ties an unfinished one does not end it: round 3, not round 2
+    def tie(p):
+        return {(): [-1.0, -1.0, -9.0, -9.0], (M,): [-9.0, -9.0, -9.0, -1.0], (L,): [-1.0, -9.0, -9.0, -9.0]}.get(p, [-1.0] * 4)
+    calls = []
+    hy = beam_search(table_scorer(tie, calls), lambda p: True, lambda p, a: p, (0, 0, 90), None, None, K=2)
+    assert len(calls) == 3 and hy.actions == [M, S]

@@ -128,7 +128,19 @@ impl Beam {
     }
 
     pub fn done(&self) -> bool {
-        self.rounds >= self.max_steps || self.hyps.iter().all(|h| h.finished)
+        self.rounds >= self.max_steps || self.hyps.iter().all(|h| h.finished) || self.settled()
+    }
+
+    /// The answer can no longer change: the best hypothesis (the beam is sorted) has finished and
+    /// scores strictly above every unfinished one. Scores only fall as actions are added (the
+    /// decoder's outputs are log-softmax, ≤ 0), so no unfinished hypothesis can end at or above
+    /// it and it keeps its place: running on until the K best have all finished (DESIGN.md)
+    /// gives the same answer, after more rounds.
+    fn settled(&self) -> bool {
+        match (self.hyps.first(), self.hyps.iter().find(|h| !h.finished)) {
+            (Some(best), Some(open)) => best.finished && best.score > open.score,
+            _ => false,
+        }
     }
 
     /// One round: score, expand, keep the K best. Returns whether the search is over.
@@ -268,6 +280,39 @@ mod tests {
         while !beam.round(&mut Table(wants_move), World::Known(&map)).unwrap() {}
         assert_eq!(beam.answer().actions[0], Action::Move);
         assert_eq!(beam.answer().pose.x, 1);
+    }
+
+    #[test]
+    fn the_search_ends_once_the_best_finished_hypothesis_cannot_be_overtaken() {
+        use Action::*;
+        // After two rounds MOVE, STOP (-0.15) is finished and first; the rest score -3.1 or less and
+        // can only fall. Run on to the spec's end (the 4 best all finished), the MOVEs and LEFTs that
+        // win every tie would keep the beam open to max steps, for the same answer.
+        let table = |a: &[Action]| match a {
+            [] => [-0.1, -3.0, -3.0, -2.0],
+            [Move] => [-3.0, -3.0, -3.0, -0.05],
+            _ => [-1.0; 4],
+        };
+        let mut beam = Beam::new(4, 30);
+        beam.reset(Pose::new(0, 0, Heading::East));
+        while !beam.round(&mut Table(table), World::Unknown).unwrap() {}
+        assert_eq!(beam.rounds(), 2);
+        assert_eq!(beam.answer().actions.as_slice(), [Move, Stop]);
+        assert!((beam.answer().score - (-0.15)).abs() < 1e-6);
+        // A finished best that only ties an unfinished one does not end the search: at round 2 MOVE,
+        // STOP and LEFT, MOVE both score -2 (the finished one first, from the lower hypothesis); the
+        // search ends at round 3, when LEFT, MOVE's children have fallen below it.
+        let tie = |a: &[Action]| match a {
+            [] => [-1.0, -1.0, -9.0, -9.0],
+            [Move] => [-9.0, -9.0, -9.0, -1.0],
+            [Left] => [-1.0, -9.0, -9.0, -9.0],
+            _ => [-1.0; 4],
+        };
+        let mut beam = Beam::new(2, 30);
+        beam.reset(Pose::new(0, 0, Heading::East));
+        while !beam.round(&mut Table(tie), World::Unknown).unwrap() {}
+        assert_eq!(beam.rounds(), 3);
+        assert_eq!(beam.answer().actions.as_slice(), [Move, Stop]);
     }
 
     #[test]
