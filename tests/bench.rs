@@ -291,7 +291,7 @@ fn the_small_rungs_run_the_kernels_that_tile_their_rows_exactly() {
         }
     }
     assert_eq!(seen.into_iter().collect::<Vec<_>>(), [2, 4, 8], "the decoder's products run on its rows");
-    // The backbone's last product (morton.rs) multiplies over its 16 positions: four views of 2 x 2.
+    // The backbone's last convolution (morton.rs) runs over its 16 positions: four views of 2 x 2.
     let v = profile_json("models/vg-jelly", 1);
     let bb = v["graphs"].as_array().unwrap().iter().find(|g| g["graph"] == "backbone").unwrap();
     let infos: Vec<String> = bb["nodes"].as_array().unwrap().iter().filter(|n| n["op"] == "OptMatMul")
@@ -301,7 +301,7 @@ fn the_small_rungs_run_the_kernels_that_tile_their_rows_exactly() {
 
 #[test]
 fn the_backbone_s_products_apply_its_relus_as_they_store() {
-    // The products apply the ReLUs: in the Morton plan (morton.rs) directly; in tract's plan of convolutions, whose
+    // The products apply the ReLUs: in the product plan (morton.rs) directly; in tract's plan of convolutions, whose
     // reshape would leave each ReLU a pass of its own, through model.rs's ConvThenRelu.
     let v = profile_json("models/vg-jelly", 1);
     let bb = v["graphs"].as_array().unwrap().iter().find(|g| g["graph"] == "backbone").unwrap();
@@ -310,8 +310,9 @@ fn the_backbone_s_products_apply_its_relus_as_they_store() {
     assert!(!ops.iter().any(|o| o.contains("Max")), "a ReLU runs apart from its product: {ops:?}");
     let products: Vec<String> = nodes.iter().filter(|n| n["op"] == "OptMatMul")
         .map(|n| n["info"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect::<Vec<_>>().join(" ")).collect();
-    assert_eq!(products.len(), 5, "five convolutions: {products:#?}");
-    assert!(products.iter().all(|p| p.contains("scalarMax >>> store")), "{products:#?}");
+    // five convolutions, each with its ReLU, and the mean over each view's blocks as a sixth product (morton.rs)
+    assert_eq!(products.len(), 6, "{products:#?}");
+    assert_eq!(products.iter().filter(|p| p.contains("scalarMax >>> store")).count(), 5, "{products:#?}");
 }
 
 #[test]

@@ -221,7 +221,7 @@ fn the_short_decoder_plans_give_the_full_length_plans_numbers() {
     }
 }
 
-/// The backbone runs as products over Morton-ordered pixels (morton.rs): no Im2col is left, and on random frames it
+/// The backbone runs as products over its pixels in patch order (morton.rs): no Im2col is left, and on random frames it
 /// computes what tract's plan of the ONNX file as written computes from the same frames in NCHW.
 #[test]
 fn the_backbone_runs_as_products_and_computes_what_its_onnx_file_computes() {

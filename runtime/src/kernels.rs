@@ -8,7 +8,7 @@
 //! twice) are faster. `runtime profile --rows R`, the two choices in turn, runtime/PERFORMANCE.md "Ninth session".
 //! Products with 16 columns (n = 16) run 24x4 too, where tract picks 8x8: in the backbone's plan of
 //! the tenth session (Im2col, NCHW) its fourth convolution over 16 positions took 0.97-1.03 of the
-//! third's time against 1.06-1.22 (five rounds, `runtime profile --graph backbone`). In the Morton
+//! third's time against 1.06-1.22 (five rounds, `runtime profile --graph backbone`). In the product
 //! plan (morton.rs) n = 16 is the first product's 16 channels, where tract picks 24x4 as well, and
 //! the last product's 16 positions, where 24x4 and 8x8 were level within this machine's noise.
 //! Other row counts keep tract's choice (at 10 rows, 16x5 twice: no other kernel was faster), as

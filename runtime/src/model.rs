@@ -212,7 +212,7 @@ pub struct Graph {
     pub name: String,
     pub file: PathBuf,
     plan: Box<dyn Plan>,
-    /// The backbone's pixel order when it is planned as products over a Morton-ordered input (morton.rs).
+    /// The backbone's pixel order when it is planned as products over a channel-major input in patch order (morton.rs).
     order: Option<crate::morton::Order>,
     input_names: Vec<String>,
     input_shapes: Vec<Vec<usize>>,
@@ -282,7 +282,7 @@ impl Graph {
         for (i, io) in ins.iter().enumerate() {
             model.set_input_fact(i, InferenceFact::dt_shape(io.dtype, io.shape.as_slice()))?;
         }
-        // A backbone of 2x2 stride-2 convolutions runs as products over a Morton-ordered input (morton.rs); any other
+        // A backbone of 2x2 stride-2 convolutions runs as products over a channel-major input in patch order (morton.rs); any other
         // graph, and every graph of the native peer, as the file says.
         let morton = match (name, engine, ins.first().map(|i| i.shape.as_slice())) {
             ("backbone", Engine::Tract, Some(&[v, 3, h, w])) => crate::morton::plan(&proto, &file, v, h, w)?.map(|(typed, order)| (typed, order, v * h * w / 4)),
@@ -291,7 +291,7 @@ impl Graph {
         // Not held while tract optimises: beside the model, the file's bytes raised the load's heap peak by 6 MiB.
         drop(proto);
         let (typed, order, plan_ins) = match morton {
-            Some((typed, order, rows)) => (typed, Some(order), Some(vec![Io { name: ins[0].name.clone(), dtype: f32::datum_type(), shape: vec![rows, 12] }])),
+            Some((typed, order, cols)) => (typed, Some(order), Some(vec![Io { name: ins[0].name.clone(), dtype: f32::datum_type(), shape: vec![12, cols] }])),
             None => {
                 let typed = optimize(model, name)
                     .map_err(|e| anyhow::anyhow!("{}: tract cannot plan it with the manifest's input shapes ({}): {e}", file.display(), field("inputs")))?;
@@ -601,19 +601,22 @@ impl Model {
 }
 
 /// u8 [view, H, W, RGB] → f32 [view, RGB, H, W], (x · scale − mean) / std per channel; with an `order`, f32
-/// [view, its row of the pixel, RGB] instead (morton.rs).
+/// [RGB, the pixel's column in the order] instead (morton.rs).
 pub fn preprocess(frames: &[u8], img: &ImageSpec, order: Option<&crate::morton::Order>, out: &mut [f32]) {
     use tract_ndarray::{ArrayView4, ArrayViewMut4, Axis, Zip};
     let (h, w) = (img.height, img.width);
     if let Some(order) = order {
         let n = h * w;
+        let (r, rest) = out.split_at_mut(4 * n);
+        let (g, b) = rest.split_at_mut(4 * n);
+        let (s, m, d) = (img.scale, img.mean, img.std);
         for v in 0..4 {
-            let (src, dst) = (&frames[v * n * 3..(v + 1) * n * 3], &mut out[v * n * 3..(v + 1) * n * 3]);
-            for (px, &row) in src.chunks_exact(3).zip(&order.rows) {
-                let o = &mut dst[row as usize * 3..row as usize * 3 + 3];
-                for c in 0..3 {
-                    o[c] = (px[c] as f32 * img.scale - img.mean[c]) / img.std[c];
-                }
+            let at = v * order.blocks as usize;
+            for (px, &row) in frames[v * n * 3..(v + 1) * n * 3].chunks_exact(3).zip(&order.rows) {
+                let i = row as usize + at;
+                r[i] = (px[0] as f32 * s - m[0]) / d[0];
+                g[i] = (px[1] as f32 * s - m[1]) / d[1];
+                b[i] = (px[2] as f32 * s - m[2]) / d[2];
             }
         }
         return;

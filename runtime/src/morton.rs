@@ -1,12 +1,17 @@
-//! The backbone planned as plain matrix products, without Im2col.
+//! The backbone planned as plain matrix products, without Im2col and without transposing a tensor.
 //!
-//! A backbone of non-overlapping 2×2 stride-2 convolutions, each followed by a ReLU, and then a mean over the image
-//! (the shipped `--cnn patch` backbone) gathers no pixels once they arrive in Morton (Z) order within blocks of
-//! 2^L × 2^L, L being the number of convolutions. Each output position's 2×2 patch is then four consecutive rows of
-//! the layer below, stored position-major. So a layer is a reshape that moves no data, then one product of
-//! [positions, 4 · C_in] by [4 · C_in, C_out], with the four views' positions stacked as rows. tract plans the ONNX
-//! convolutions as Im2col plus a product per layer, and its Im2col, which gathers the patches of an NCHW image, was
-//! 37 % of the call (`runtime profile --graph backbone`).
+//! A backbone of L non-overlapping 2×2 stride-2 convolutions, each followed by a ReLU, and then a mean over the
+//! image (the shipped `--cnn patch` backbone) gathers no pixels once its input is laid out channel-major, [channel,
+//! pixel], with the pixels in an order whose most significant base-4 digit is the pixel's place (dy, dx) in its
+//! first layer's 2×2 patch, the next digit its place in the second layer's patch, and so on; the lowest part names
+//! the view and the block of 2^L × 2^L that is left after the last layer. A layer is then one product of its
+//! weights [C_out, C_in · 4] by its input [C_in · 4, positions] into [C_out, positions], and the next layer's input
+//! is that output read as [C_out · 4, positions / 4]: a reshape that moves no data, as the output's highest digit
+//! is the next patch place. Each product's changing operand is position-contiguous, which tract packs by copying
+//! runs (`pack_mn_major`); a position-major layout (the eleventh session's Morton rows) made it transpose every
+//! input (`pack_k_major`, 19 % of the call). tract plans the ONNX convolutions as Im2col plus a product per layer,
+//! and its Im2col, which gathers the patches of an NCHW image, was 37 % of the call (`runtime profile --graph
+//! backbone`).
 //!
 //! The ONNX file and the contract are unchanged. Preprocessing writes the order (`Order`); the peers run the file.
 
@@ -18,37 +23,41 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::change_axes::AxisOp;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math;
-use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
-/// Where each pixel of a view goes: `rows[y · W + x]` is its row in the view's Morton order.
+/// Where each pixel goes: pixel (y, x) of view v is column `rows[y · W + x] + v · blocks` of the input [3, columns].
 pub struct Order {
     pub rows: Vec<u32>,
+    /// Blocks of 2^L × 2^L per view: the views' stride in the lowest part of a column.
+    pub blocks: u32,
 }
 
 impl Order {
-    /// Blocks of 2^levels × 2^levels in row-major order, and Morton order inside each block, y's bit above x's at
-    /// every level. A row's two lowest bits are then its place (dy, dx) in its 2×2 patch, and a row shifted right by
-    /// 2 · l is its position after l layers.
-    pub fn new(h: usize, w: usize, levels: u32) -> Order {
+    /// For `views` views of `h` × `w` and `levels` layers: a column is, from its most significant base-4 digit down,
+    /// the pixel's place 2 · dy + dx in its patch at level 0, 1, …, levels − 1, then view · blocks + block (the
+    /// block of 2^levels × 2^levels, row-major). After l layers a position's column is the pixel's column modulo
+    /// (all columns) / 4^l, and its digit above that is its place in the next patch.
+    pub fn new(views: usize, h: usize, w: usize, levels: u32) -> Order {
         let side = 1usize << levels;
         assert!(h % side == 0 && w % side == 0, "{h}x{w} is not made of {side}x{side} blocks");
+        let blocks = (h >> levels) * (w >> levels);
+        let low = views * blocks;
         let mut rows = vec![0u32; h * w];
         for y in 0..h {
             for x in 0..w {
-                let block = (y >> levels) * (w >> levels) + (x >> levels);
-                let mut inner = 0usize;
-                for b in 0..levels {
-                    inner |= ((y >> b) & 1) << (2 * b + 1) | ((x >> b) & 1) << (2 * b);
+                let mut high = 0usize;
+                for l in 0..levels {
+                    high = high * 4 + (((y >> l) & 1) << 1 | ((x >> l) & 1));
                 }
-                rows[y * w + x] = (block << (2 * levels) | inner) as u32;
+                let block = (y >> levels) * (w >> levels) + (x >> levels);
+                rows[y * w + x] = (high * low + block) as u32;
             }
         }
-        Order { rows }
+        Order { rows, blocks: blocks as u32 }
     }
 }
 
-/// One convolution as a product: weights [4 · C_in, C_out] (rows ordered dy, dx, then the input channel, as the
-/// patch's rows are laid out) and biases [1, C_out].
+/// One convolution as a product: weights [C_out, C_in · 4] (columns ordered by the input channel, then dy, dx: the
+/// ONNX weight [C_out, C_in, dy, dx] as it is stored) and biases [C_out, 1].
 struct Layer {
     name: String,
     weight: Tensor,
@@ -94,9 +103,8 @@ fn layers(proto: &pb::ModelProto, file: &Path) -> Result<Option<Vec<Layer>>> {
         if cin != channels || b.shape() != [cout] || w.datum_type() != f32::datum_type() || b.datum_type() != f32::datum_type() {
             return Ok(None);
         }
-        // [C_out, C_in, dy, dx] -> [dy, dx, C_in, C_out] -> [4 C_in, C_out]
-        let weight = w.to_plain_array_view::<f32>()?.permuted_axes(vec![2, 3, 1, 0]).as_standard_layout().into_owned().into_shape_with_order(vec![4 * cin, cout])?.into_tensor();
-        let bias = b.into_shape(&[1, cout])?;
+        let weight = w.into_shape(&[cout, cin * 4])?;
+        let bias = b.into_shape(&[cout, 1])?;
         out.push(Layer { name: conv.name.clone(), weight, bias });
         wire = relu.output[0].clone();
         channels = cout;
@@ -110,7 +118,7 @@ fn layers(proto: &pb::ModelProto, file: &Path) -> Result<Option<Vec<Layer>>> {
 }
 
 /// The plan and the pixel order when `proto` (read from `file`) is such a backbone for `views` × 3 × `h` × `w` images
-/// (its input is then [views · h · w / 4, 12]: each row one 2×2 patch of pixels, RGB), else `None`.
+/// (its input is then [12, views · h · w / 4]: the image [3, views · h · w] in `Order`'s columns), else `None`.
 pub fn plan(proto: &pb::ModelProto, file: &Path, views: usize, h: usize, w: usize) -> Result<Option<(TypedModel, Order)>> {
     let Some(layers) = layers(proto, file)? else { return Ok(None) };
     let levels = layers.len() as u32;
@@ -118,37 +126,39 @@ pub fn plan(proto: &pb::ModelProto, file: &Path, views: usize, h: usize, w: usiz
         return Ok(None);
     }
     let typed = products(&layers, views, h, w).with_context(|| format!("{}: planning the backbone as products", file.display()))?;
-    Ok(Some((typed, Order::new(h, w, levels))))
+    Ok(Some((typed, Order::new(views, h, w, levels))))
 }
 
 fn products(layers: &[Layer], views: usize, h: usize, w: usize) -> Result<TypedModel> {
     let mut m = TypedModel::default();
-    let mut rows = views * h * w / 4;
-    let mut x = m.add_source("images", f32::fact([rows, 12]))?;
+    let mut cols = views * h * w / 4;
+    let mut x = m.add_source("images", f32::fact([12, cols]))?;
     for (i, l) in layers.iter().enumerate() {
-        let (k, n) = (l.weight.shape()[0], l.weight.shape()[1]);
+        let (n, k) = (l.weight.shape()[0], l.weight.shape()[1]);
         if i > 0 {
-            // four consecutive rows of C_in are one patch of 4 · C_in: no data moves
-            let from = tvec![(rows).to_dim(), (k / 4).to_dim()];
-            rows /= 4;
-            x = m.wire_node(format!("{}.patches", l.name), AxisOp::Reshape(0, from, tvec![rows.to_dim(), k.to_dim()]), &[x])?[0];
+            // the output's highest digit is the next patch place: [C_in, cols] is [C_in · 4, cols / 4], no data moves
+            let from = tvec![(k / 4).to_dim(), cols.to_dim()];
+            cols /= 4;
+            x = m.wire_node(format!("{}.patches", l.name), AxisOp::Reshape(0, from, tvec![k.to_dim(), cols.to_dim()]), &[x])?[0];
         }
         let weight = m.add_const(format!("{}.weight", l.name), l.weight.clone())?;
-        x = m.wire_node(&l.name, EinSum::new("mk,kn->mn".parse()?, f32::datum_type()), &[x, weight])?[0];
+        x = m.wire_node(&l.name, EinSum::new("mk,kn->mn".parse()?, f32::datum_type()), &[weight, x])?[0];
         let bias = m.add_const(format!("{}.bias", l.name), l.bias.clone())?;
         x = m.wire_node(format!("{}.add", l.name), math::add(), &[x, bias])?[0];
         let zero = m.add_const(format!("{}.zero", l.name), tensor2(&[[0f32]]))?;
         x = m.wire_node(format!("{}.relu", l.name), math::max(), &[x, zero])?[0];
-        ensure!(m.outlet_fact(x)?.shape.as_concrete() == Some(&[rows, n][..]), "layer {} computes {:?}", l.name, m.outlet_fact(x)?.shape);
+        ensure!(m.outlet_fact(x)?.shape.as_concrete() == Some(&[n, cols][..]), "layer {} computes {:?}", l.name, m.outlet_fact(x)?.shape);
     }
-    // [views · P, C] -> [views, P, C] -> mean over P -> [views, C]
-    let c = layers.last().map(|l| l.weight.shape()[1]).unwrap_or(3);
-    if rows % views != 0 {
-        bail!("{rows} positions for {views} views");
+    // the mean over each view's blocks, as a product by [views, views · blocks] (1 / blocks where the column is the
+    // view's): [views, C] comes out as the contract has it, with no transpose (a Reduce and a move took 4 % of the call)
+    let c = layers.last().map(|l| l.weight.shape()[0]).unwrap_or(3);
+    if cols % views != 0 {
+        bail!("{cols} positions for {views} views");
     }
-    x = m.wire_node("mean.views", AxisOp::Reshape(0, tvec![rows.to_dim()], tvec![views.to_dim(), (rows / views).to_dim()]), &[x])?[0];
-    x = m.wire_node("mean", Reduce::new(tvec![1], Reducer::Mean), &[x])?[0];
-    x = m.wire_node("features", AxisOp::Rm(1), &[x])?[0];
+    let blocks = cols / views;
+    let mean = tract_ndarray::Array2::from_shape_fn((views, cols), |(v, j)| if j / blocks == v { 1.0 / blocks as f32 } else { 0.0 });
+    let mean = m.add_const("mean.weights", mean.into_tensor())?;
+    x = m.wire_node("features", EinSum::new("vj,cj->vc".parse()?, f32::datum_type()), &[mean, x])?[0];
     ensure!(m.outlet_fact(x)?.shape.as_concrete() == Some(&[views, c][..]), "the mean computes {:?}", m.outlet_fact(x)?.shape);
     m.select_output_outlets(&[x])?;
     m.set_outlet_label(x, "features".to_string())?;
@@ -162,26 +172,33 @@ mod tests {
     use super::Order;
 
     #[test]
-    fn the_order_puts_every_patch_in_four_consecutive_rows_at_every_level() {
-        let (h, w, levels) = (16, 8, 3);
-        let o = Order::new(h, w, levels);
-        let mut seen = o.rows.clone();
+    fn each_level_s_patch_place_is_the_highest_digit_of_what_is_left() {
+        let (views, h, w, levels) = (3, 16, 8, 3);
+        let o = Order::new(views, h, w, levels);
+        let total = views * h * w;
+        let col = |v: usize, y: usize, x: usize| (o.rows[y * w + x] + v as u32 * o.blocks) as usize;
+        let mut seen: Vec<usize> = (0..views).flat_map(|v| (0..h * w).map(move |i| (v, i))).map(|(v, i)| col(v, i / w, i % w)).collect();
         seen.sort();
-        assert!(seen.iter().enumerate().all(|(i, &r)| r as usize == i), "not a permutation");
-        for l in 0..levels {
-            // after l layers a position covers a 2^l square; its row is the pixel's row >> 2l
-            let s = 1 << l;
+        assert!(seen.iter().enumerate().all(|(i, &c)| c == i), "not a permutation of the columns");
+        for v in 0..views {
             for y in 0..h {
                 for x in 0..w {
-                    let pos = o.rows[y * w + x] >> (2 * l);
-                    let (py, px) = (y / s, x / s);
-                    assert_eq!(pos & 3, ((py & 1) << 1 | (px & 1)) as u32, "level {l}: ({y}, {x}) is not at (dy, dx) of its patch");
-                    let corner = o.rows[(py & !1) * s * w + (px & !1) * s] >> (2 * l);
-                    assert_eq!(pos >> 2, corner >> 2, "level {l}: ({y}, {x}) and its patch's corner are in different patches");
+                    let c = col(v, y, x);
+                    for l in 0..levels as usize {
+                        // before layer l the columns left are total / 4^l; the highest digit is the place in the patch
+                        let left = total >> (2 * l);
+                        let (place, rest) = ((c % left) / (left / 4), c % (left / 4));
+                        let (py, px) = (y >> l, x >> l);
+                        assert_eq!(place, (py & 1) << 1 | (px & 1), "level {l}: ({v}, {y}, {x}) is not at (dy, dx) of its patch");
+                        // the four pixels (or positions) of a patch have the same rest: they become one position
+                        let (cy, cx) = ((py & !1) << l, (px & !1) << l);
+                        assert_eq!(rest, col(v, cy, cx) % (left / 4), "level {l}: ({v}, {y}, {x}) and its patch's corner part");
+                    }
+                    // what is left after every layer: the view, then its block
+                    let block = (y >> levels) * (w >> levels) + (x >> levels);
+                    assert_eq!(c % (total >> (2 * levels)), v * o.blocks as usize + block);
                 }
             }
         }
-        // the positions left after all levels are the blocks, row-major
-        assert_eq!(o.rows[(h - 1) * w + w - 1] >> (2 * levels), ((h >> levels) * (w >> levels) - 1) as u32);
     }
 }
