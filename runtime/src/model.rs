@@ -606,18 +606,16 @@ pub fn preprocess(frames: &[u8], img: &ImageSpec, order: Option<&crate::morton::
     use tract_ndarray::{ArrayView4, ArrayViewMut4, Axis, Zip};
     let (h, w) = (img.height, img.width);
     if let Some(order) = order {
-        let n = h * w;
-        let (r, rest) = out.split_at_mut(4 * n);
-        let (g, b) = rest.split_at_mut(4 * n);
-        let (s, m, d) = (img.scale, img.mean, img.std);
-        for v in 0..4 {
-            let at = v * order.blocks as usize;
-            for (px, &row) in frames[v * n * 3..(v + 1) * n * 3].chunks_exact(3).zip(&order.rows) {
-                let i = row as usize + at;
-                r[i] = (px[0] as f32 * s - m[0]) / d[0];
-                g[i] = (px[1] as f32 * s - m[1]) / d[1];
-                b[i] = (px[2] as f32 * s - m[2]) / d[2];
-            }
+        // each channel's 256 values, computed as below, then one look-up a byte, column after column
+        let lut: [[f32; 256]; 3] = std::array::from_fn(|c| std::array::from_fn(|x| (x as f32 * img.scale - img.mean[c]) / img.std[c]));
+        let n = order.sources.len();
+        let (r, rest) = out.split_at_mut(n);
+        let (g, b) = rest.split_at_mut(n);
+        for (i, &at) in order.sources.iter().enumerate() {
+            let px = &frames[at as usize..at as usize + 3];
+            r[i] = lut[0][px[0] as usize];
+            g[i] = lut[1][px[1] as usize];
+            b[i] = lut[2][px[2] as usize];
         }
         return;
     }

@@ -29,6 +29,10 @@ pub struct Order {
     pub rows: Vec<u32>,
     /// Blocks of 2^L × 2^L per view: the views' stride in the lowest part of a column.
     pub blocks: u32,
+    /// The inverse, for preprocessing: column c's pixel starts at byte `sources[c]` of the frame set [view, H, W,
+    /// RGB]. Written column after column, the input is filled in order; scattered by pixel, nearby pixels land
+    /// a quarter of the columns apart and every store missed the cache (0.10 ms a frame set, against 0.03).
+    pub sources: Vec<u32>,
 }
 
 impl Order {
@@ -52,7 +56,13 @@ impl Order {
                 rows[y * w + x] = (high * low + block) as u32;
             }
         }
-        Order { rows, blocks: blocks as u32 }
+        let mut sources = vec![0u32; views * h * w];
+        for v in 0..views {
+            for (pixel, &row) in rows.iter().enumerate() {
+                sources[row as usize + v * blocks] = (3 * (v * h * w + pixel)) as u32;
+            }
+        }
+        Order { rows, blocks: blocks as u32, sources }
     }
 }
 
@@ -177,6 +187,10 @@ mod tests {
         let o = Order::new(views, h, w, levels);
         let total = views * h * w;
         let col = |v: usize, y: usize, x: usize| (o.rows[y * w + x] + v as u32 * o.blocks) as usize;
+        for p in 0..views * h * w {
+            let (v, y, x) = (p / (h * w), p % (h * w) / w, p % w);
+            assert_eq!(o.sources[col(v, y, x)] as usize, 3 * p, "sources is not the inverse of rows at ({v}, {y}, {x})");
+        }
         let mut seen: Vec<usize> = (0..views).flat_map(|v| (0..h * w).map(move |i| (v, i))).map(|(v, i)| col(v, i / w, i % w)).collect();
         seen.sort();
         assert!(seen.iter().enumerate().all(|(i, &c)| c == i), "not a permutation of the columns");
