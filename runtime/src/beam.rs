@@ -221,10 +221,16 @@ mod tests {
     }
 
     fn decode(width: usize, world: World, table: fn(&[Action]) -> [f32; 4]) -> (Vec<Action>, f32) {
+        let (actions, score, _) = search(width, world, table);
+        (actions, score)
+    }
+
+    /// The answer's actions and score, and the rounds the search took.
+    fn search(width: usize, world: World, table: fn(&[Action]) -> [f32; 4]) -> (Vec<Action>, f32, usize) {
         let mut beam = Beam::new(width, 30);
         beam.reset(Pose::new(0, 0, Heading::East));
         while !beam.round(&mut Table(table), world).unwrap() {}
-        (beam.answer().actions.to_vec(), beam.answer().score)
+        (beam.answer().actions.to_vec(), beam.answer().score, beam.rounds())
     }
 
     // LEFT looks best first but leads nowhere good; MOVE then STOP is better overall.
@@ -288,31 +294,23 @@ mod tests {
         // After two rounds MOVE, STOP (-0.15) is finished and first; the rest score -3.1 or less and
         // can only fall. Run on to the spec's end (the 4 best all finished), the MOVEs and LEFTs that
         // win every tie would keep the beam open to max steps, for the same answer.
-        let table = |a: &[Action]| match a {
+        let (actions, score, rounds) = search(4, World::Unknown, |a| match a {
             [] => [-0.1, -3.0, -3.0, -2.0],
             [Move] => [-3.0, -3.0, -3.0, -0.05],
             _ => [-1.0; 4],
-        };
-        let mut beam = Beam::new(4, 30);
-        beam.reset(Pose::new(0, 0, Heading::East));
-        while !beam.round(&mut Table(table), World::Unknown).unwrap() {}
-        assert_eq!(beam.rounds(), 2);
-        assert_eq!(beam.answer().actions.as_slice(), [Move, Stop]);
-        assert!((beam.answer().score - (-0.15)).abs() < 1e-6);
+        });
+        assert_eq!((actions.as_slice(), rounds), ([Move, Stop].as_slice(), 2));
+        assert!((score - (-0.15)).abs() < 1e-6);
         // A finished best that only ties an unfinished one does not end the search: at round 2 MOVE,
         // STOP and LEFT, MOVE both score -2 (the finished one first, from the lower hypothesis); the
         // search ends at round 3, when LEFT, MOVE's children have fallen below it.
-        let tie = |a: &[Action]| match a {
+        let (actions, _, rounds) = search(2, World::Unknown, |a| match a {
             [] => [-1.0, -1.0, -9.0, -9.0],
             [Move] => [-9.0, -9.0, -9.0, -1.0],
             [Left] => [-1.0, -9.0, -9.0, -9.0],
             _ => [-1.0; 4],
-        };
-        let mut beam = Beam::new(2, 30);
-        beam.reset(Pose::new(0, 0, Heading::East));
-        while !beam.round(&mut Table(tie), World::Unknown).unwrap() {}
-        assert_eq!(beam.rounds(), 3);
-        assert_eq!(beam.answer().actions.as_slice(), [Move, Stop]);
+        });
+        assert_eq!((actions.as_slice(), rounds), ([Move, Stop].as_slice(), 3));
     }
 
     #[test]
