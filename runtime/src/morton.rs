@@ -31,7 +31,7 @@ pub struct Order {
     pub blocks: u32,
     /// The inverse, for preprocessing: column c's pixel starts at byte `sources[c]` of the frame set [view, H, W,
     /// RGB]. Written column after column, the input is filled in order; scattered by pixel, nearby pixels land
-    /// a quarter of the columns apart and every store missed the cache (0.10 ms a frame set, against 0.03).
+    /// a quarter of the columns apart and every store missed the cache (0.10-0.12 ms a frame set, against 0.04).
     pub sources: Vec<u32>,
 }
 
