@@ -28,12 +28,12 @@ done
 python3 - $O $ROUNDS <<'PY' | tee -a $O/log.txt
 import json, re, statistics as st, sys
 o, rounds = sys.argv[1], int(sys.argv[2])
-rx = re.compile(r"step ([\d.]+) ms \(navigator ([\d.]+): backbone ([\d.]+), head ([\d.]+), decoder ([\d.]+),")
+rx = re.compile(r"backbone ([\d.]+), head ([\d.]+), decoder ([\d.]+),")
 def daemon(n):
     d = json.load(open(f"{o}/{n}.json"))
     rows = [[float(x) for x in m.groups()] for l in open(f"{o}/{n}-daemon.log") if (m := rx.search(l))]
-    med = {k: st.mean(r[j] for r in rows) for j, k in enumerate(["step", "navigator", "backbone", "head", "decoder"])}
-    return d["step_p50_ms"], d["step_p99_ms"], med
+    means = {k: st.mean(r[j] for r in rows) for j, k in enumerate(["backbone", "head", "decoder"])}
+    return d["step_p50_ms"], d["step_p99_ms"], means
 def inproc(n):
     s = json.load(open(f"{o}/{n}.json"))["stages"]
     return s["total"]["p50_ms"], s["total"]["p99_ms"], {k: s[k]["mean_ms"] for k in ["backbone", "head", "decoder"]}

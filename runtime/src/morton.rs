@@ -24,14 +24,11 @@ use tract_onnx::tract_core::ops::change_axes::AxisOp;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math;
 
-/// Where each pixel goes: pixel (y, x) of view v is column `rows[y · W + x] + v · blocks` of the input [3, columns].
+/// The input's pixel order, as preprocessing reads it: column c of the input [3, columns] is the pixel that starts
+/// at byte `sources[c]` of the frame set [view, H, W, RGB]. Written column after column, the input is filled in
+/// order; scattered pixel by pixel, nearby pixels land a quarter of the columns apart and every store missed the
+/// cache (0.10-0.12 ms a frame set, against 0.04).
 pub struct Order {
-    pub rows: Vec<u32>,
-    /// Blocks of 2^L × 2^L per view: the views' stride in the lowest part of a column.
-    pub blocks: u32,
-    /// The inverse, for preprocessing: column c's pixel starts at byte `sources[c]` of the frame set [view, H, W,
-    /// RGB]. Written column after column, the input is filled in order; scattered by pixel, nearby pixels land
-    /// a quarter of the columns apart and every store missed the cache (0.10-0.12 ms a frame set, against 0.04).
     pub sources: Vec<u32>,
 }
 
@@ -56,13 +53,14 @@ impl Order {
                 rows[y * w + x] = (high * low + block) as u32;
             }
         }
+        // pixel (y, x) of view v is column rows[y · w + x] + v · blocks
         let mut sources = vec![0u32; views * h * w];
         for v in 0..views {
             for (pixel, &row) in rows.iter().enumerate() {
                 sources[row as usize + v * blocks] = (3 * (v * h * w + pixel)) as u32;
             }
         }
-        Order { rows, blocks: blocks as u32, sources }
+        Order { sources }
     }
 }
 
@@ -186,14 +184,16 @@ mod tests {
         let (views, h, w, levels) = (3, 16, 8, 3);
         let o = Order::new(views, h, w, levels);
         let total = views * h * w;
-        let col = |v: usize, y: usize, x: usize| (o.rows[y * w + x] + v as u32 * o.blocks) as usize;
-        for p in 0..views * h * w {
-            let (v, y, x) = (p / (h * w), p % (h * w) / w, p % w);
-            assert_eq!(o.sources[col(v, y, x)] as usize, 3 * p, "sources is not the inverse of rows at ({v}, {y}, {x})");
+        // the column of each pixel, from the order's sources; every pixel has exactly one
+        let mut column = vec![usize::MAX; total];
+        for (c, &at) in o.sources.iter().enumerate() {
+            assert_eq!(at % 3, 0, "column {c} does not start at a pixel");
+            assert_eq!(column[at as usize / 3], usize::MAX, "two columns read pixel {}", at / 3);
+            column[at as usize / 3] = c;
         }
-        let mut seen: Vec<usize> = (0..views).flat_map(|v| (0..h * w).map(move |i| (v, i))).map(|(v, i)| col(v, i / w, i % w)).collect();
-        seen.sort();
-        assert!(seen.iter().enumerate().all(|(i, &c)| c == i), "not a permutation of the columns");
+        assert!(o.sources.len() == total && column.iter().all(|&c| c < total), "not a permutation of the columns");
+        let col = |v: usize, y: usize, x: usize| column[v * h * w + y * w + x];
+        let blocks = (h >> levels) * (w >> levels);
         for v in 0..views {
             for y in 0..h {
                 for x in 0..w {
@@ -210,7 +210,7 @@ mod tests {
                     }
                     // what is left after every layer: the view, then its block
                     let block = (y >> levels) * (w >> levels) + (x >> levels);
-                    assert_eq!(c % (total >> (2 * levels)), v * o.blocks as usize + block);
+                    assert_eq!(c % (total >> (2 * levels)), v * blocks + block);
                 }
             }
         }
