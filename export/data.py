@@ -172,6 +172,41 @@ def chains(eps):
     return out
 
 
+def detour(world, ep, rng):
+    """The episode with one wrong action and the way back to its route: at a random step (STOP's included), an
+    action other than the gold one (MOVE only where there is an edge), then the fewest actions that rejoin the
+    gold route at that step's pose or a later one (fewest in all, the rest of the route counted; ties: the
+    earliest), then the gold actions from there. Teacher forcing only ever shows the gold route, so a model has
+    never seen what the world looks like one mistake away, nor how to come back (exposure bias).
+    "wrong": the wrong action's step (not taught: it is only the next step's previous action); "off": the steps
+    off the route, the wrong one and the way back. None when the detour would exceed MAX_STEPS."""
+    gold = ep["gold"]
+    poses = gold_poses(world, ep)
+    t = int(rng.integers(len(gold)))
+    choices = [a for a in (MOVE, LEFT, RIGHT) if a != gold[t] and (a != MOVE or world.can_move(poses[t]))]
+    wrong = choices[int(rng.integers(len(choices)))]
+    start = world.step(poses[t], wrong)
+    way = {start: []}  # breadth first: the fewest actions from `start` to every pose
+    frontier = [start]
+    while frontier:
+        nxt = []
+        for p in frontier:
+            for a in (MOVE, LEFT, RIGHT):
+                if a == MOVE and not world.can_move(p):
+                    continue
+                q = world.step(p, a)
+                if q not in way:
+                    way[q] = way[p] + [a]
+                    nxt.append(q)
+        frontier = nxt
+    j = min(range(t, len(gold)), key=lambda j: (len(way[poses[j]]) + len(gold) - j, j))
+    actions = gold[:t] + [wrong] + way[poses[j]] + gold[j:]
+    if len(actions) > MAX_STEPS:
+        return None
+    return {**ep, "gold": actions, "actions": [ACTIONS[a] for a in actions], "wrong": t,
+            "off": list(range(t, t + 1 + len(way[poses[j]])))}
+
+
 def splits(episodes, heldout):
     """train = the two other maps; dev = first n//2 of heldout (file order); test = the rest."""
     train = [e for m in MAPS if m != heldout for e in episodes[m]]

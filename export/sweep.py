@@ -120,6 +120,14 @@ CONFIGS = {
                                        "models/vg@840d35e", "models/lo@840d35e", "--distill", "0.5", "--chains"],
     # its fair baseline: language only with the same joined sentences
     "lo-ch": ["--kind", "lo", *SHIPPED, "--chains"],
+    # kdvl2 with three sequences in ten trained through one wrong action and the fewest actions back to the route
+    # (data.detour): teacher forcing only shows the gold route, while the beam scores poses off it
+    "oracle-swap-md-nohead-kdvl2-dt3": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
+                                        "--modality-dropout", "0.3", "--no-heading", "--distill-from",
+                                        "models/vg@840d35e", "models/lo@840d35e", "--distill", "0.5",
+                                        "--detours", "0.3"],
+    # its fair baseline: language only with the same detours
+    "lo-dt3": ["--kind", "lo", *SHIPPED, "--detours", "0.3"],
     # the shipped recipe and teachers, half the batches on the features of random-camera renders of the training maps
     # (render --perturb random: the generated worlds' camera ranges, not the five changes it is tested on)
     "px-patch-swap-md-nohead-kdvl-cam": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,

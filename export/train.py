@@ -68,7 +68,7 @@ def step_batch(eps, worlds, feats, kind):
     for b, e in enumerate(eps):
         poses = data.gold_poses(worlds[e["map"]], e)
         for t, (p, a) in enumerate(zip(poses, e["gold"])):
-            tgt[b, t] = a
+            tgt[b, t] = -100 if t == e.get("wrong") else a
             if t > 0:
                 pa[b, t, e["gold"][t - 1]] = 1
             hd[b, t, p[2] // 90] = 1
@@ -118,7 +118,7 @@ def batched_greedy(model, vocab, worlds, feats, eps):
 # ---------------------------------------------------------------- navigation training
 
 def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=0.0, modality_dropout=0.0,
-             teachers=(), distill=0.0, teacher_feats=None):
+             teachers=(), distill=0.0, teacher_feats=None, detours=0.0):
     """swap: share of batches trained on a random entity swap (features and words); modality_dropout: share of
     sequences trained with the features zeroed, so the model also learns to follow the words alone.
     teachers: (model, features) pairs of trained models whose mean action distribution the loss also matches,
@@ -126,7 +126,11 @@ def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=
     the teacher reads the student's. They see the same episode, swapped alike, but clean: every word and the
     features; a language-only teacher reads the words as written (it knows the training maps by their names: a
     swapped instruction would send it elsewhere). teacher_feats: what a teacher that reads the student's features
-    reads instead (the clean table in a camera batch, so that its target does not move with the camera)."""
+    reads instead (the clean table in a camera batch, so that its target does not move with the camera).
+    detours: share of sequences trained with one wrong action and the way back (data.detour); the teachers'
+    distribution is matched on the route only (they never saw it left)."""
+    if detours > 0:
+        eps = [(data.detour(worlds[e["map"]], e, rng) or e) if rng.random() < detours else e for e in eps]
     as_written, sw = eps, None
     if feats is not None and swap > 0 and rng.random() < swap:
         sw = EntitySwap(rng)
@@ -157,6 +161,8 @@ def nav_loss(model, vocab, worlds, feats, eps, word_dropout=0.0, rng=None, swap=
             lps.append(t.teacher_forcing(clean, cmask, tu, hd, pa))
         target = (torch.logsumexp(torch.stack(lps), 0) - math.log(len(teachers))).exp()  # the teachers' mean probabilities
     valid = (tgt != -100).float()
+    for b, e in enumerate(eps):
+        valid[b, e.get("off", [])] = 0.0
     soft = -((target * lp).sum(-1) * valid).sum() / valid.sum()  # cross-entropy to the mean: KL + a constant
     return (1 - distill) * nll + distill * soft
 
@@ -386,7 +392,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
               features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0,
               ema=0.0, distill_from=None, distill=0.5, perception_worlds=400, camera=0.0,
-              clean_teacher=False, enc_hidden=ENC_HIDDEN, chains=False):
+              clean_teacher=False, enc_hidden=ENC_HIDDEN, chains=False, detours=0.0):
     """ema > 0: dev selection, best.pt and the exported model use an exponential moving average of the weights
     (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
     that best-of-epochs selection on a small dev half otherwise picks up.
@@ -459,6 +465,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         cfg.update(clean_teacher=True)
     if chains:
         cfg.update(chains=True)
+    if detours > 0:
+        cfg.update(detours=detours)
     if teachers:
         cfg.update(distill=distill, teachers=teacher_paths)
     if state["epoch"] == 0:
@@ -472,7 +480,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
             eps = [train[j] for j in order[i:i + batch]]
             seen = cameras[rng.integers(len(cameras))] if camera > 0 and rng.random() < camera else feats
             loss = nav_loss(model, vocab, worlds, seen, eps, word_dropout, rng, swap, modality_dropout, teachers, distill,
-                            teacher_feats=feats if clean_teacher and seen is not feats else None)
+                            teacher_feats=feats if clean_teacher and seen is not feats else None, detours=detours)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -844,6 +852,8 @@ def main():
     ap.add_argument("--modality-dropout", type=float, default=0.0, help="share of sequences trained blind")
     ap.add_argument("--chains", action="store_true",
                     help="also train on each sentence joined with the next of its paragraph (data.chains)")
+    ap.add_argument("--detours", type=float, default=0.0,
+                    help="share of training sequences with one wrong action and the way back to the route (data.detour)")
     ap.add_argument("--encoder-hidden", type=int, default=ENC_HIDDEN,
                     help="each direction's width in the encoder LSTM (the paper's 100); the decoder's is twice it")
     ap.add_argument("--no-heading", action="store_true", help="drop the absolute heading from the decoder input")
@@ -883,7 +893,8 @@ def main():
                   modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn,
                   templates=a.templates, ema=a.ema, distill_from=a.distill_from, distill=a.distill,
                   perception_worlds=a.perception_worlds, camera=a.camera,
-                  clean_teacher=a.clean_teacher, enc_hidden=a.encoder_hidden, chains=a.chains)
+                  clean_teacher=a.clean_teacher, enc_hidden=a.encoder_hidden, chains=a.chains,
+                  detours=a.detours)
     tr = finish(a.kind, a.heldout, *r)
     print(json.dumps(tr["results"], indent=1))
 

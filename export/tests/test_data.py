@@ -61,6 +61,56 @@ def test_chains_join_a_paragraphs_consecutive_sentences_into_one_route(episodes)
     assert [c["id"] for c in data.chains([a, b])] == []
 
 
+def test_a_detour_takes_one_wrong_action_then_the_fewest_back_to_the_route(episodes):
+    import numpy as np
+    worlds = data.load_worlds()
+    rng = np.random.default_rng(3)
+    eps = [e for m in data.MAPS for e in episodes[m][:150]]
+    made = 0
+    for e in eps:
+        d = data.detour(worlds[e["map"]], e, rng)
+        if d is None:
+            continue
+        made += 1
+        w, off, gold = d["wrong"], d["off"], e["gold"]
+        assert d["gold"][:w] == gold[:w] and d["gold"][w] != gold[w]
+        assert off[0] == w and off == list(range(w, w + len(off)))
+        assert d["gold"][w] != data.STOP and data.STOP not in d["gold"][w:off[-1] + 1]
+        p = d["start_pose"]
+        poses = []
+        for a in d["gold"]:  # every action legal, and the route still ends at the goal, with one STOP
+            poses.append(p)
+            if a == data.MOVE:
+                assert worlds[e["map"]].can_move(p)
+            p = worlds[e["map"]].step(p, a)
+        assert p == e["goal_pose"] and d["gold"].count(data.STOP) == 1 and len(d["gold"]) <= data.MAX_STEPS
+        # after the way back, the rest is the gold route's own tail from a pose of the route at or after the mistake
+        back = off[-1] + 1
+        j = len(gold) - (len(d["gold"]) - back)
+        assert j >= w and d["gold"][back:] == gold[j:] and poses[back] == data.gold_poses(worlds[e["map"]], e)[j]
+        # the fewest actions in all: no pose of the route from the mistake's step on is reachable with fewer
+        # actions, the rest of the route counted (distances by a breadth-first search of its own)
+        route = data.gold_poses(worlds[e["map"]], e)
+        world = worlds[e["map"]]
+        dist, frontier = {poses[w + 1]: 0}, [poses[w + 1]]
+        while frontier:
+            nxt = []
+            for p in frontier:
+                for a in (data.MOVE, data.LEFT, data.RIGHT):
+                    q = world.step(p, a) if a != data.MOVE or world.can_move(p) else p
+                    if q not in dist:
+                        dist[q] = dist[p] + 1
+                        nxt.append(q)
+            frontier = nxt
+        best = min(dist[route[k]] + len(gold) - k for k in range(w, len(gold)))
+        assert len(off) - 1 + len(gold) - j == best
+    assert made > 0.9 * len(eps)
+    # the same generator gives the same detours
+    a = [data.detour(worlds[e["map"]], e, np.random.default_rng(5)) for e in eps[:20]]
+    b = [data.detour(worlds[e["map"]], e, np.random.default_rng(5)) for e in eps[:20]]
+    assert a == b
+
+
 def test_the_breakdowns_interval_is_paired_over_episodes_and_narrows_with_more_of_them():
     import numpy as np
     from export import breakdown

@@ -444,3 +444,29 @@ def test_chains_join_the_training_half_only_and_are_recorded(tmp_path, episodes)
     assert joined and tr == plain[:40] + joined
     assert dev == plain_dev[:40] and test == plain_test
     assert cfg["chains"] is True and cfg["n_train"] == 40 + len(joined)
+
+
+def test_detours_train_the_way_back_but_not_the_wrong_action(tmp_path, episodes):
+    torch.manual_seed(0)
+    worlds = data.load_worlds()
+    feats = _random_features(worlds)
+    eps = episodes["grid"][:16]
+    vocab = data.Vocab.build(e["text"] for e in eps)
+    model = Navigator("vg", len(vocab), 16).eval()
+    # every sequence detoured: the loss is the plain loss of the detoured episodes, drawn from the same generator
+    r = np.random.default_rng(7)
+    detoured = [(data.detour(worlds[e["map"]], e, r) or e) if r.random() < 1.0 else e for e in eps]
+    assert sum("wrong" in d for d in detoured) > 12
+    got = train.nav_loss(model, vocab, worlds, feats, eps, rng=np.random.default_rng(7), detours=1.0)
+    assert torch.equal(got, train.nav_loss(model, vocab, worlds, feats, detoured))
+    assert not torch.equal(got, train.nav_loss(model, vocab, worlds, feats, eps))
+    # the wrong action is the next step's previous action, never a target; the way back is taught
+    d = next(d for d in detoured if "wrong" in d)
+    _, _, pa, tgt = train.step_batch([d], worlds, feats, "vg")
+    w = d["wrong"]
+    assert tgt[0, w] == -100 and pa[0, w + 1, d["gold"][w]] == 1
+    assert [int(x) for x in tgt[0, w + 1:len(d["gold"])]] == d["gold"][w + 1:]
+    # recorded in the run's configuration
+    *_, cfg, _ = train.train_nav("lo", "jelly", epochs=1, patience=5, batch=8, max_train=24, out_dir=tmp_path,
+                                 quiet=True, detours=0.5)
+    assert cfg["detours"] == 0.5
