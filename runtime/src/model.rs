@@ -212,8 +212,9 @@ pub struct Graph {
     pub name: String,
     pub file: PathBuf,
     plan: Box<dyn Plan>,
-    /// The backbone's pixel order when it is planned as products over a channel-major input in patch order (morton.rs).
-    order: Option<crate::morton::Order>,
+    /// The backbone's pixel order and first layer when it is planned as products over a channel-major input in patch
+    /// order (morton.rs): preprocessing runs them, tract the rest.
+    stem: Option<crate::morton::Stem>,
     input_names: Vec<String>,
     input_shapes: Vec<Vec<usize>>,
     output_names: Vec<String>,
@@ -285,13 +286,16 @@ impl Graph {
         // A backbone of 2x2 stride-2 convolutions runs as products over a channel-major input in patch order (morton.rs); any other
         // graph, and every graph of the native peer, as the file says.
         let morton = match (name, engine, ins.first().map(|i| i.shape.as_slice())) {
-            ("backbone", Engine::Tract, Some(&[v, 3, h, w])) => crate::morton::plan(&proto, &file, v, h, w)?.map(|(typed, order)| (typed, order, v * h * w / 4)),
+            ("backbone", Engine::Tract, Some(&[v, 3, h, w])) => crate::morton::plan(&proto, &file, v, h, w)?,
             _ => None,
         };
         // Not held while tract optimises: beside the model, the file's bytes raised the load's heap peak by 6 MiB.
         drop(proto);
-        let (typed, order, plan_ins) = match morton {
-            Some((typed, order, cols)) => (typed, Some(order), Some(vec![Io { name: ins[0].name.clone(), dtype: f32::datum_type(), shape: vec![12, cols] }])),
+        let (typed, stem, plan_ins) = match morton {
+            Some((typed, stem)) => {
+                let shape = typed.input_fact(0)?.shape.as_concrete().context("the backbone's product plan has a symbolic input")?.to_vec();
+                (typed, Some(stem), Some(vec![Io { name: ins[0].name.clone(), dtype: f32::datum_type(), shape }]))
+            }
             None => {
                 let typed = optimize(model, name)
                     .map_err(|e| anyhow::anyhow!("{}: tract cannot plan it with the manifest's input shapes ({}): {e}", file.display(), field("inputs")))?;
@@ -324,7 +328,7 @@ impl Graph {
             name: name.to_string(),
             file,
             plan,
-            order,
+            stem,
             input_names: ins.iter().map(|i| i.name.clone()).collect(),
             input_shapes: ins.into_iter().map(|i| i.shape).collect(),
             output_names: outs.into_iter().map(|o| o.name).collect(),
@@ -585,7 +589,7 @@ impl Model {
         ensure!(out.len() == 4 * f, "feature buffer of {} for 4 x {f} features", out.len());
         let mut call = BackboneCall::default();
         let t0 = std::time::Instant::now();
-        preprocess(frames, img, bb.order.as_ref(), bb.plan.input_f32(0)?);
+        preprocess(frames, img, bb.stem.as_ref(), bb.plan.input_f32(0)?);
         let t1 = std::time::Instant::now();
         call.preprocess = t1 - t0;
         let (a0, b0) = crate::probe::allocs();
@@ -600,23 +604,14 @@ impl Model {
     }
 }
 
-/// u8 [view, H, W, RGB] → f32 [view, RGB, H, W], (x · scale − mean) / std per channel; with an `order`, f32
-/// [RGB, the pixel's column in the order] instead (morton.rs).
-pub fn preprocess(frames: &[u8], img: &ImageSpec, order: Option<&crate::morton::Order>, out: &mut [f32]) {
+/// u8 [view, H, W, RGB] → f32 [view, RGB, H, W], (x · scale − mean) / std per channel; with a `stem`, its first
+/// layer's output on those values instead (morton.rs).
+pub fn preprocess(frames: &[u8], img: &ImageSpec, stem: Option<&crate::morton::Stem>, out: &mut [f32]) {
     use tract_ndarray::{ArrayView4, ArrayViewMut4, Axis, Zip};
     let (h, w) = (img.height, img.width);
-    if let Some(order) = order {
-        // each channel's 256 values, computed as below, then one look-up a byte, column after column
-        let lut: [[f32; 256]; 3] = std::array::from_fn(|c| std::array::from_fn(|x| (x as f32 * img.scale - img.mean[c]) / img.std[c]));
-        let n = order.sources.len();
-        let (r, rest) = out.split_at_mut(n);
-        let (g, b) = rest.split_at_mut(n);
-        for (i, &at) in order.sources.iter().enumerate() {
-            let px = &frames[at as usize..at as usize + 3];
-            r[i] = lut[0][px[0] as usize];
-            g[i] = lut[1][px[1] as usize];
-            b[i] = lut[2][px[2] as usize];
-        }
+    if let Some(stem) = stem {
+        // (x · scale − mean) / std as x · a + b
+        stem.run(frames, &std::array::from_fn(|c| (img.scale / img.std[c], -img.mean[c] / img.std[c])), out);
         return;
     }
     let src = ArrayView4::from_shape((4, h, w, 3), frames).expect("checked by the caller: 4 views of H x W x 3");

@@ -13,7 +13,12 @@
 //! and its Im2col, which gathers the patches of an NCHW image, was 37 % of the call (`runtime profile --graph
 //! backbone`).
 //!
-//! The ONNX file and the contract are unchanged. Preprocessing writes the order (`Order`); the peers run the file.
+//! The first layer (k = 12: 2×2 pixels × RGB) is computed while the pixels are read (`Stem`): as a product it was
+//! tract's slowest per multiply (38 GFLOP/s against 72-80 for the others), and its input, twelve floats a position
+//! written by preprocessing and packed again by tract, was the largest tensor of the call.
+//!
+//! The ONNX file and the contract are unchanged. Preprocessing reads the order and runs the first layer (`Stem`);
+//! the peers run the file.
 
 use std::path::Path;
 
@@ -61,6 +66,125 @@ impl Order {
             }
         }
         Order { sources }
+    }
+}
+
+/// The pixels read in `Order` and the first layer computed as they are read: its output [C_out, columns / 4]
+/// (row-major) is the input of the products that follow, as the first product's output was.
+pub struct Stem {
+    pub order: Order,
+    cout: usize,
+    /// [C_out, 12]: input channel, then the patch place 2 · dy + dx, as the ONNX weight is stored
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+/// Positions computed together: one vector register of f32 (AVX2).
+const LANES: usize = 8;
+/// The most output channels the stem computes (its folded weights live on the stack); a wider first layer is planned
+/// as the file says.
+const MAX_COUT: usize = 64;
+
+/// Pixel normalisation per channel, x = byte · a + b (the manifest's (byte · scale − mean) / std).
+pub type Affine = [(f32, f32); 3];
+
+impl Stem {
+    /// `frames`: the frame set [view, H, W, RGB] the order was made for; `norm`: each channel's normalisation;
+    /// `out`: [C_out, columns / 4]. The normalisation is folded into the weights (W · (a · byte + b) = (W · a) ·
+    /// byte + W · b), so a pixel's bytes enter the products as they are.
+    pub fn run(&self, frames: &[u8], norm: &Affine, out: &mut [f32]) {
+        let cols = self.order.sources.len() / 4;
+        assert_eq!(frames.len(), self.order.sources.len() * 3, "the stem reads {} pixels", self.order.sources.len());
+        assert_eq!(out.len(), self.cout * cols, "the stem writes [{}, {cols}]", self.cout);
+        let mut weight = [0f32; 12 * MAX_COUT];
+        let mut bias = [0f32; MAX_COUT];
+        for c in 0..self.cout {
+            bias[c] = self.bias[c];
+            for k in 0..12 {
+                let (a, b) = norm[k / 4];
+                weight[c * 12 + k] = self.weight[c * 12 + k] * a;
+                bias[c] += self.weight[c * 12 + k] * b;
+            }
+        }
+        let (weight, bias) = (&weight[..12 * self.cout], &bias[..self.cout]);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has the features the functions are compiled for (checked just above).
+            unsafe {
+                // Columns 0..LANES read pixel 0, which has no byte before it (see run_fma): one at a time.
+                self.portable_fma(frames, weight, bias, out, 0..LANES.min(cols));
+                let done = self.run_fma(frames, weight, bias, out);
+                self.portable_fma(frames, weight, bias, out, done..cols);
+            }
+            return;
+        }
+        self.portable::<false>(frames, weight, bias, out, 0..cols)
+    }
+
+    /// `portable` with fused multiply-adds, as run_fma rounds: a view's features do not depend on which slot of the
+    /// frame set it came in.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn portable_fma(&self, frames: &[u8], weight: &[f32], bias: &[f32], out: &mut [f32], range: std::ops::Range<usize>) {
+        self.portable::<true>(frames, weight, bias, out, range)
+    }
+
+    /// The positions in `range` one at a time (a CPU without AVX2 and FMA; with them, the first and last few).
+    #[inline(always)]
+    fn portable<const FUSED: bool>(&self, frames: &[u8], weight: &[f32], bias: &[f32], out: &mut [f32], range: std::ops::Range<usize>) {
+        let cols = self.order.sources.len() / 4;
+        for j in range {
+            let mut x = [0f32; 12];
+            for d in 0..4 {
+                let at = self.order.sources[d * cols + j] as usize;
+                for ch in 0..3 {
+                    x[ch * 4 + d] = frames[at + ch] as f32;
+                }
+            }
+            for c in 0..self.cout {
+                let w = &weight[c * 12..c * 12 + 12];
+                let a = (0..12).fold(bias[c], |a, k| if FUSED { w[k].mul_add(x[k], a) } else { w[k] * x[k] + a });
+                out[c * cols + j] = a.max(0.0);
+            }
+        }
+    }
+
+    /// Positions LANES at a time from LANES on: per patch place one gather of the four bytes that end with each
+    /// position's pixel (the byte before it, R, G, B), split into three vectors of f32; then per output channel 12
+    /// multiply-adds by a broadcast weight, the ReLU and one store into the channel's row. Returns where it stopped.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_fma(&self, frames: &[u8], weight: &[f32], bias: &[f32], out: &mut [f32]) -> usize {
+        use std::arch::x86_64::*;
+        let cols = self.order.sources.len() / 4;
+        let full = cols / LANES * LANES;
+        let (zero, one, byte) = (_mm256_setzero_ps(), _mm256_set1_epi32(1), _mm256_set1_epi32(0xff));
+        let mut x = [zero; 12];
+        for j0 in (LANES..full).step_by(LANES) {
+            for d in 0..4 {
+                let at = &self.order.sources[d * cols + j0..d * cols + j0 + LANES];
+                // SAFETY: `at` holds LANES u32; every source s is a pixel's first byte with s ≥ 1 (only column 0
+                // reads byte 0) and s + 3 ≤ frames.len() (asserted in run), so bytes s − 1 .. s + 3 are in `frames`.
+                let word = unsafe {
+                    let idx = _mm256_sub_epi32(_mm256_loadu_si256(at.as_ptr() as *const __m256i), one);
+                    _mm256_i32gather_epi32::<1>(frames.as_ptr() as *const i32, idx)
+                };
+                x[d] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<8>(word), byte));
+                x[4 + d] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<16>(word), byte));
+                x[8 + d] = _mm256_cvtepi32_ps(_mm256_srli_epi32::<24>(word));
+            }
+            for c in 0..self.cout {
+                let w = &weight[c * 12..c * 12 + 12];
+                let mut acc = _mm256_set1_ps(bias[c]);
+                for k in 0..12 {
+                    acc = _mm256_fmadd_ps(_mm256_set1_ps(w[k]), x[k], acc);
+                }
+                let dst = &mut out[c * cols + j0..c * cols + j0 + LANES];
+                // SAFETY: dst holds LANES f32
+                unsafe { _mm256_storeu_ps(dst.as_mut_ptr(), _mm256_max_ps(acc, zero)) };
+            }
+        }
+        full.max(LANES.min(cols))
     }
 }
 
@@ -125,22 +249,40 @@ fn layers(proto: &pb::ModelProto, file: &Path) -> Result<Option<Vec<Layer>>> {
     Ok(mean.then_some(out))
 }
 
-/// The plan and the pixel order when `proto` (read from `file`) is such a backbone for `views` × 3 × `h` × `w` images
-/// (its input is then [12, views · h · w / 4]: the image [3, views · h · w] in `Order`'s columns), else `None`.
-pub fn plan(proto: &pb::ModelProto, file: &Path, views: usize, h: usize, w: usize) -> Result<Option<(TypedModel, Order)>> {
+/// The plan and its stem when `proto` (read from `file`) is such a backbone for `views` × 3 × `h` × `w` images (the
+/// plan's input is then the stem's output, [C_out of the first layer, views · h · w / 4], in the shape the plan's
+/// source declares), else `None`.
+pub fn plan(proto: &pb::ModelProto, file: &Path, views: usize, h: usize, w: usize) -> Result<Option<(TypedModel, Stem)>> {
     let Some(layers) = layers(proto, file)? else { return Ok(None) };
     let levels = layers.len() as u32;
-    if levels > 15 || h % (1 << levels) != 0 || w % (1 << levels) != 0 {
+    if levels == 0 || levels > 15 || h % (1 << levels) != 0 || w % (1 << levels) != 0 || layers[0].weight.shape()[0] > MAX_COUT {
         return Ok(None);
     }
-    let typed = products(&layers, views, h, w).with_context(|| format!("{}: planning the backbone as products", file.display()))?;
-    Ok(Some((typed, Order::new(views, h, w, levels))))
+    let (first, rest) = layers.split_first().expect("one layer at least");
+    let cout = first.weight.shape()[0];
+    let cols = views * h * w / 4;
+    let typed = products(rest, cout, cols, views).with_context(|| format!("{}: planning the backbone as products", file.display()))?;
+    let stem = Stem {
+        order: Order::new(views, h, w, levels),
+        cout,
+        weight: first.weight.try_as_plain_ram()?.as_slice::<f32>()?.to_vec(),
+        bias: first.bias.try_as_plain_ram()?.as_slice::<f32>()?.to_vec(),
+    };
+    Ok(Some((typed, stem)))
 }
 
-fn products(layers: &[Layer], views: usize, h: usize, w: usize) -> Result<TypedModel> {
+/// The layers after the first, from its output [`channels`, `cols`], and the mean over each view. The source is
+/// declared as the second layer's input, [`channels` · 4, `cols` / 4] (the same bytes): a reshape of a source made
+/// tract copy it (the caller holds the input tensor).
+fn products(layers: &[Layer], channels: usize, cols: usize, views: usize) -> Result<TypedModel> {
     let mut m = TypedModel::default();
-    let mut cols = views * h * w / 4;
-    let mut x = m.add_source("images", f32::fact([12, cols]))?;
+    let mut cols = cols;
+    let mut x = if layers.is_empty() {
+        m.add_source("images", f32::fact([channels, cols]))?
+    } else {
+        cols /= 4;
+        m.add_source("images", f32::fact([channels * 4, cols]))?
+    };
     for (i, l) in layers.iter().enumerate() {
         let (n, k) = (l.weight.shape()[0], l.weight.shape()[1]);
         if i > 0 {
@@ -159,7 +301,7 @@ fn products(layers: &[Layer], views: usize, h: usize, w: usize) -> Result<TypedM
     }
     // the mean over each view's blocks, as a product by [views, views · blocks] (1 / blocks where the column is the
     // view's): [views, C] comes out as the contract has it, with no transpose (a Reduce and a move took 4 % of the call)
-    let c = layers.last().map(|l| l.weight.shape()[0]).unwrap_or(3);
+    let c = layers.last().map(|l| l.weight.shape()[0]).unwrap_or(channels);
     if cols % views != 0 {
         bail!("{cols} positions for {views} views");
     }
@@ -177,7 +319,63 @@ fn products(layers: &[Layer], views: usize, h: usize, w: usize) -> Result<TypedM
 
 #[cfg(test)]
 mod tests {
-    use super::Order;
+    use super::{Order, Stem};
+
+    /// The stem against the first layer computed from pixel coordinates: view v's output at patch (py, px) sits at
+    /// the column the order gives the patch's corner pixel (its place digit 0), for every channel.
+    #[test]
+    fn the_stem_is_the_first_convolution_at_each_patch_s_column() {
+        let (views, h, w, levels) = (4, 16, 16, 2);
+        let mut state = 7u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 33) as u32
+        };
+        let frames: Vec<u8> = (0..views * h * w * 3).map(|_| (next() % 256) as u8).collect();
+        let cout = 5;
+        let weight: Vec<f32> = (0..cout * 12).map(|_| (next() % 2001) as f32 / 1000.0 - 1.0).collect();
+        let bias: Vec<f32> = (0..cout).map(|_| (next() % 201) as f32 / 100.0 - 1.0).collect();
+        let stem = Stem { order: Order::new(views, h, w, levels), cout, weight: weight.clone(), bias: bias.clone() };
+        let norm = [(1.0 / 57.0, -0.4), (1.0 / 60.0, -0.5), (1.0 / 58.0, -0.45)];
+        let cols = views * h * w / 4;
+        let mut out = vec![f32::NAN; cout * cols];
+        stem.run(&frames, &norm, &mut out);
+        let column = |v: usize, y: usize, x: usize| {
+            let at = (3 * (v * h * w + y * w + x)) as u32;
+            stem.order.sources.iter().position(|&s| s == at).unwrap()
+        };
+        for v in 0..views {
+            for py in 0..h / 2 {
+                for px in 0..w / 2 {
+                    let j = column(v, 2 * py, 2 * px);
+                    assert!(j < cols, "the corner of patch ({py}, {px}) is not at place 0");
+                    for c in 0..cout {
+                        let mut want = bias[c] as f64;
+                        for ch in 0..3 {
+                            for (d, (dy, dx)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
+                                let byte = frames[3 * (v * h * w + (2 * py + dy) * w + 2 * px + dx) + ch] as f64;
+                                let x = byte * norm[ch].0 as f64 + norm[ch].1 as f64;
+                                want += weight[c * 12 + ch * 4 + d] as f64 * x;
+                            }
+                        }
+                        let got = out[c * cols + j] as f64;
+                        assert!((got - want.max(0.0)).abs() < 1e-4, "view {v} patch ({py}, {px}) channel {c}: {got} against {want}");
+                    }
+                }
+            }
+        }
+        // without vector instructions, every column as with them up to rounding
+        let (mut wf, mut bf) = (vec![0f32; cout * 12], bias.clone());
+        for c in 0..cout {
+            for k in 0..12 {
+                wf[c * 12 + k] = weight[c * 12 + k] * norm[k / 4].0;
+                bf[c] += weight[c * 12 + k] * norm[k / 4].1;
+            }
+        }
+        let mut plain = vec![f32::NAN; cout * cols];
+        stem.portable::<false>(&frames, &wf, &bf, &mut plain, 0..cols);
+        assert!(plain.iter().zip(&out).all(|(a, b)| (a - b).abs() < 1e-4));
+    }
 
     #[test]
     fn each_level_s_patch_place_is_the_highest_digit_of_what_is_left() {
