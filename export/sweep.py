@@ -120,6 +120,12 @@ CONFIGS = {
                                        "models/vg@840d35e", "models/lo@840d35e", "--distill", "0.5", "--chains"],
     # its fair baseline: language only with the same joined sentences
     "lo-ch": ["--kind", "lo", *SHIPPED, "--chains"],
+    # the shipped pixel recipe (its teachers pinned: the models its runs were taught by) also trained on each sentence
+    # joined with the next of its paragraph: the joined oracle won its rule (RESULTS, seventeenth session)
+    "px-patch-swap-md-nohead-kdvl-ch": ["--kind", "vg", "--features", "perception", "--cnn", "patch", *SHIPPED,
+                                        "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
+                                        "--distill-from", "models/vg@7c7ef63", "models/lo@7c7ef63", "--distill", "0.5",
+                                        "--chains"],
     # kdvl2 with three sequences in ten trained through one wrong action and the fewest actions back to the route
     # (data.detour): teacher forcing only shows the gold route, while the beam scores poses off it
     "oracle-swap-md-nohead-kdvl2-dt3": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
