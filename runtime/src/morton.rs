@@ -79,8 +79,9 @@ pub struct Stem {
     bias: Vec<f32>,
 }
 
-/// Positions computed together: one vector register of f32 (AVX2).
+/// f32 in one vector register (AVX2), and the positions computed together: two registers' worth.
 const LANES: usize = 8;
+const BLOCK: usize = 2 * LANES;
 /// The most output channels the stem computes (its folded weights live on the stack); a wider first layer is planned
 /// as the file says.
 const MAX_COUT: usize = 64;
@@ -111,8 +112,8 @@ impl Stem {
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has the features the functions are compiled for (checked just above).
             unsafe {
-                // Columns 0..LANES read pixel 0, which has no byte before it (see run_fma): one at a time.
-                self.portable_fma(frames, weight, bias, out, 0..LANES.min(cols));
+                // Columns 0..BLOCK read pixel 0, which has no byte before it (see run_fma): one at a time.
+                self.portable_fma(frames, weight, bias, out, 0..BLOCK.min(cols));
                 let done = self.run_fma(frames, weight, bias, out);
                 self.portable_fma(frames, weight, bias, out, done..cols);
             }
@@ -149,42 +150,50 @@ impl Stem {
         }
     }
 
-    /// Positions LANES at a time from LANES on: per patch place one gather of the four bytes that end with each
-    /// position's pixel (the byte before it, R, G, B), split into three vectors of f32; then per output channel 12
-    /// multiply-adds by a broadcast weight, the ReLU and one store into the channel's row. Returns where it stopped.
+    /// Positions BLOCK at a time from BLOCK on: per patch place one gather per vector of the four bytes that end with
+    /// each position's pixel (the byte before it, R, G, B), split into three vectors of f32; then per output channel
+    /// 12 broadcast weights, each multiplied into both vectors (a broadcast is half as many instructions per FMA as
+    /// with one vector), the ReLU and the stores into the channel's row. Returns where it stopped.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn run_fma(&self, frames: &[u8], weight: &[f32], bias: &[f32], out: &mut [f32]) -> usize {
         use std::arch::x86_64::*;
         let cols = self.order.sources.len() / 4;
-        let full = cols / LANES * LANES;
+        let full = cols / BLOCK * BLOCK;
         let (zero, one, byte) = (_mm256_setzero_ps(), _mm256_set1_epi32(1), _mm256_set1_epi32(0xff));
-        let mut x = [zero; 12];
-        for j0 in (LANES..full).step_by(LANES) {
+        let mut x = [[zero; BLOCK / LANES]; 12];
+        for j0 in (BLOCK..full).step_by(BLOCK) {
             for d in 0..4 {
-                let at = &self.order.sources[d * cols + j0..d * cols + j0 + LANES];
-                // SAFETY: `at` holds LANES u32; every source s is a pixel's first byte with s ≥ 1 (only column 0
-                // reads byte 0) and s + 3 ≤ frames.len() (asserted in run), so bytes s − 1 .. s + 3 are in `frames`.
-                let word = unsafe {
-                    let idx = _mm256_sub_epi32(_mm256_loadu_si256(at.as_ptr() as *const __m256i), one);
-                    _mm256_i32gather_epi32::<1>(frames.as_ptr() as *const i32, idx)
-                };
-                x[d] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<8>(word), byte));
-                x[4 + d] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<16>(word), byte));
-                x[8 + d] = _mm256_cvtepi32_ps(_mm256_srli_epi32::<24>(word));
+                for v in 0..BLOCK / LANES {
+                    let at = &self.order.sources[d * cols + j0 + v * LANES..d * cols + j0 + (v + 1) * LANES];
+                    // SAFETY: `at` holds LANES u32; every source s is a pixel's first byte with s ≥ 1 (only column 0
+                    // reads byte 0) and s + 3 ≤ frames.len() (asserted in run), so bytes s − 1 .. s + 3 are in `frames`.
+                    let word = unsafe {
+                        let idx = _mm256_sub_epi32(_mm256_loadu_si256(at.as_ptr() as *const __m256i), one);
+                        _mm256_i32gather_epi32::<1>(frames.as_ptr() as *const i32, idx)
+                    };
+                    x[d][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<8>(word), byte));
+                    x[4 + d][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<16>(word), byte));
+                    x[8 + d][v] = _mm256_cvtepi32_ps(_mm256_srli_epi32::<24>(word));
+                }
             }
             for c in 0..self.cout {
                 let w = &weight[c * 12..c * 12 + 12];
-                let mut acc = _mm256_set1_ps(bias[c]);
+                let mut acc = [_mm256_set1_ps(bias[c]); BLOCK / LANES];
                 for k in 0..12 {
-                    acc = _mm256_fmadd_ps(_mm256_set1_ps(w[k]), x[k], acc);
+                    let wk = _mm256_set1_ps(w[k]);
+                    for v in 0..BLOCK / LANES {
+                        acc[v] = _mm256_fmadd_ps(wk, x[k][v], acc[v]);
+                    }
                 }
-                let dst = &mut out[c * cols + j0..c * cols + j0 + LANES];
-                // SAFETY: dst holds LANES f32
-                unsafe { _mm256_storeu_ps(dst.as_mut_ptr(), _mm256_max_ps(acc, zero)) };
+                let dst = &mut out[c * cols + j0..c * cols + j0 + BLOCK];
+                for v in 0..BLOCK / LANES {
+                    // SAFETY: dst holds BLOCK f32
+                    unsafe { _mm256_storeu_ps(dst.as_mut_ptr().add(v * LANES), _mm256_max_ps(acc[v], zero)) };
+                }
             }
         }
-        full.max(LANES.min(cols))
+        full.max(BLOCK.min(cols))
     }
 }
 
