@@ -327,6 +327,20 @@ fn profile_refuses_unknown_graphs_and_graphs_the_model_lacks_by_name() {
 }
 
 #[test]
+fn bench_wait_ms_sleeps_before_each_step_outside_the_timed_steps() {
+    let t0 = std::time::Instant::now();
+    let v = bench_model(&root().join("models/lo-jelly"), &["--latency", "--wait-ms", "100"]);
+    let wall = t0.elapsed().as_secs_f64();
+    assert_eq!(num(&v, "wait_ms_before_step"), 100.0);
+    // bench_model's 30 steps after 3 warm-up
+    assert!(wall >= 33.0 * 0.1, "33 steps in {wall:.2} s (0.8 s without waits): the 100 ms wait was not slept before each");
+    assert!(num(&v, "stages.total.max_ms") < 100.0, "a timed step holds the wait: {}", v["stages"]["total"]);
+    let st = Command::new(env!("CARGO_BIN_EXE_runtime")).current_dir(root()).args(["bench", "--wait-ms=nan"]).output().unwrap();
+    assert!(!st.status.success());
+    assert!(String::from_utf8_lossy(&st.stderr).contains("--wait-ms NaN: give 0 to 60000 ms"), "{}", String::from_utf8_lossy(&st.stderr));
+}
+
+#[test]
 fn bench_idle_ms_sleeps_before_each_instruction_outside_the_timed_steps() {
     let t0 = std::time::Instant::now();
     let v = bench_model(&root().join("models/lo-jelly"), &["--latency", "--idle-ms", "200"]);

@@ -57,8 +57,16 @@ pub struct BenchOptions {
     pub ort_lib: Option<PathBuf>,
     /// `--ipc`: the daemon's busy-wait for the next frame set (`daemon --spin-us`).
     pub spin: Duration,
-    /// Sleep this long before each instruction (not timed), as a robot idles between instructions.
-    pub idle: Duration,
+    /// The robot's pauses, not timed.
+    pub pauses: Pauses,
+}
+
+/// Sleeps outside the timed steps, as a robot pauses: before each instruction (`--idle-ms`) and before each step
+/// (`--wait-ms`: the camera's next frame set). On this VM a step after a pause runs slower.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Pauses {
+    pub instruction: Duration,
+    pub step: Duration,
 }
 
 impl BenchOptions {
@@ -70,7 +78,7 @@ impl BenchOptions {
             steps: 300,
             warmup: 20,
             spin: crate::ipc::FRAMES_SPIN,
-            idle: Duration::ZERO,
+            pauses: Pauses::default(),
             heldout: None,
             // One thread: on an idle machine the compact model's products are too small to
             // gain from a second core (2.98 vs 3.99 ms per step); ResNet-sized backbones do gain.
@@ -169,6 +177,8 @@ pub struct BenchReport {
     pub steps: usize,
     /// The sleep before each instruction (`--idle-ms`), outside the timed steps.
     pub idle_ms_before_instruction: f64,
+    /// The sleep before each step (`--wait-ms`), outside the timed steps.
+    pub wait_ms_before_step: f64,
     pub stages: Stages,
     pub steps_per_s: f64,
     pub rounds_per_step: f64,
@@ -364,7 +374,7 @@ pub fn run_steps(
     frames: Option<&MapFrameSet>,
     mut atlas: Option<&mut Atlas>,
     map: &crate::sail::Map,
-    idle: Duration,
+    pauses: Pauses,
     mut each: impl FnMut(&Navigator, &StepDone) -> Result<bool>,
 ) -> Result<()> {
     if episodes.is_empty() {
@@ -372,7 +382,7 @@ pub fn run_steps(
     }
     let mut live = vec![0u8; frames.map_or(0, |f| 4 * f.size * f.size * 3)];
     for ep in episodes.iter().cycle() {
-        if !run_episode(nav, ep, frames, atlas.as_deref_mut(), map, idle, &mut live, &mut each)? {
+        if !run_episode(nav, ep, frames, atlas.as_deref_mut(), map, pauses, &mut live, &mut each)? {
             return Ok(());
         }
     }
@@ -388,17 +398,20 @@ pub fn run_episode(
     frames: Option<&MapFrameSet>,
     mut atlas: Option<&mut Atlas>,
     map: &crate::sail::Map,
-    idle: Duration,
+    pauses: Pauses,
     live: &mut [u8],
     each: &mut impl FnMut(&Navigator, &StepDone) -> Result<bool>,
 ) -> Result<bool> {
-    if !idle.is_zero() {
-        std::thread::sleep(idle);
+    if !pauses.instruction.is_zero() {
+        std::thread::sleep(pauses.instruction);
     }
     let world = World::Known(map);
     nav.begin(&ep.text, ep.start).with_context(|| format!("episode {} ({})", ep.id, ep.map))?;
     let mut first = true;
     while !nav.stopped() {
+        if !pauses.step.is_zero() {
+            std::thread::sleep(pauses.step);
+        }
         let pose = nav.pose();
         let a0 = crate::probe::allocs();
         let t0 = Instant::now();
@@ -514,7 +527,7 @@ impl Meter {
     fn episode(&mut self, setup: &Setup, ep: &crate::world::Episode, opts: &BenchOptions) -> Result<()> {
         let total = opts.warmup + opts.steps;
         let Meter { nav, atlas, live, done, samples, allocs, counts, actions, measured_wall, start, window, .. } = self;
-        run_episode(nav, ep, setup.frames.as_ref(), atlas.as_mut(), setup.map, opts.idle, live, &mut |nav, step| {
+        run_episode(nav, ep, setup.frames.as_ref(), atlas.as_mut(), setup.map, opts.pauses, live, &mut |nav, step| {
             if step.first {
                 actions.push(Vec::with_capacity(32));
             }
@@ -581,7 +594,8 @@ impl Meter {
             split: "test".to_string(),
             episodes: actions.len(),
             warmup_steps: opts.warmup,
-            idle_ms_before_instruction: opts.idle.as_secs_f64() * 1e3,
+            idle_ms_before_instruction: opts.pauses.instruction.as_secs_f64() * 1e3,
+            wait_ms_before_step: opts.pauses.step.as_secs_f64() * 1e3,
             steps: opts.steps,
             stages: Stages { frame_receive, preprocess, backbone, head, decoder, decoder_beam, total },
             steps_per_s: n / measured_wall.as_secs_f64().max(1e-9),
@@ -617,6 +631,9 @@ impl std::fmt::Display for BenchReport {
         )?;
         if r.idle_ms_before_instruction > 0.0 {
             writeln!(f, "idle {:.1} ms before each instruction (not timed)", r.idle_ms_before_instruction)?;
+        }
+        if r.wait_ms_before_step > 0.0 {
+            writeln!(f, "waiting {:.3} ms before each step (not timed)", r.wait_ms_before_step)?;
         }
         writeln!(f, "{:<14} {:>9} {:>9} {:>9} {:>9} {:>9}", "stage (ms)", "p50", "p90", "p99", "max", "mean")?;
         let st = &r.stages;

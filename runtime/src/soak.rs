@@ -79,7 +79,7 @@ pub fn soak(sail: &Sail, opts: &BenchOptions, steps: u64, window_steps: usize, p
     let (mut done, mut instructions, mut faults_at) = (0u64, 0u64, crate::heap::minor_faults());
     let total = opts.warmup as u64 + steps;
     let t_start = Instant::now();
-    run_steps(&mut nav, &episodes, frames.as_ref(), atlas.as_mut(), map, std::time::Duration::ZERO, |_, step| {
+    run_steps(&mut nav, &episodes, frames.as_ref(), atlas.as_mut(), map, crate::bench::Pauses::default(), |_, step| {
         instructions += step.first as u64;
         done += 1;
         if done == opts.warmup as u64 {

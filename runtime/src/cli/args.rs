@@ -293,6 +293,10 @@ pub enum Job {
         /// instructions (on this VM a core that slept runs the next steps slower).
         #[arg(long, default_value_t = 0.0, conflicts_with_all = ["backbone_only", "ipc"])]
         idle_ms: f64,
+        /// Sleep this long before each step, untimed, as a robot waits for its camera's next frame
+        /// set (a 10 Hz camera: 100); the daemon's steps all follow such a wait.
+        #[arg(long, default_value_t = 0.0, conflicts_with_all = ["backbone_only", "ipc"])]
+        wait_ms: f64,
         /// Measure through the daemon with the simulated camera in another process.
         #[arg(long)]
         ipc: bool,

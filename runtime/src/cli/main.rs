@@ -57,16 +57,18 @@ fn run(cli: Cli) -> Result<()> {
     let split = |s: &str| Split::parse(s).with_context(|| format!("unknown split {s:?}: use train, dev or test"));
     let perturbation = |p: Option<String>, seed| p.map(|p| Perturbation::from_arg(&p).map(|k| Perturb::new(k, seed))).transpose();
     match cli.job {
-        Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, idle_ms, ipc, spin_us, ort, ort_lib, soak, json } => {
+        Job::Bench { latency: _, backbone_only, model, beam, steps, warmup, heldout, threads, no_view_reuse, idle_ms, wait_ms, ipc, spin_us, ort, ort_lib, soak, json } => {
             let mut o = bench::BenchOptions::new();
             (o.model, o.beam, o.steps, o.warmup, o.heldout) = (model, beam, steps, warmup, heldout);
             o.threads = threads.unwrap_or(o.threads);
             (o.view_reuse, o.backbone_only, o.ort, o.ort_lib) = (!no_view_reuse, backbone_only, ort, ort_lib);
             o.spin = spin_us.map_or(o.spin, std::time::Duration::from_micros);
-            if !(idle_ms >= 0.0 && idle_ms <= 60_000.0) {
-                anyhow::bail!("--idle-ms {idle_ms}: give 0 to 60000 ms");
+            for (flag, ms) in [("--idle-ms", idle_ms), ("--wait-ms", wait_ms)] {
+                if !(0.0..=60_000.0).contains(&ms) {
+                    anyhow::bail!("{flag} {ms}: give 0 to 60000 ms");
+                }
             }
-            o.idle = std::time::Duration::from_secs_f64(idle_ms / 1e3);
+            o.pauses = bench::Pauses { instruction: std::time::Duration::from_secs_f64(idle_ms / 1e3), step: std::time::Duration::from_secs_f64(wait_ms / 1e3) };
             if let Some(n) = soak {
                 let r = sailnav::soak::soak(&Sail::load(&dir)?, &o, n, sailnav::soak::WINDOW, &mut |w| {
                     eprintln!("soak: {} steps, p99 {:.3} ms, heap high-water {:.2} MiB, RSS {:.1} MiB, {} faults", w.steps, w.p99_ms, w.heap_high_water_mib, w.rss_mib, w.minor_faults)
