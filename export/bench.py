@@ -216,7 +216,7 @@ def run_bench(model_dir, engine="ort", beam=None, steps=300, warmup=20, threads=
               "model_dir": str(model_dir), "backbone": (manifest.get("backbone") or {}).get("arch", ""),
               "backbone_weights": (manifest.get("backbone") or {}).get("weights", ""), "image": [H, W],
               "beam": K, "heldout": heldout, "split": "test", "warmup_steps": warmup, "steps": steps,
-              "idle_ms_before_instruction": 0.0, "view_reuse": False}
+              "idle_ms_before_instruction": 0.0, "wait_ms_before_step": 0.0, "view_reuse": False}
     total_steps = warmup + steps
     rounds = runs = head_rows = decoder_rows = 0
     actions_all = []
