@@ -271,8 +271,12 @@ pub fn plan(proto: &pb::ModelProto, file: &Path, views: usize, h: usize, w: usiz
     let cout = first.weight.shape()[0];
     let cols = views * h * w / 4;
     let typed = products(rest, cout, cols, views).with_context(|| format!("{}: planning the backbone as products", file.display()))?;
+    let order = Order::new(views, h, w, levels);
+    // run_fma reads the byte before each pixel: only the first frame's first pixel has none, and it must be column 0
+    // (computed one at a time)
+    ensure!(order.sources.iter().position(|&s| s == 0) == Some(0), "the order does not start at the first pixel");
     let stem = Stem {
-        order: Order::new(views, h, w, levels),
+        order,
         cout,
         weight: first.weight.try_as_plain_ram()?.as_slice::<f32>()?.to_vec(),
         bias: first.bias.try_as_plain_ram()?.as_slice::<f32>()?.to_vec(),
