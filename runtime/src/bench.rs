@@ -194,6 +194,9 @@ pub struct BenchReport {
     pub measured_to_s: f64,
     pub allocations: Allocations,
     pub peak_rss_mib: f64,
+    /// The tract plans' packed weights in bytes, and of them held once (not in the JSON: tract's plans only).
+    #[serde(skip)]
+    pub packed_weights: (usize, usize),
     pub machine: Machine,
     /// The committed action sequence of every episode run (names), to compare engines.
     pub actions: Vec<Vec<&'static str>>,
@@ -609,6 +612,7 @@ impl Meter {
             measured_to_s: window.map_or(0.0, |w| w.1.as_secs_f64()),
             allocations,
             peak_rss_mib: peak_rss_mib(),
+            packed_weights: nav.model.packed_weights,
             machine: machine(),
             actions,
             native: None,
@@ -657,6 +661,11 @@ impl std::fmt::Display for BenchReport {
         }
         let both = if r.native.is_some() { " (the process's, both engines loaded)" } else { "" };
         writeln!(f, "peak RSS {:.1} MiB{both}; {} ({} cores)", r.peak_rss_mib, r.machine.cpu, r.machine.cores)?;
+        let (planned, held) = r.packed_weights;
+        if planned > 0 {
+            let mib = |b: usize| b as f64 / (1 << 20) as f64;
+            writeln!(f, "packed weights: {:.1} MiB held for the plans, which would hold {:.1} MiB apart", mib(held), mib(planned))?;
+        }
         if let Some(p) = &r.native {
             side_by_side(f, r, p)?;
         }

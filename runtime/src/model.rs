@@ -224,7 +224,18 @@ impl Graph {
     /// Loads `spec.file`, checks its inputs and outputs (names, order, dtypes, shapes with B =
     /// `batch`) against the manifest with tract, and plans it on `engine`. `tokens`: the decoder's
     /// token axis (`TOKEN_AXES`) planned that long instead of the manifest's max_tokens.
-    fn load(dir: &Path, manifest_path: &Path, name: &str, spec: &GraphSpec, batch: usize, tokens: Option<usize>, engine: &Engine) -> Result<Graph> {
+    /// `shared`: the packed weights of the model's plans so far (tract's plans hold them once).
+    #[allow(clippy::too_many_arguments)]
+    fn load(
+        dir: &Path,
+        manifest_path: &Path,
+        name: &str,
+        spec: &GraphSpec,
+        batch: usize,
+        tokens: Option<usize>,
+        engine: &Engine,
+        shared: &std::cell::RefCell<crate::plan::SharedWeights>,
+    ) -> Result<Graph> {
         let file = dir.join(&spec.file);
         let field = |rest: &str| format!("graphs.{name}.{rest}");
         let parse_specs = |which: &str, map: &serde_json::Map<String, serde_json::Value>| -> Result<Vec<Io>> {
@@ -318,7 +329,7 @@ impl Graph {
                 // The decoder's encoder states and mask are written once per instruction (Navigator::begin).
                 let per_instruction: Vec<usize> =
                     if name == "decoder" { ins.iter().enumerate().filter(|(_, io)| PER_INSTRUCTION.contains(&io.name.as_str())).map(|(ix, _)| ix).collect() } else { Vec::new() };
-                Box::new(TractPlan::new(typed, &file, plan_ins.as_deref().unwrap_or(&ins), &per_instruction)?)
+                Box::new(TractPlan::new(typed, &file, plan_ins.as_deref().unwrap_or(&ins), &per_instruction, &mut shared.borrow_mut())?)
             }
             // The graph was checked above; onnxruntime plans it from the file on its own.
             #[cfg(feature = "ort")]
@@ -407,6 +418,8 @@ pub struct Model {
     rungs: Vec<usize>,
     /// The beam width: rows of the widest plans.
     beam: usize,
+    /// Bytes of packed weights the tract plans hold, and of them the bytes held once (`plan::SharedWeights`).
+    pub packed_weights: (usize, usize),
 }
 
 /// What one `backbone_features` call did.
@@ -453,9 +466,10 @@ impl Model {
         if vocab.pad != manifest.tokenizer.pad_id || vocab.unk != manifest.tokenizer.unk_id {
             return Err(bad(&mpath, "tokenizer.pad_id/unk_id", "does not match vocab.json"));
         }
+        let shared = std::cell::RefCell::new(crate::plan::SharedWeights::default());
         let graph_of = |name: &str, rows: usize, tokens: Option<usize>| -> Result<Option<Graph>> {
             match manifest.graphs.get(name) {
-                Some(spec) => Ok(Some(Graph::load(dir, &mpath, name, spec, rows, tokens, engine)?)),
+                Some(spec) => Ok(Some(Graph::load(dir, &mpath, name, spec, rows, tokens, engine, &shared)?)),
                 None => Ok(None),
             }
         };
@@ -476,7 +490,9 @@ impl Model {
             Kind::Vg => (graph("backbone", 1)?, rungs.iter().map(|&b| Ok(graph("head", b)?.expect("checked by Manifest::check"))).collect::<Result<Vec<_>>>()?),
             Kind::Lo => (None, Vec::new()),
         };
-        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, heads, decoders, token_rungs, rungs, beam };
+        let shared = shared.into_inner();
+        let packed_weights = (shared.planned_bytes, shared.held_bytes);
+        let model = Model { dir: dir.to_path_buf(), manifest, vocab, encoder, backbone, heads, decoders, token_rungs, rungs, beam, packed_weights };
         model.check_wiring(&mpath)?;
         Ok(model)
     }

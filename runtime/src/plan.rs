@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{ensure, Context, Result};
+use tract_linalg::mmm::EagerPackedInput;
 use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::matmul::optimized::{MatMulOperand, OptMatMul, ProtoFusedSpec};
 
 /// What runs one graph: tract's plan in the runtime (`TractPlan`); with the `ort` feature, an
 /// onnxruntime session for the bench's native peer (`native::OrtPlan`). Inputs and outputs are
@@ -124,6 +126,91 @@ impl Prelude {
     }
 }
 
+/// The packed constant matrices of a model's plans, each held once. tract packs a product's constant operand when it
+/// plans the graph, so the decoder planned per rung of rows and of tokens (model.rs) held its weights once a plan:
+/// vg-jelly's plans held 18.8 MB of packed weights. Plans whose products pack alike (the same kernel's panel width:
+/// the token rungs of one row rung, rows 4 and 8) now point at one copy.
+#[derive(Default)]
+pub struct SharedWeights {
+    /// By a hash of what they hold.
+    held: std::collections::HashMap<u64, Vec<EagerPackedInput>>,
+    /// Packed bytes the plans hold (a copy shared within a plan counted once), and of them the bytes held once.
+    pub planned_bytes: usize,
+    pub held_bytes: usize,
+}
+
+impl SharedWeights {
+    /// Points every packed constant operand of `model`'s products at the copy already held, where it holds the same
+    /// matrix in the same layout; keeps the others as the first copy.
+    pub fn share(&mut self, model: &mut TypedModel) {
+        for node in &mut model.nodes {
+            let Some(mm) = node.op_as_mut::<OptMatMul>() else { continue };
+            for op in &mut mm.micro_ops {
+                let ProtoFusedSpec::AddMatMul { a, b, .. } = op else { continue };
+                for operand in [a, b] {
+                    if let MatMulOperand::Const(v) = operand
+                        && let Some(e) = v.downcast_mut::<EagerPackedInput>()
+                    {
+                        self.one(e);
+                    }
+                }
+            }
+        }
+    }
+
+    fn one(&mut self, e: &mut EagerPackedInput) {
+        use std::hash::{Hash, Hasher};
+        let Some(panels) = Panels::of(e) else {
+            self.planned_bytes += e.packed.len();
+            self.held_bytes += e.packed.len();
+            return;
+        };
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        panels.hash(&mut h);
+        panels.rows(e).for_each(|r| r.hash(&mut h));
+        let same = self.held.entry(h.finish()).or_default();
+        match same.iter().find(|held| Panels::of(held) == Some(panels) && panels.rows(held).eq(panels.rows(e))) {
+            Some(held) if Arc::ptr_eq(&held.packed, &e.packed) => {}
+            Some(held) => {
+                self.planned_bytes += e.packed.len();
+                e.packed = held.packed.clone();
+            }
+            None => {
+                self.planned_bytes += e.packed.len();
+                self.held_bytes += e.packed.len();
+                same.push(e.clone());
+            }
+        }
+    }
+}
+
+/// The layout of a matrix packed by tract's `PackedFormat`: `mn` rows or columns in panels of `r`, each panel `k`
+/// records of `r` values and then `end_padding_record` records that tract leaves unwritten (kernels read past the
+/// last record), padded to `panel_bytes`. Two copies of one matrix differ in those bytes only.
+#[derive(Clone, Copy, Debug, Hash, PartialEq, Eq)]
+struct Panels {
+    r: usize,
+    k: usize,
+    mn: usize,
+    item: usize,
+    panel_bytes: usize,
+    align: usize,
+}
+
+impl Panels {
+    fn of(e: &EagerPackedInput) -> Option<Panels> {
+        let f = e.fact.format.downcast_ref::<tract_linalg::pack::PackedFormat>()?;
+        let p = Panels { r: f.r, k: e.fact.k, mn: e.mn, item: f.dt.size_of(), panel_bytes: e.panel_bytes, align: f.alignment_bytes };
+        (p.panel_bytes >= p.k * p.r * p.item && e.packed.len() == p.mn.div_ceil(p.r) * p.panel_bytes).then_some(p)
+    }
+
+    /// Each panel's written bytes.
+    fn rows<'a>(&self, e: &'a EagerPackedInput) -> impl Iterator<Item = &'a [u8]> + 'a {
+        let (panel, used) = (self.panel_bytes, self.k * self.r * self.item);
+        e.packed.as_bytes().chunks(panel).map(move |c| &c[..used])
+    }
+}
+
 /// Splits `model` at the values that depend only on the inputs `fixed` (by index) and constants: the rest, whose
 /// inputs are the graph's inputs it still reads and then those values, and the prelude computing them with the
 /// indices the rest reads. The model whole and None when no node but those inputs depends on them alone.
@@ -188,10 +275,13 @@ fn split(model: TypedModel, fixed: &[usize]) -> Result<(TypedModel, Option<(Type
 impl TractPlan {
     /// `per_instruction`: the inputs (by index) that change once per instruction, whose work is done once
     /// (`Prelude`) when `prepare` is called after they are written.
-    pub fn new(typed: TypedModel, file: &Path, ins: &[Io], per_instruction: &[usize]) -> Result<TractPlan> {
-        let (typed, prelude) = split(typed, per_instruction).with_context(|| format!("{}: splitting off the per-instruction work", file.display()))?;
+    /// `shared`: the packed weights of the model's other plans, which this one's point at where they are the same.
+    pub fn new(typed: TypedModel, file: &Path, ins: &[Io], per_instruction: &[usize], shared: &mut SharedWeights) -> Result<TractPlan> {
+        let (mut typed, prelude) = split(typed, per_instruction).with_context(|| format!("{}: splitting off the per-instruction work", file.display()))?;
+        shared.share(&mut typed);
         let (prelude, feeds) = match prelude {
-            Some((prelude, feeds)) => {
+            Some((mut prelude, feeds)) => {
+                shared.share(&mut prelude);
                 let state = TypedSimpleState::new(&prelude.into_runnable()?)?;
                 (Some(Prelude { state, reads: per_instruction.to_vec(), values: Vec::new(), stale: true, runs: 0 }), feeds)
             }
@@ -315,7 +405,7 @@ mod tests {
 
     #[test]
     fn the_prelude_runs_once_per_write_of_its_inputs_and_the_rest_reads_its_values() {
-        let mut plan = TractPlan::new(graph(), Path::new("test"), &[io("fixed"), io("varying")], &[0]).unwrap();
+        let mut plan = TractPlan::new(graph(), Path::new("test"), &[io("fixed"), io("varying")], &[0], &mut SharedWeights::default()).unwrap();
         assert!(plan.prelude.is_some(), "the two nodes on `fixed` alone are a prelude");
         assert_eq!(plan.feeds, vec![1], "the rest reads `varying` only");
         plan.input_f32(0).unwrap().copy_from_slice(&[1.0, 2.0, 3.0]);
@@ -335,8 +425,55 @@ mod tests {
 
     #[test]
     fn a_graph_whose_fixed_inputs_feed_only_the_varying_part_has_no_prelude() {
-        let plan = TractPlan::new(graph(), Path::new("test"), &[io("fixed"), io("varying")], &[1]).unwrap();
+        let plan = TractPlan::new(graph(), Path::new("test"), &[io("fixed"), io("varying")], &[1], &mut SharedWeights::default()).unwrap();
         assert!(plan.prelude.is_none(), "nothing depends on `varying` alone");
         assert_eq!(plan.feeds, vec![0, 1]);
+    }
+
+    /// y = x · w for x of `rows` × 24, planned as tract plans it (w packed into the product).
+    fn product(w: &Tensor, rows: usize) -> TypedModel {
+        use tract_onnx::tract_core::ops::einsum::EinSum;
+        let mut m = TypedModel::default();
+        let x = m.add_source("x", f32::fact([rows, 24])).unwrap();
+        let w = m.add_const("w", w.clone()).unwrap();
+        let y = m.wire_node("y", EinSum::new("mk,kn->mn".parse().unwrap(), f32::datum_type()), &[x, w]).unwrap()[0];
+        m.select_output_outlets(&[y]).unwrap();
+        m.into_optimized().unwrap()
+    }
+
+    fn weights(seed: u32) -> Tensor {
+        let v: Vec<f32> = (0..24 * 40).map(|i| ((i as u32 * 2654435761u32).wrapping_add(seed) >> 8) as f32 / (1u32 << 24) as f32 - 0.5).collect();
+        tensor1(&v).into_shape(&[24, 40]).unwrap()
+    }
+
+    fn run(plan: &mut TractPlan, x: &[f32]) -> Vec<f32> {
+        plan.input_f32(0).unwrap().copy_from_slice(x);
+        plan.run().unwrap();
+        plan.output_f32(0).unwrap().to_vec()
+    }
+
+    #[test]
+    fn plans_of_one_matrix_hold_it_once_and_compute_what_they_computed_apart() {
+        let (w, other) = (weights(1), weights(2));
+        let x: Vec<f32> = (0..3 * 24).map(|i| (i % 7) as f32 - 3.0).collect();
+        let ins = [Io { name: "x".into(), dtype: f32::datum_type(), shape: vec![3, 24] }];
+        let mut shared = SharedWeights::default();
+        let mut first = TractPlan::new(product(&w, 3), Path::new("a"), &ins, &[], &mut shared).unwrap();
+        let after_one = (shared.planned_bytes, shared.held_bytes);
+        assert!(after_one.0 > 0 && after_one.0 == after_one.1, "the first plan's packed weights are held: {after_one:?}");
+        let mut second = TractPlan::new(product(&w, 3), Path::new("b"), &ins, &[], &mut shared).unwrap();
+        assert_eq!(shared.planned_bytes, 2 * after_one.0);
+        assert_eq!(shared.held_bytes, after_one.1, "the second plan of the same matrix holds no copy of its own");
+        let mut third = TractPlan::new(product(&other, 3), Path::new("c"), &ins, &[], &mut shared).unwrap();
+        assert_eq!(shared.held_bytes, 2 * after_one.1, "another matrix of the same shape is not taken for it");
+        let mut apart = TractPlan::new(product(&w, 3), Path::new("d"), &ins, &[], &mut SharedWeights::default()).unwrap();
+        let want = run(&mut apart, &x);
+        assert_eq!(run(&mut first, &x), want);
+        assert_eq!(run(&mut second, &x), want);
+        let o = other.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec();
+        let naive: Vec<f32> = (0..3).flat_map(|m| (0..40).map(move |n| (m, n))).map(|(m, n)| (0..24).map(|k| x[m * 24 + k] * o[k * 40 + n]).sum()).collect();
+        for (a, b) in run(&mut third, &x).iter().zip(&naive) {
+            assert!((a - b).abs() < 1e-4, "{a} against {b}");
+        }
     }
 }
