@@ -128,7 +128,7 @@ impl Prelude {
 
 /// The packed constant matrices of a model's plans, each held once. tract packs a product's constant operand when it
 /// plans the graph, so the decoder planned per rung of rows and of tokens (model.rs) held its weights once a plan:
-/// vg-jelly's plans held 18.8 MB of packed weights. Plans whose products pack alike (the same kernel's panel width:
+/// vg-jelly's plans held 18.0 MiB of packed weights. Plans whose products pack alike (the same kernel's panel width:
 /// the token rungs of one row rung, rows 4 and 8) now point at one copy.
 #[derive(Default)]
 pub struct SharedWeights {
@@ -167,9 +167,9 @@ impl SharedWeights {
         };
         let mut h = std::collections::hash_map::DefaultHasher::new();
         panels.hash(&mut h);
-        panels.rows(e).for_each(|r| r.hash(&mut h));
+        panels.panels(e).for_each(|p| p.hash(&mut h));
         let same = self.held.entry(h.finish()).or_default();
-        match same.iter().find(|held| Panels::of(held) == Some(panels) && panels.rows(held).eq(panels.rows(e))) {
+        match same.iter().find(|held| Panels::of(held) == Some(panels) && panels.panels(held).eq(panels.panels(e))) {
             Some(held) if Arc::ptr_eq(&held.packed, &e.packed) => {}
             Some(held) => {
                 self.planned_bytes += e.packed.len();
@@ -189,10 +189,10 @@ impl SharedWeights {
 /// last record), padded to `panel_bytes`. Two copies of one matrix differ in those bytes only.
 #[derive(Clone, Copy, Debug, Hash, PartialEq, Eq)]
 struct Panels {
+    dt: DatumType,
     r: usize,
     k: usize,
     mn: usize,
-    item: usize,
     panel_bytes: usize,
     align: usize,
 }
@@ -200,13 +200,18 @@ struct Panels {
 impl Panels {
     fn of(e: &EagerPackedInput) -> Option<Panels> {
         let f = e.fact.format.downcast_ref::<tract_linalg::pack::PackedFormat>()?;
-        let p = Panels { r: f.r, k: e.fact.k, mn: e.mn, item: f.dt.size_of(), panel_bytes: e.panel_bytes, align: f.alignment_bytes };
-        (p.panel_bytes >= p.k * p.r * p.item && e.packed.len() == p.mn.div_ceil(p.r) * p.panel_bytes).then_some(p)
+        let p = Panels { dt: f.dt, r: f.r, k: e.fact.k, mn: e.mn, panel_bytes: e.panel_bytes, align: f.alignment_bytes };
+        (p.panel_bytes >= p.written() && e.packed.len() == p.mn.div_ceil(p.r) * p.panel_bytes).then_some(p)
+    }
+
+    /// Bytes tract writes at the start of each panel.
+    fn written(&self) -> usize {
+        self.k * self.r * self.dt.size_of()
     }
 
     /// Each panel's written bytes.
-    fn rows<'a>(&self, e: &'a EagerPackedInput) -> impl Iterator<Item = &'a [u8]> + 'a {
-        let (panel, used) = (self.panel_bytes, self.k * self.r * self.item);
+    fn panels<'a>(&self, e: &'a EagerPackedInput) -> impl Iterator<Item = &'a [u8]> + 'a {
+        let (panel, used) = (self.panel_bytes, self.written());
         e.packed.as_bytes().chunks(panel).map(move |c| &c[..used])
     }
 }
