@@ -3,6 +3,7 @@
 python -m export.sweep run oracle-swap-md oracle-nohead      # runs what is missing, resumes what was cut off
 python -m export.sweep table                                  # mean and spread per configuration from runs.jsonl
 python -m export.sweep ship px-swap-md-nohead --as vg         # best-on-dev seed per fold -> models/vg-<fold>
+                                                              # (a fresh checkout: trained again, must repeat its record)
 python -m export.sweep ensemble px-patch-swap-md-nohead       # the seeds deciding together (mean probabilities);
                                                               # several configurations: all their seeds together;
 python -m export.sweep ensemble models/vg models/lo           # models/<prefix>: the shipped model of each fold
@@ -250,6 +251,29 @@ def table():
     return "\n".join(lines)
 
 
+def reproduce(rec):
+    """Trains a recorded run again (a checkout that has its record, not its checkpoint: build/ is not committed) and
+    returns its checkpoint; one thread and a seed make a run repeat itself exactly, and a run that does not repeat its
+    record is refused, since the record is what chose it."""
+    config, fold, seed = rec["config"], rec["heldout"], rec["seed"]
+    d = run_dir(config, fold, seed)
+    print(f"{d / 'final.pt'} is missing: training seed {seed} of {config} on {fold} again (its record: dev beam "
+          f"{rec['dev_beam']:.4f}, best epoch {rec['best_epoch']}, {rec['wall_time_seconds']:.0f} s); log in {d / 'train.log'}",
+          flush=True)
+    d.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    with open(d / "stdout.log", "a") as out:
+        p = subprocess.run(command(config, fold, seed), cwd=data.ROOT, stdout=out, stderr=subprocess.STDOUT, env=env)
+    if p.returncode != 0:
+        raise SystemExit(f"training {d.name} again failed (exit {p.returncode}): see {d / 'stdout.log'}")
+    res = json.loads((d / "results.json").read_text())
+    got = {"best_epoch": res["best_epoch"], **{k: round(v["success"], 4) for k, v in res["results"].items()}}
+    differ = {k: (rec[k], got[k]) for k in ("best_epoch", "dev_beam", "test_beam") if rec[k] != got.get(k)}
+    if differ:
+        raise SystemExit(f"{d.name} trained again does not reproduce its record (recorded, now: {differ}): not shipped")
+    return d / "final.pt"
+
+
 def ship(config, prefix, models=data.ROOT / "models"):
     """Exports, per fold, the seed of `config` with the best dev beam success (never test) to models/<prefix>-<fold>."""
     from .export import export_checkpoint
@@ -261,7 +285,7 @@ def ship(config, prefix, models=data.ROOT / "models"):
         best = max(runs, key=lambda r: (r["dev_beam"], -r["seed"]))
         ck = run_dir(config, fold, best["seed"]) / "final.pt"
         if not ck.exists():
-            raise SystemExit(f"{ck} is missing: train it first (python -m export.sweep run {config} --folds {fold})")
+            ck = reproduce(best)
         import torch
         c = torch.load(ck, map_location="cpu", weights_only=False)
         if c.get("arch") == "oracle":

@@ -470,3 +470,30 @@ def test_detours_train_the_way_back_but_not_the_wrong_action(tmp_path, episodes)
     *_, cfg, _ = train.train_nav("lo", "jelly", epochs=1, patience=5, batch=8, max_train=24, out_dir=tmp_path,
                                  quiet=True, detours=0.5)
     assert cfg["detours"] == 0.5
+
+
+def test_ship_trains_a_recorded_run_again_and_refuses_one_that_does_not_repeat(tmp_path, monkeypatch):
+    """A fresh checkout has runs.jsonl but not build/runs: `sweep ship` trains the best seed again, and ships it only
+    if it repeats its record."""
+    import sys
+    from export import sweep
+    monkeypatch.setattr(sweep, "RUNS", tmp_path)
+    rec = {"config": "cfg", "heldout": "grid", "seed": 2, "dev_beam": 0.7414, "test_beam": 0.6636, "best_epoch": 10,
+           "wall_time_seconds": 1.0}
+
+    def training_that_gives(dev):  # stands in for export.train: writes what a finished run writes
+        d = sweep.run_dir("cfg", "grid", 2)
+        res = {"best_epoch": 10, "results": {"dev_beam": {"success": dev}, "test_beam": {"success": 0.66359}}}
+        code = (f"import json, pathlib; d = pathlib.Path({str(d)!r}); (d / 'results.json').write_text(json.dumps({res!r})); "
+                "(d / 'final.pt').write_bytes(b'ck')")
+        return lambda *job: [sys.executable, "-c", code]
+
+    monkeypatch.setattr(sweep, "command", training_that_gives(0.74142))
+    assert sweep.reproduce(rec) == tmp_path / "cfg-grid-s2" / "final.pt"
+    (tmp_path / "cfg-grid-s2" / "final.pt").unlink()
+    monkeypatch.setattr(sweep, "command", training_that_gives(0.7437))
+    with pytest.raises(SystemExit, match=r"does not reproduce its record .*dev_beam.*0\.7414, 0\.7437"):
+        sweep.reproduce(rec)
+    monkeypatch.setattr(sweep, "command", lambda *job: [sys.executable, "-c", "raise SystemExit(3)"])
+    with pytest.raises(SystemExit, match=r"failed \(exit 3\): see .*stdout\.log"):
+        sweep.reproduce(rec)
