@@ -251,42 +251,55 @@ def table():
     return "\n".join(lines)
 
 
-def reproduce(rec):
-    """Trains a recorded run again (a checkout that has its record, not its checkpoint: build/ is not committed) and
-    returns its checkpoint; one thread and a seed make a run repeat itself exactly, and a run that does not repeat its
-    record is refused, since the record is what chose it."""
-    config, fold, seed = rec["config"], rec["heldout"], rec["seed"]
-    d = run_dir(config, fold, seed)
-    print(f"{d / 'final.pt'} is missing: training seed {seed} of {config} on {fold} again (its record: dev beam "
-          f"{rec['dev_beam']:.4f}, best epoch {rec['best_epoch']}, {rec['wall_time_seconds']:.0f} s); log in {d / 'train.log'}",
-          flush=True)
-    d.mkdir(parents=True, exist_ok=True)
+def reproduce(recs, parallel=2):
+    """Trains recorded runs again, `parallel` at a time (a checkout that has their records, not their checkpoints:
+    build/ is not committed), and returns their checkpoints; one thread and a seed make a run repeat itself exactly,
+    and a run that does not repeat its record is refused, since the record is what chose it."""
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    with open(d / "stdout.log", "a") as out:
-        p = subprocess.run(command(config, fold, seed), cwd=data.ROOT, stdout=out, stderr=subprocess.STDOUT, env=env)
-    if p.returncode != 0:
-        raise SystemExit(f"training {d.name} again failed (exit {p.returncode}): see {d / 'stdout.log'}")
-    res = json.loads((d / "results.json").read_text())
-    got = {"best_epoch": res["best_epoch"], **{k: round(v["success"], 4) for k, v in res["results"].items()}}
-    differ = {k: (rec[k], got[k]) for k in ("best_epoch", "dev_beam", "test_beam") if rec[k] != got.get(k)}
-    if differ:
-        raise SystemExit(f"{d.name} trained again does not reproduce its record (recorded, now: {differ}): not shipped")
-    return d / "final.pt"
+    todo, live, out = list(recs), [], []
+    while todo or live:
+        while todo and len(live) < parallel:
+            rec = todo.pop(0)
+            config, fold, seed = rec["config"], rec["heldout"], rec["seed"]
+            d = run_dir(config, fold, seed)
+            print(f"{d / 'final.pt'} is missing: training seed {seed} of {config} on {fold} again (its record: dev beam "
+                  f"{rec['dev_beam']:.4f}, best epoch {rec['best_epoch']}, {rec['wall_time_seconds']:.0f} s); log in "
+                  f"{d / 'train.log'}", flush=True)
+            d.mkdir(parents=True, exist_ok=True)
+            with open(d / "stdout.log", "a") as log:
+                live.append((rec, subprocess.Popen(command(config, fold, seed), cwd=data.ROOT, stdout=log,
+                                                   stderr=subprocess.STDOUT, env=env)))
+        rec, p = live[0]
+        p.wait()
+        live.pop(0)
+        d = run_dir(rec["config"], rec["heldout"], rec["seed"])
+        if p.returncode != 0:
+            raise SystemExit(f"training {d.name} again failed (exit {p.returncode}): see {d / 'stdout.log'}")
+        res = json.loads((d / "results.json").read_text())
+        got = {"best_epoch": res["best_epoch"], **{k: round(v["success"], 4) for k, v in res["results"].items()}}
+        differ = {k: (rec[k], got[k]) for k in ("best_epoch", "dev_beam", "test_beam") if rec[k] != got.get(k)}
+        if differ:
+            raise SystemExit(f"{d.name} trained again does not reproduce its record (recorded, now: {differ}): not shipped")
+        out.append(d / "final.pt")
+    return out
 
 
-def ship(config, prefix, models=data.ROOT / "models"):
-    """Exports, per fold, the seed of `config` with the best dev beam success (never test) to models/<prefix>-<fold>."""
+def ship(config, prefix, models=data.ROOT / "models", parallel=2):
+    """Exports, per fold, the seed of `config` with the best dev beam success (never test) to models/<prefix>-<fold>;
+    best seeds whose checkpoints are missing are trained again first, `parallel` at a time."""
     from .export import export_checkpoint
     done = recorded()
+    chosen = {}
     for fold in data.MAPS:
         runs = [r for (c, f, _), r in done.items() if c == config and f == fold]
         if not runs:
             raise SystemExit(f"no recorded run of {config} on {fold}: run it first")
-        best = max(runs, key=lambda r: (r["dev_beam"], -r["seed"]))
+        chosen[fold] = (max(runs, key=lambda r: (r["dev_beam"], -r["seed"])), runs)
+    reproduce([best for best, _ in chosen.values()
+               if not (run_dir(config, best["heldout"], best["seed"]) / "final.pt").exists()], parallel)
+    import torch
+    for fold, (best, runs) in chosen.items():
         ck = run_dir(config, fold, best["seed"]) / "final.pt"
-        if not ck.exists():
-            ck = reproduce(best)
-        import torch
         c = torch.load(ck, map_location="cpu", weights_only=False)
         if c.get("arch") == "oracle":
             raise SystemExit(f"{config} reads ground-truth labels (an upper bound, no camera): oracle runs are never shipped")
@@ -361,7 +374,7 @@ def main():
     a = ap.parse_args()
     if a.what == "ship":
         for c in a.configs:
-            ship(c, a.prefix)
+            ship(c, a.prefix, parallel=a.parallel)
     elif a.what == "ensemble":
         ensemble(a.configs, a.folds)
     elif a.what == "run":

@@ -489,11 +489,42 @@ def test_ship_trains_a_recorded_run_again_and_refuses_one_that_does_not_repeat(t
         return lambda *job: [sys.executable, "-c", code]
 
     monkeypatch.setattr(sweep, "command", training_that_gives(0.74142))
-    assert sweep.reproduce(rec) == tmp_path / "cfg-grid-s2" / "final.pt"
+    assert sweep.reproduce([rec]) == [tmp_path / "cfg-grid-s2" / "final.pt"]
     (tmp_path / "cfg-grid-s2" / "final.pt").unlink()
     monkeypatch.setattr(sweep, "command", training_that_gives(0.7437))
     with pytest.raises(SystemExit, match=r"does not reproduce its record .*dev_beam.*0\.7414, 0\.7437"):
-        sweep.reproduce(rec)
+        sweep.reproduce([rec])
     monkeypatch.setattr(sweep, "command", lambda *job: [sys.executable, "-c", "raise SystemExit(3)"])
     with pytest.raises(SystemExit, match=r"failed \(exit 3\): see .*stdout\.log"):
-        sweep.reproduce(rec)
+        sweep.reproduce([rec])
+
+
+def test_reproduce_trains_two_at_a_time_and_returns_every_checkpoint_in_order(tmp_path, monkeypatch):
+    """Shipping three folds on a fresh checkout trains the missing best seeds side by side, not one after another."""
+    import sys
+    from export import sweep
+    monkeypatch.setattr(sweep, "RUNS", tmp_path)
+    recs = [{"config": "cfg", "heldout": f, "seed": 1, "dev_beam": 0.7, "test_beam": 0.6, "best_epoch": 3,
+             "wall_time_seconds": 1.0} for f in ("grid", "jelly", "l")]
+    marks = tmp_path / "marks"
+    marks.mkdir()
+
+    wait = 30  # seconds a training waits for a second one to start before it fails
+
+    def training(config, fold, seed):  # writes its record, once a second training has started
+        d = sweep.run_dir(config, fold, seed)
+        res = {"best_epoch": 3, "results": {"dev_beam": {"success": 0.7}, "test_beam": {"success": 0.6}}}
+        code = (f"import json, pathlib, time; m = pathlib.Path({str(marks)!r}); (m / {fold!r}).touch(); "
+                f"t = time.time()\nwhile len(list(m.iterdir())) < 2 and time.time() - t < {wait}: time.sleep(0.05)\n"
+                f"assert len(list(m.iterdir())) >= 2, 'trained alone'\n"
+                f"d = pathlib.Path({str(d)!r}); (d / 'results.json').write_text(json.dumps({res!r})); "
+                "(d / 'final.pt').write_bytes(b'ck')")
+        return [sys.executable, "-c", code]
+
+    monkeypatch.setattr(sweep, "command", training)
+    assert sweep.reproduce(recs, parallel=2) == [tmp_path / f"cfg-{f}-s1" / "final.pt" for f in ("grid", "jelly", "l")]
+    for f in ("grid", "jelly", "l"):
+        (marks / f).unlink()
+    wait = 1
+    with pytest.raises(SystemExit, match=r"cfg-grid-s1 again failed"):  # one at a time, the first trains alone
+        sweep.reproduce(recs, parallel=1)
