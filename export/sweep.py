@@ -287,7 +287,11 @@ def reproduce(recs, parallel=2):
 def ship(config, prefix, models=data.ROOT / "models", parallel=2):
     """Exports, per fold, the seed of `config` with the best dev beam success (never test) to models/<prefix>-<fold>;
     best seeds whose checkpoints are missing are trained again first, `parallel` at a time."""
+    import torch
     from .export import export_checkpoint
+    never = f"{config} reads ground-truth labels (an upper bound, no camera): oracle runs are never shipped"
+    if config in CONFIGS and feature_of(config)[1] == "oracle":
+        raise SystemExit(never)
     done = recorded()
     chosen = {}
     for fold in data.MAPS:
@@ -295,14 +299,15 @@ def ship(config, prefix, models=data.ROOT / "models", parallel=2):
         if not runs:
             raise SystemExit(f"no recorded run of {config} on {fold}: run it first")
         chosen[fold] = (max(runs, key=lambda r: (r["dev_beam"], -r["seed"])), runs)
-    reproduce([best for best, _ in chosen.values()
-               if not (run_dir(config, best["heldout"], best["seed"]) / "final.pt").exists()], parallel)
-    import torch
+    checkpoint = {fold: run_dir(config, fold, best["seed"]) / "final.pt" for fold, (best, _) in chosen.items()}
+    for ck in checkpoint.values():  # before training any again
+        if ck.exists() and torch.load(ck, map_location="cpu", weights_only=False).get("arch") == "oracle":
+            raise SystemExit(never)
+    reproduce([dict(best, config=config, heldout=fold) for fold, (best, _) in chosen.items() if not checkpoint[fold].exists()],
+              parallel)
     for fold, (best, runs) in chosen.items():
-        ck = run_dir(config, fold, best["seed"]) / "final.pt"
+        ck = checkpoint[fold]
         c = torch.load(ck, map_location="cpu", weights_only=False)
-        if c.get("arch") == "oracle":
-            raise SystemExit(f"{config} reads ground-truth labels (an upper bound, no camera): oracle runs are never shipped")
         c["name"] = f"{prefix}-{fold}"
         c["training"]["name"] = c["name"]
         c["training"]["selection"] += (f"; seed {best['seed']} of seeds {sorted(r['seed'] for r in runs)} by dev beam "

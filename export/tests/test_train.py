@@ -403,6 +403,10 @@ def test_an_oracle_run_keeps_a_final_checkpoint_to_teach_with_that_is_never_ship
     monkeypatch.setattr(sweep, "recorded", lambda: {("oracle", f, 1): {"dev_beam": 0.5, "seed": 1} for f in data.MAPS})
     with pytest.raises(SystemExit, match="oracle runs are never shipped"):
         sweep.ship("oracle", "vg", models=tmp_path / "models")
+    # a configuration that reads the oracle is refused before any of its runs is looked for or trained again
+    monkeypatch.setattr(sweep, "reproduce", lambda *a, **k: pytest.fail("trained an oracle run again to ship it"))
+    with pytest.raises(SystemExit, match="oracle runs are never shipped"):
+        sweep.ship("oracle-swap-md-nohead-kdvl2-ch", "vg", models=tmp_path / "models")
     from export.export import export_checkpoint
     with pytest.raises(SystemExit, match="an oracle run .* has no backbone to export"):
         export_checkpoint(out / "final.pt", tmp_path / "vg-grid")
