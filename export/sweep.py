@@ -193,6 +193,15 @@ def command(config, fold, seed):
             "--seed", str(seed), "--threads", "1", "--name", run_dir(config, fold, seed).name, "--out-dir", str(RUNS)]
 
 
+def start(config, fold, seed):
+    """Starts one training run in the background on one thread, its output appended to the run's stdout.log."""
+    d = run_dir(config, fold, seed)
+    d.mkdir(parents=True, exist_ok=True)
+    with open(d / "stdout.log", "a") as log:  # the child holds its own descriptor
+        return subprocess.Popen(command(config, fold, seed), cwd=data.ROOT, stdout=log, stderr=subprocess.STDOUT,
+                                env=dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1"))
+
+
 def run(configs, folds, seeds, parallel):
     for c in configs:
         if c not in CONFIGS:
@@ -202,14 +211,10 @@ def run(configs, folds, seeds, parallel):
     print(f"{len(todo)} runs to do ({len(done)} recorded)", flush=True)
     RUNS.mkdir(parents=True, exist_ok=True)
     live, t0, finished = [], time.time(), 0
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     while todo or live:
         while todo and len(live) < parallel:
             job = todo.pop(0)
-            d = run_dir(*job)
-            d.mkdir(parents=True, exist_ok=True)
-            out = open(d / "stdout.log", "a")
-            live.append((job, subprocess.Popen(command(*job), cwd=data.ROOT, stdout=out, stderr=subprocess.STDOUT, env=env)))
+            live.append((job, start(*job)))
         time.sleep(5)
         for job, p in list(live):
             if p.poll() is None:
@@ -255,7 +260,6 @@ def reproduce(recs, parallel=2):
     """Trains recorded runs again, `parallel` at a time (a checkout that has their records, not their checkpoints:
     build/ is not committed), and returns their checkpoints; one thread and a seed make a run repeat itself exactly,
     and a run that does not repeat its record is refused, since the record is what chose it."""
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     todo, live, out = list(recs), [], []
     while todo or live:
         while todo and len(live) < parallel:
@@ -265,10 +269,7 @@ def reproduce(recs, parallel=2):
             print(f"{d / 'final.pt'} is missing: training seed {seed} of {config} on {fold} again (its record: dev beam "
                   f"{rec['dev_beam']:.4f}, best epoch {rec['best_epoch']}, {rec['wall_time_seconds']:.0f} s); log in "
                   f"{d / 'train.log'}", flush=True)
-            d.mkdir(parents=True, exist_ok=True)
-            with open(d / "stdout.log", "a") as log:
-                live.append((rec, subprocess.Popen(command(config, fold, seed), cwd=data.ROOT, stdout=log,
-                                                   stderr=subprocess.STDOUT, env=env)))
+            live.append((rec, start(config, fold, seed)))
         rec, p = live[0]
         p.wait()
         live.pop(0)
@@ -300,14 +301,14 @@ def ship(config, prefix, models=data.ROOT / "models", parallel=2):
             raise SystemExit(f"no recorded run of {config} on {fold}: run it first")
         chosen[fold] = (max(runs, key=lambda r: (r["dev_beam"], -r["seed"])), runs)
     checkpoint = {fold: run_dir(config, fold, best["seed"]) / "final.pt" for fold, (best, _) in chosen.items()}
-    for ck in checkpoint.values():  # before training any again
-        if ck.exists() and torch.load(ck, map_location="cpu", weights_only=False).get("arch") == "oracle":
-            raise SystemExit(never)
+    loaded = {fold: torch.load(ck, map_location="cpu", weights_only=False) for fold, ck in checkpoint.items() if ck.exists()}
+    if any(c.get("arch") == "oracle" for c in loaded.values()):  # before training any again
+        raise SystemExit(never)
     reproduce([dict(best, config=config, heldout=fold) for fold, (best, _) in chosen.items() if not checkpoint[fold].exists()],
               parallel)
     for fold, (best, runs) in chosen.items():
         ck = checkpoint[fold]
-        c = torch.load(ck, map_location="cpu", weights_only=False)
+        c = loaded[fold] if fold in loaded else torch.load(ck, map_location="cpu", weights_only=False)
         c["name"] = f"{prefix}-{fold}"
         c["training"]["name"] = c["name"]
         c["training"]["selection"] += (f"; seed {best['seed']} of seeds {sorted(r['seed'] for r in runs)} by dev beam "
