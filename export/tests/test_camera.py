@@ -1,0 +1,34 @@
+import json
+
+import numpy as np
+import pytest
+
+from export import camera, data
+from export.train import PERCEPTION_HEADS, load_frames
+
+from .conftest import runtime_available
+
+
+@pytest.fixture(scope="module")
+def shipped_table():
+    if not runtime_available():
+        pytest.skip("no ./target/release/runtime (cargo build --release first)")
+    return camera.table(*camera.load_backbone("models/vg-l"), changes=["bright"])
+
+
+def test_the_clean_column_is_the_recognition_the_shipped_backbone_was_trained_to(shipped_table):
+    record = json.loads((data.ROOT / "models" / "vg-l" / "training.json").read_text())["backbone"]
+    assert {m: by["clean"] for m, by in shipped_table.items()} == record["sail_node_frame_recognition"]
+
+
+def test_a_change_is_rendered_into_its_own_frames_with_the_clean_labels(shipped_table):
+    for m in data.MAPS:
+        xc, yc, _ = load_frames(camera.changed_frames(m, None), PERCEPTION_HEADS)
+        xb, yb, _ = load_frames(camera.changed_frames(m, "bright"), PERCEPTION_HEADS)
+        assert (yc == yb).all() and xc.shape == xb.shape
+        assert xb.astype(float).mean() > xc.astype(float).mean() + 10  # x 1.3 + 20, clamped at 255
+
+
+def test_a_missing_backbone_is_named():
+    with pytest.raises(SystemExit, match="no-such.pt: no such backbone"):
+        camera.load_backbone("build/no-such.pt")
