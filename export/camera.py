@@ -28,7 +28,8 @@ def load_backbone(path):
     if p.is_dir():
         ck = shipped(p)
         if ck.get("arch") != "perception":
-            raise SystemExit(f"{p} has no perception backbone (arch {ck.get('arch')!r})")
+            raise SystemExit(f"{p} has no perception backbone (a {ck.get('kind', '?')} model of arch "
+                             f"{ck.get('arch')!r}); give a vg model folder, such as models/vg-l")
         weights = ck["backbone"]
     else:
         if not p.exists():

@@ -32,3 +32,8 @@ def test_a_change_is_rendered_into_its_own_frames_with_the_clean_labels(shipped_
 def test_a_missing_backbone_is_named():
     with pytest.raises(SystemExit, match="no-such.pt: no such backbone"):
         camera.load_backbone("build/no-such.pt")
+
+
+def test_a_model_without_a_backbone_is_refused_by_name():
+    with pytest.raises(SystemExit, match="models/lo-l has no perception backbone \\(a lo model"):
+        camera.load_backbone(data.ROOT / "models" / "lo-l")
