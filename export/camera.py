@@ -4,12 +4,12 @@ python -m export.camera                                   # the shipped backbone
 python -m export.camera --backbone build/train/perception-patch.pt
 
 The frames are `runtime render --map M --size 64 --perturb KIND`, the same change `runtime eval --perturb KIND` and
-`runtime robustness` apply, rendered once into build/frames/<map>-<kind>. Every SAIL map is unseen by the backbone,
-so each column is held-out recognition; `runtime robustness` measures what the navigator makes of it.
+`runtime robustness` apply, rendered once into build/frames/<map>-<kind> (data.ensure_frames). Every SAIL map is
+unseen by the backbone, so each column is held-out recognition; `runtime robustness` measures what the navigator
+makes of it.
 """
 import argparse
 import json
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -41,23 +41,12 @@ def load_backbone(path):
     return net.eval(), ck["image"]
 
 
-def changed_frames(m, kind):
-    """The node frames of map m under camera change `kind` (None: clean), rendered once."""
-    if kind is None:
-        return data.ensure_frames(m)
-    d = data.ROOT / "build" / "frames" / f"{m}-{kind}"
-    if not (d / "labels.json").exists():
-        subprocess.run([str(data.runtime_bin()), "render", "--map", m, "--out", str(d), "--size", "64", "--perturb",
-                        kind], check=True, cwd=data.ROOT, stdout=subprocess.DEVNULL)
-    return d
-
-
 def table(net, image, maps=data.MAPS, changes=CHANGES):
     """{map: {"clean" or change: {head: {"accuracy", "baseline"}}}}."""
     out = {}
     for m in maps:
         for kind in [None, *changes]:
-            x, y, _ = load_frames(changed_frames(m, kind), PERCEPTION_HEADS)
+            x, y, _ = load_frames(data.ensure_frames(m, change=kind), PERCEPTION_HEADS)
             out.setdefault(m, {})[kind or "clean"] = recognition(net, x, y, PERCEPTION_HEADS, image["mean"], image["std"])
     return out
 

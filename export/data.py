@@ -225,25 +225,30 @@ def position_success(final, goal):
 
 # ---------------------------------------------------------------- frames
 
-def frames_dir(m, size=64, camera=None):
-    """camera: the seed of a random camera per frame (`render --perturb random`), None for the clean frames."""
+def frames_dir(m, size=64, camera=None, change=None):
+    """camera: the seed of a random camera per frame (`render --perturb random`); change: one of the five camera
+    changes (`render --perturb dark`, ...); neither for the clean frames."""
     name = m if size == 64 else f"{m}-{size}"
-    return ROOT / "build" / "frames" / (name if camera is None else f"{name}-camera{camera}")
+    name += "" if camera is None else f"-camera{camera}"
+    name += "" if change is None else f"-{change}"
+    return ROOT / "build" / "frames" / name
 
 
-def render(m, out, size=64, augment=0, seed=0, camera=None):
+def render(m, out, size=64, augment=0, seed=0, camera=None, change=None):
     cmd = [str(runtime_bin()), "render", "--map", m, "--out", str(out), "--size", str(size)]
     if augment:
         cmd += ["--augment", str(augment), "--seed", str(seed)]
     if camera is not None:
         cmd += ["--perturb", "random", "--seed", str(camera)]
+    if change is not None:
+        cmd += ["--perturb", change]
     subprocess.run(cmd, check=True, cwd=ROOT)
 
 
-def ensure_frames(m, size=64, camera=None):
-    d = frames_dir(m, size, camera)
+def ensure_frames(m, size=64, camera=None, change=None):
+    d = frames_dir(m, size, camera, change)
     if not (d / "labels.json").exists():
-        render(m, d, size, camera=camera)
+        render(m, d, size, camera=camera, change=change)
     return d
 
 

@@ -308,7 +308,7 @@ def ship(config, prefix, models=data.ROOT / "models", parallel=2):
               parallel)
     for fold, (best, runs) in chosen.items():
         ck = checkpoint[fold]
-        c = loaded[fold] if fold in loaded else torch.load(ck, map_location="cpu", weights_only=False)
+        c = loaded.get(fold) or torch.load(ck, map_location="cpu", weights_only=False)  # trained again just now
         c["name"] = f"{prefix}-{fold}"
         c["training"]["name"] = c["name"]
         c["training"]["selection"] += (f"; seed {best['seed']} of seeds {sorted(r['seed'] for r in runs)} by dev beam "

@@ -23,8 +23,8 @@ def test_the_clean_column_is_the_recognition_the_shipped_backbone_was_trained_to
 
 def test_a_change_is_rendered_into_its_own_frames_with_the_clean_labels(shipped_table):
     for m in data.MAPS:
-        xc, yc, _ = load_frames(camera.changed_frames(m, None), PERCEPTION_HEADS)
-        xb, yb, _ = load_frames(camera.changed_frames(m, "bright"), PERCEPTION_HEADS)
+        xc, yc, _ = load_frames(data.ensure_frames(m), PERCEPTION_HEADS)
+        xb, yb, _ = load_frames(data.ensure_frames(m, change="bright"), PERCEPTION_HEADS)
         assert (yc == yb).all() and xc.shape == xb.shape
         assert xb.astype(float).mean() > xc.astype(float).mean() + 10  # x 1.3 + 20, clamped at 255
 
