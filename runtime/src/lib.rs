@@ -11,6 +11,7 @@ pub mod dataset;
 pub mod tokenizer;
 pub mod kernels;
 pub mod plan;
+pub mod lstm;
 pub mod morton;
 #[cfg(feature = "ort")]
 pub mod native;

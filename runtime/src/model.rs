@@ -658,6 +658,9 @@ fn optimize(model: InferenceModel, graph: &str) -> TractResult<TypedModel> {
         ensure!(before - declutter.passes.len() == SPLITTING_PASSES.len(), "tract's declutter no longer has the passes {SPLITTING_PASSES:?} (model.rs)");
     }
     declutter.session().optimize(&mut typed)?;
+    if matches!(graph, "encoder" | "decoder") {
+        crate::lstm::FuseCells::optimizer().optimize(&mut typed)?;
+    }
     if graph == "backbone" {
         ConvThenRelu::optimizer().optimize(&mut typed)?;
     }

@@ -1,0 +1,288 @@
+//! The LSTM cell's gate arithmetic as one op. The exported cells compute
+//! `gates = x·W + h·U + b`, then slice the four gates, apply three sigmoids and a tanh, and form
+//! `c' = f·c + i·g` and `h' = o·tanh(c')`: thirteen nodes, each a pass over a few thousand floats
+//! and most of them a tensor of their own, so in the decoder at ten rows they cost about as much as
+//! the attention's products (`runtime profile --graph decoder`). `LstmCell` does the same arithmetic,
+//! with tract's own sigmoid and tanh kernels, in one pass over its rows: its outputs are equal to the
+//! thirteen nodes' to the bit.
+
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::array::Slice;
+use tract_onnx::tract_core::ops::binary::{BinMiniOp, TypedBinOp};
+use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
+use tract_onnx::tract_core::ops::math::{Add, Mul, Tanh};
+use tract_onnx::tract_core::ops::nn::Sigmoid;
+use tract_onnx::tract_core::optim::{OptimizerSession, TypedPass};
+use tract_linalg::routines::Func;
+
+/// Inputs: the gates `[rows, 4H]` in PyTorch's order (input, forget, cell, output) before their
+/// activations, and the cell state `[rows, H]`. Outputs: the new hidden state and cell state, `[rows, H]` each.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct LstmCell;
+
+impl Op for LstmCell {
+    fn name(&self) -> StaticName {
+        "LstmCell".into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for LstmCell {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let (gates, c) = args_2!(inputs);
+        let (rows, h) = (c.shape()[0], c.shape()[1]);
+        ensure!(gates.shape() == [rows, 4 * h], "LstmCell: gates {:?} for a cell state {:?}", gates.shape(), c.shape());
+        // The gates are the product's output and read by this op alone: activated in place, not copied.
+        let mut gates = gates.into_tensor();
+        let (sigmoid, tanh) = (Func::Sigmoid.ew_f32()?, Func::Tanh.ew_f32()?);
+        let mut c_out = unsafe { Tensor::uninitialized::<f32>(&[rows, h])? };
+        let mut h_out = unsafe { Tensor::uninitialized::<f32>(&[rows, h])? };
+        {
+            let mut gates_ram = gates.try_as_plain_ram_mut()?;
+            let g = gates_ram.as_slice_mut::<f32>()?;
+            let c_ram = c.try_as_plain_ram()?;
+            let c = c_ram.as_slice::<f32>()?;
+            let mut c_out_ram = c_out.try_as_plain_ram_mut()?;
+            let c_out = c_out_ram.as_slice_mut::<f32>()?;
+            let mut h_out_ram = h_out.try_as_plain_ram_mut()?;
+            let h_out = h_out_ram.as_slice_mut::<f32>()?;
+            for r in 0..rows {
+                let row = &mut g[r * 4 * h..][..4 * h];
+                sigmoid.run(&mut row[..2 * h])?;
+                tanh.run(&mut row[2 * h..3 * h])?;
+                sigmoid.run(&mut row[3 * h..])?;
+                let (i, rest) = row.split_at(h);
+                let (f, rest) = rest.split_at(h);
+                let (cell, o) = rest.split_at(h);
+                let (c, c_new, h_new) = (&c[r * h..][..h], &mut c_out[r * h..][..h], &mut h_out[r * h..][..h]);
+                // as the graph: two products, then their sum, each rounded (no fused multiply-add)
+                for j in 0..h {
+                    c_new[j] = f[j] * c[j] + i[j] * cell[j];
+                }
+                h_new.copy_from_slice(c_new);
+                tanh.run(h_new)?;
+                for j in 0..h {
+                    h_new[j] *= o[j];
+                }
+            }
+        }
+        Ok(tvec!(h_out.into_tvalue(), c_out.into_tvalue()))
+    }
+}
+
+impl TypedOp for LstmCell {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let c = inputs[1].without_value();
+        Ok(tvec!(c.clone(), c))
+    }
+
+    as_op!();
+}
+
+/// The nodes of one cell, found from the node computing its gates.
+struct Cell {
+    gates: OutletId,
+    c: OutletId,
+    c_new: OutletId,
+    h_new: OutletId,
+}
+
+/// Replaces every LSTM cell of a decluttered graph by an `LstmCell` (before codegen: the gates'
+/// product still fuses its bias and the recurrent product's sum).
+#[derive(Clone, Debug, Default)]
+pub struct FuseCells;
+
+impl FuseCells {
+    pub fn optimizer() -> tract_onnx::tract_core::optim::Optimizer {
+        tract_onnx::tract_core::optim::Optimizer { passes: vec![Box::new(FuseCells)], steps: None }
+    }
+}
+
+impl TypedPass for FuseCells {
+    fn reset(&mut self) -> TractResult<()> {
+        Ok(())
+    }
+
+    fn next(&mut self, _: &mut OptimizerSession, model: &TypedModel) -> TractResult<Option<TypedModelPatch>> {
+        for id in model.eval_order()? {
+            let Some(cell) = cell(model, id) else { continue };
+            let mut patch = TypedModelPatch::default();
+            let taps = patch.taps(model, &[cell.gates, cell.c])?;
+            let out = patch.wire_node(format!("{}.lstm_cell", model.node(id).name), LstmCell, &taps)?;
+            patch.shunt_outside(model, cell.h_new, out[0])?;
+            patch.shunt_outside(model, cell.c_new, out[1])?;
+            return Ok(Some(patch));
+        }
+        Ok(None)
+    }
+}
+
+/// The cell whose gates node `id` computes, if its output feeds exactly the thirteen nodes of one cell
+/// and nothing else depends on their intermediate values.
+fn cell(model: &TypedModel, id: usize) -> Option<Cell> {
+    let gates = OutletId::new(id, 0);
+    let fact = model.outlet_fact(gates).ok()?;
+    let shape = fact.shape.as_concrete()?;
+    if fact.datum_type != f32::datum_type() || shape.len() != 2 || shape[1] % 4 != 0 || shape[1] == 0 {
+        return None;
+    }
+    let h = shape[1] / 4;
+    let succ = &model.node(id).outputs[0].successors;
+    if succ.len() != 4 {
+        return None;
+    }
+    // The four slices, by gate, each activated by one node that only the cell reads.
+    let mut act = [None; 4];
+    for s in succ {
+        let node = model.node(s.node);
+        let slice = node.op_as::<Slice>()?;
+        let (start, end) = (slice.start.to_usize().ok()?, slice.end.to_usize().ok()?);
+        if slice.axis != 1 || start % h != 0 || end != start + h || act[start / h].is_some() {
+            return None;
+        }
+        let k = start / h;
+        let a = only_successor(model, node.id)?;
+        let ew = model.node(a).op_as::<ElementWiseOp>()?;
+        let wanted = if k == 2 { ew.0.is::<Tanh>() } else { ew.0.is::<Sigmoid>() };
+        if !wanted || ew.1.is_some() {
+            return None;
+        }
+        act[k] = Some(a);
+    }
+    let [i, f, g, o] = act.map(|a| a.unwrap());
+    // c' = f·c + i·g
+    let mul_fc = only_successor(model, f).filter(|&m| is_bin::<Mul>(model, m))?;
+    let mul_ig = only_successor(model, i).filter(|&m| is_bin::<Mul>(model, m))?;
+    if only_successor(model, g)? != mul_ig || !inputs_are(model, mul_ig, i, g) {
+        return None;
+    }
+    let c = other_input(model, mul_fc, f)?;
+    if model.outlet_fact(c).ok()?.shape.as_concrete()? != [shape[0], h] {
+        return None;
+    }
+    let add = only_successor(model, mul_fc).filter(|&a| is_bin::<Add>(model, a))?;
+    if only_successor(model, mul_ig)? != add || !inputs_are(model, add, mul_fc, mul_ig) {
+        return None;
+    }
+    // h' = o·tanh(c'): the one tanh reading c' (which may also be an output, or read elsewhere)
+    let mut tanhs = model.node(add).outputs[0].successors.iter().filter(|s| {
+        model.node(s.node).op_as::<ElementWiseOp>().is_some_and(|ew| ew.0.is::<Tanh>() && ew.1.is_none())
+    });
+    let t = tanhs.next()?.node;
+    if tanhs.next().is_some() {
+        return None;
+    }
+    let mul_h = only_successor(model, t).filter(|&m| is_bin::<Mul>(model, m))?;
+    if only_successor(model, o)? != mul_h || !inputs_are(model, mul_h, o, t) {
+        return None;
+    }
+    // every intermediate value is the cell's alone
+    let outputs = model.output_outlets().ok()?;
+    let inner = succ.iter().map(|s| s.node).chain([i, f, g, o, mul_fc, mul_ig, t]);
+    if inner.into_iter().any(|n| outputs.contains(&OutletId::new(n, 0))) {
+        return None;
+    }
+    Some(Cell { gates, c, c_new: OutletId::new(add, 0), h_new: OutletId::new(mul_h, 0) })
+}
+
+/// The node that alone reads node `id`'s only output.
+fn only_successor(model: &TypedModel, id: usize) -> Option<usize> {
+    match (&*model.node(id).outputs, model.node(id).outputs.first().map(|o| &*o.successors)) {
+        ([_], Some([s])) => Some(s.node),
+        _ => None,
+    }
+}
+
+fn is_bin<Op: BinMiniOp>(model: &TypedModel, id: usize) -> bool {
+    model.node(id).op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<Op>() && b.1.is_none())
+}
+
+/// Node `id` has two inputs, the outputs of nodes `a` and `b` in either order.
+fn inputs_are(model: &TypedModel, id: usize, a: usize, b: usize) -> bool {
+    let ins: Vec<OutletId> = model.node(id).inputs.to_vec();
+    let (a, b) = (OutletId::new(a, 0), OutletId::new(b, 0));
+    ins == [a, b] || ins == [b, a]
+}
+
+/// Node `id`'s input other than node `known`'s output, where it has two of the same shape (no broadcast).
+fn other_input(model: &TypedModel, id: usize, known: usize) -> Option<OutletId> {
+    let ins = &model.node(id).inputs;
+    let known = OutletId::new(known, 0);
+    let other = match &**ins {
+        [a, b] if *a == known => *b,
+        [a, b] if *b == known => *a,
+        _ => return None,
+    };
+    (model.outlet_fact(other).ok()?.shape == model.outlet_fact(known).ok()?.shape).then_some(other)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tract_onnx::tract_core::ops::{math, nn};
+
+    /// One cell as the exported graphs have it after declutter, its gates (rows × 4H) a source.
+    fn graph(rows: usize, h: usize) -> TypedModel {
+        let mut m = TypedModel::default();
+        let gates = m.add_source("gates", f32::fact([rows, 4 * h])).unwrap();
+        let c = m.add_source("c", f32::fact([rows, h])).unwrap();
+        let gate = |m: &mut TypedModel, k: usize| m.wire_node(format!("slice{k}"), Slice::new(1, k * h, (k + 1) * h), &[gates]).unwrap()[0];
+        let (i, f, g, o) = (gate(&mut m, 0), gate(&mut m, 1), gate(&mut m, 2), gate(&mut m, 3));
+        let i = m.wire_node("i", nn::sigmoid(), &[i]).unwrap()[0];
+        let f = m.wire_node("f", nn::sigmoid(), &[f]).unwrap()[0];
+        let g = m.wire_node("g", math::tanh(), &[g]).unwrap()[0];
+        let o = m.wire_node("o", nn::sigmoid(), &[o]).unwrap()[0];
+        let fc = m.wire_node("fc", math::mul(), &[f, c]).unwrap()[0];
+        let ig = m.wire_node("ig", math::mul(), &[i, g]).unwrap()[0];
+        let c_new = m.wire_node("c_new", math::add(), &[fc, ig]).unwrap()[0];
+        let t = m.wire_node("t", math::tanh(), &[c_new]).unwrap()[0];
+        let h_new = m.wire_node("h_new", math::mul(), &[o, t]).unwrap()[0];
+        m.select_output_outlets(&[h_new, c_new]).unwrap();
+        m
+    }
+
+    fn run(model: TypedModel, gates: &[f32], c: &[f32], rows: usize, h: usize) -> Vec<Vec<f32>> {
+        let plan = model.into_optimized().unwrap().into_runnable().unwrap();
+        let gates = tensor1(gates).into_shape(&[rows, 4 * h]).unwrap();
+        let c = tensor1(c).into_shape(&[rows, h]).unwrap();
+        let out = plan.run(tvec!(gates.into_tvalue(), c.into_tvalue())).unwrap();
+        out.iter().map(|t| t.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()).collect()
+    }
+
+    fn ops(model: &TypedModel) -> Vec<String> {
+        model.eval_order().unwrap().into_iter().map(|id| model.node(id).op.name().to_string()).collect()
+    }
+
+    #[test]
+    fn a_cell_becomes_one_op_whose_outputs_equal_the_graphs_to_the_bit() {
+        // 37 columns a gate: rows start unaligned for the kernels, which then take their tails through a buffer
+        let (rows, h) = (3, 37);
+        let gates: Vec<f32> = (0..rows * 4 * h).map(|k| ((k * 13 % 17) as f32 - 8.0) / 2.0).collect();
+        let c: Vec<f32> = (0..rows * h).map(|k| ((k * 7 % 23) as f32 - 11.0) / 4.0).collect();
+        let mut fused = graph(rows, h);
+        FuseCells::optimizer().optimize(&mut fused).unwrap();
+        let fused = fused.into_compact().unwrap();
+        let names = ops(&fused);
+        assert_eq!(names.iter().filter(|n| *n == "LstmCell").count(), 1, "{names:?}");
+        assert!(!names.iter().any(|n| n == "Slice" || n == "Sigmoid" || n == "Tanh"), "{names:?}");
+        let want = run(graph(rows, h), &gates, &c, rows, h);
+        let got = run(fused, &gates, &c, rows, h);
+        assert_eq!(got, want);
+        assert!(want[0].iter().any(|v| v.abs() > 0.1), "the test's values are not all near zero: {:?}", want[0]);
+    }
+
+    #[test]
+    fn a_cell_whose_gate_is_read_elsewhere_is_left_as_it_is() {
+        let mut m = graph(2, 4);
+        // the forget gate also an output: the fused op would not compute it
+        let f = m.node_by_name("f").unwrap().id;
+        let mut outs = m.output_outlets().unwrap().to_vec();
+        outs.push(OutletId::new(f, 0));
+        m.select_output_outlets(&outs).unwrap();
+        FuseCells::optimizer().optimize(&mut m).unwrap();
+        assert!(!ops(&m).iter().any(|n| n == "LstmCell"));
+    }
+}
