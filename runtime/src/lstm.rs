@@ -1,10 +1,11 @@
 //! The LSTM cell's gate arithmetic as one op. The exported cells compute
 //! `gates = x·W + h·U + b`, then slice the four gates, apply three sigmoids and a tanh, and form
 //! `c' = f·c + i·g` and `h' = o·tanh(c')`: thirteen nodes, each a pass over a few thousand floats
-//! and most of them a tensor of their own, so in the decoder at ten rows they cost about as much as
-//! the attention's products (`runtime profile --graph decoder`). `LstmCell` does the same arithmetic,
-//! with tract's own sigmoid and tanh kernels, in one pass over its rows: its outputs are equal to the
-//! thirteen nodes' to the bit.
+//! and most of them a tensor of their own. `LstmCell` does the same arithmetic, with tract's own
+//! sigmoid and tanh kernels, in one pass over its rows, and its outputs are equal to the thirteen
+//! nodes' to the bit: the decoder at ten rows runs 28 nodes instead of 39, 5 % faster
+//! (runtime/PERFORMANCE.md, "Twenty-first session"). A cell whose state is a constant zero (the
+//! encoder's first, where declutter has folded `f·c` away) keeps its nodes.
 
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::Slice;
