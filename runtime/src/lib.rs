@@ -12,6 +12,7 @@ pub mod tokenizer;
 pub mod kernels;
 pub mod plan;
 pub mod lstm;
+pub mod softmax;
 pub mod morton;
 #[cfg(feature = "ort")]
 pub mod native;

@@ -8,8 +8,9 @@
 //! encoder's first, where declutter has folded `f·c` away) keeps its nodes.
 
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::array::Slice;
+use tract_onnx::tract_core::ops::array::{Slice, TypedConcat};
 use tract_onnx::tract_core::ops::binary::{BinMiniOp, TypedBinOp};
+use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::math::{Add, Mul, Tanh};
 use tract_onnx::tract_core::ops::nn::Sigmoid;
@@ -81,6 +82,110 @@ impl TypedOp for LstmCell {
     }
 
     as_op!();
+}
+
+/// Joins a cell's two gate products, `x·Wᵀ + b + h·U`, into one, `[x, h]·[Wᵀ; U] + b`: the decoder's were two
+/// products of 800 columns (k = 108 and k = 200, the second adding the first's output as it stores), 77 µs a call
+/// at ten rows, and are one of k = 308. The sums run in another order: the gates differ by rounding.
+#[derive(Clone, Debug, Default)]
+pub struct JoinGateProducts;
+
+impl JoinGateProducts {
+    pub fn optimizer() -> tract_onnx::tract_core::optim::Optimizer {
+        tract_onnx::tract_core::optim::Optimizer { passes: vec![Box::new(JoinGateProducts)], steps: None }
+    }
+}
+
+impl TypedPass for JoinGateProducts {
+    fn reset(&mut self) -> TractResult<()> {
+        Ok(())
+    }
+
+    fn next(&mut self, _: &mut OptimizerSession, model: &TypedModel) -> TractResult<Option<TypedModelPatch>> {
+        for id in model.eval_order()? {
+            let Some(j) = gate_products(model, id) else { continue };
+            let node = model.node(id);
+            let mut patch = TypedModelPatch::default();
+            // [x, h], x's own concat (the decoder's [v, heading, prev_action]) taken in where only this product reads it
+            let parts: Vec<OutletId> = match model.node(j.x.node).op_as::<TypedConcat>() {
+                Some(c) if c.axis == 1 && only_successor(model, j.x.node).is_some() => model.node(j.x.node).inputs.to_vec(),
+                _ => vec![j.x],
+            };
+            let mut taps = patch.taps(model, &parts)?;
+            taps.push(patch.tap_model(model, j.h)?);
+            let xh = patch.wire_node(format!("{}.xh", node.name), TypedConcat::new(1), &taps)?[0];
+            let w = patch.add_const(format!("{}.weights", node.name), Tensor::stack_tensors(0, &[j.w, j.u])?)?;
+            let product = patch.wire_node(format!("{}.product", node.name), EinSum::new("mk,kn->mn".parse()?, f32::datum_type()), &[xh, w])?[0];
+            let b = patch.add_const(format!("{}.bias", node.name), j.b)?;
+            let gates = patch.wire_node(&node.name, tract_onnx::tract_core::ops::math::add(), &[product, b])?[0];
+            patch.shunt_outside(model, OutletId::new(id, 0), gates)?;
+            return Ok(Some(patch));
+        }
+        Ok(None)
+    }
+}
+
+/// The operands of the gates `x·Wᵀ + b + h·U` (an Add of the bias-added input product and the recurrent product):
+/// `w` is Wᵀ, [k_x, n], and `u` is U, [k_h, n].
+struct GateProducts {
+    x: OutletId,
+    h: OutletId,
+    w: Tensor,
+    u: Tensor,
+    b: Tensor,
+}
+
+fn gate_products(model: &TypedModel, id: usize) -> Option<GateProducts> {
+    if !is_bin::<Add>(model, id) {
+        return None;
+    }
+    let ins = &model.node(id).inputs;
+    let konst = |o: OutletId| model.outlet_fact(o).ok()?.konst.clone();
+    // read by one node and not an output: the joined product leaves nothing to compute it for
+    let outputs = model.output_outlets().ok()?;
+    let alone = |n: usize| only_successor(model, n).is_some() && !outputs.contains(&OutletId::new(n, 0));
+    // (product, bias) of an Add whose other input is a constant
+    let biased = |n: usize| -> Option<(usize, Tensor)> {
+        if !is_bin::<Add>(model, n) {
+            return None;
+        }
+        let i = &model.node(n).inputs;
+        match (konst(i[0]), konst(i[1])) {
+            (None, Some(b)) => Some((i[0].node, b.into_tensor())),
+            (Some(b), None) => Some((i[1].node, b.into_tensor())),
+            _ => None,
+        }
+    };
+    // (variable operand, weights as [k, n]) of a plain f32 matrix product by a constant
+    let product = |n: usize| -> Option<(OutletId, Tensor)> {
+        let e = model.node(n).op_as::<EinSum>()?;
+        if e.operating_dt != f32::datum_type() || e.q_params.is_some() || !alone(n) {
+            return None;
+        }
+        let i = &model.node(n).inputs;
+        let w = konst(*i.get(1)?)?.into_tensor();
+        match e.axes.to_string().as_str() {
+            "mk,kn->mn" => Some((i[0], w)),
+            "mk,nk->mn" => Some((i[0], w.permute_axes(&[1, 0]).ok()?)),
+            _ => None,
+        }
+    };
+    let (ih, hh) = [(ins[0].node, ins[1].node), (ins[1].node, ins[0].node)].into_iter().find(|&(a, _)| biased(a).is_some())?;
+    let (xw, b) = biased(ih)?;
+    if !alone(ih) {
+        return None;
+    }
+    let (x, w) = product(xw)?;
+    let (h, u) = product(hh)?;
+    let n = w.shape().get(1).copied();
+    let rows = |o: OutletId| model.outlet_fact(o).ok()?.shape.as_concrete().map(|s| s.to_vec());
+    let (rx, rh) = (rows(x)?, rows(h)?);
+    if w.rank() != 2 || u.rank() != 2 || n != u.shape().get(1).copied() || rx.len() != 2 || rh.len() != 2 || rx[0] != rh[0]
+        || b.shape() != [1, n?] || w.datum_type() != f32::datum_type() || u.datum_type() != f32::datum_type()
+    {
+        return None;
+    }
+    Some(GateProducts { x, h, w, u, b })
 }
 
 /// The nodes of one cell, found from the node computing its gates.
@@ -285,5 +390,66 @@ mod tests {
         m.select_output_outlets(&outs).unwrap();
         FuseCells::optimizer().optimize(&mut m).unwrap();
         assert!(!ops(&m).iter().any(|n| n == "LstmCell"));
+    }
+
+    /// gates = x·Wᵀ + b + h·U as the exported decoder has it after declutter; x a concat of two sources
+    fn gate_graph(rows: usize, n: usize) -> (TypedModel, Vec<Tensor>) {
+        let (k1, k2, kh) = (3, 5, 7);
+        let value = |len: usize, seed: usize| -> Vec<f32> { (0..len).map(|k| (((k + seed) * 13 % 17) as f32 - 8.0) / 8.0).collect() };
+        let mut m = TypedModel::default();
+        let a = m.add_source("a", f32::fact([rows, k1])).unwrap();
+        let b = m.add_source("b", f32::fact([rows, k2])).unwrap();
+        let h = m.add_source("h", f32::fact([rows, kh])).unwrap();
+        let x = m.wire_node("x", TypedConcat::new(1), &[a, b]).unwrap()[0];
+        let w = m.add_const("w", tensor1(&value(n * (k1 + k2), 1)).into_shape(&[n, k1 + k2]).unwrap()).unwrap();
+        let u = m.add_const("u", tensor1(&value(kh * n, 2)).into_shape(&[kh, n]).unwrap()).unwrap();
+        let bias = m.add_const("bias", tensor1(&value(n, 3)).into_shape(&[1, n]).unwrap()).unwrap();
+        let xw = m.wire_node("xw", EinSum::new("mk,nk->mn".parse().unwrap(), f32::datum_type()), &[x, w]).unwrap()[0];
+        let ih = m.wire_node("ih", math::add(), &[xw, bias]).unwrap()[0];
+        let hh = m.wire_node("hh", EinSum::new("mk,kn->mn".parse().unwrap(), f32::datum_type()), &[h, u]).unwrap()[0];
+        let gates = m.wire_node("gates", math::add(), &[ih, hh]).unwrap()[0];
+        m.select_output_outlets(&[gates]).unwrap();
+        let inputs = [(k1, 4), (k2, 5), (kh, 6)].map(|(k, seed)| tensor1(&value(rows * k, seed)).into_shape(&[rows, k]).unwrap());
+        (m, inputs.to_vec())
+    }
+
+    fn run_all(model: TypedModel, inputs: &[Tensor]) -> Vec<f32> {
+        let plan = model.into_optimized().unwrap().into_runnable().unwrap();
+        let out = plan.run(inputs.iter().map(|t| t.clone().into_tvalue()).collect()).unwrap();
+        out[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()
+    }
+
+    #[test]
+    fn a_cells_two_gate_products_become_one_over_the_joined_inputs_with_the_same_gates() {
+        let (rows, n) = (3, 12);
+        let (m, inputs) = gate_graph(rows, n);
+        let mut joined = m.clone();
+        JoinGateProducts::optimizer().optimize(&mut joined).unwrap();
+        let joined = joined.into_compact().unwrap();
+        let names = ops(&joined);
+        assert_eq!(names.iter().filter(|n| *n == "EinSum").count(), 1, "{names:?}");
+        assert_eq!(names.iter().filter(|n| *n == "Concat").count(), 1, "x's concat and [x, h] are one: {names:?}");
+        let want = run_all(m, &inputs);
+        let got = run_all(joined, &inputs);
+        assert_eq!(got.len(), rows * n);
+        for (k, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert!((g - w).abs() <= 1e-5 * w.abs().max(1.0), "{k}: {g} vs {w}");
+        }
+        assert!(want.iter().any(|v| v.abs() > 0.5), "{want:?}");
+    }
+
+    #[test]
+    fn gate_products_whose_input_product_is_read_elsewhere_stay_two() {
+        for also_read in ["xw", "ih"] {
+            let (mut m, _) = gate_graph(2, 8);
+            let n = m.node_by_name(also_read).unwrap().id;
+            let mut outs = m.output_outlets().unwrap().to_vec();
+            outs.push(OutletId::new(n, 0));
+            m.select_output_outlets(&outs).unwrap();
+            JoinGateProducts::optimizer().optimize(&mut m).unwrap();
+            let names = ops(&m);
+            assert_eq!(names.iter().filter(|n| *n == "EinSum").count(), 2, "{also_read}: {names:?}");
+            assert!(m.node_by_name("gates.xh").is_err(), "{also_read}: {names:?}");
+        }
     }
 }

@@ -659,7 +659,9 @@ fn optimize(model: InferenceModel, graph: &str) -> TractResult<TypedModel> {
     }
     declutter.session().optimize(&mut typed)?;
     if matches!(graph, "encoder" | "decoder") {
+        crate::lstm::JoinGateProducts::optimizer().optimize(&mut typed)?;
         crate::lstm::FuseCells::optimizer().optimize(&mut typed)?;
+        crate::softmax::FuseSoftmax::optimizer().optimize(&mut typed)?;
     }
     if graph == "backbone" {
         ConvThenRelu::optimizer().optimize(&mut typed)?;
