@@ -5,7 +5,9 @@
 //! sigmoid and tanh kernels, in one pass over its rows, and its outputs are equal to the thirteen
 //! nodes' to the bit: the decoder at ten rows runs 28 nodes instead of 39, 5 % faster
 //! (runtime/PERFORMANCE.md, "Twenty-first session"). A cell whose state is a constant zero (the
-//! encoder's first, where declutter has folded `f·c` away) keeps its nodes.
+//! encoder's first, where declutter has folded `f·c` away) keeps its nodes. `JoinGateProducts`, run
+//! before, makes the decoder's `x·W + h·U` one product over `[x, h]` (PERFORMANCE.md, "Twenty-second
+//! session").
 
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::{Slice, TypedConcat};
