@@ -314,10 +314,6 @@ fn the_backbone_s_products_apply_its_relus_as_they_store() {
     // mean over each view's blocks as a fifth product
     assert_eq!(products.len(), 5, "{products:#?}");
     assert_eq!(products.iter().filter(|p| p.contains("scalarMax >>> store")).count(), 4, "{products:#?}");
-    // the stem writes the first product's input in tract's panels: no pack reads the source, one packs each later input
-    let packs: Vec<&str> = nodes.iter().filter(|n| n["op"] == "OptMatMulPack").map(|n| n["name"].as_str().unwrap()).collect();
-    assert_eq!(packs.len(), 4, "{packs:?}");
-    assert!(ops.first() == Some(&"Source") && ops.get(1) != Some(&"OptMatMulPack"), "{ops:?}");
 }
 
 #[test]

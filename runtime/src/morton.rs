@@ -73,35 +73,10 @@ impl Order {
 /// (row-major) is the input of the products that follow, as the first product's output was.
 pub struct Stem {
     pub order: Order,
-    /// Where the output goes: `None`, row-major [C_out, columns / 4]; else in the panels the second layer's product
-    /// reads (`packed_source`), which tract would otherwise copy it into every call.
-    pub panels: Option<Panels>,
     cout: usize,
     /// [C_out, 12]: input channel, then the patch place 2 · dy + dx, as the ONNX weight is stored
     weight: Vec<f32>,
     bias: Vec<f32>,
-}
-
-/// tract's packed layout of the second layer's input [k, mn] (k = C_out · 4 rows of mn positions): panel p holds
-/// positions p · r .. p · r + r, each of its k records r values, the panels `panel` floats apart.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Panels {
-    pub r: usize,
-    pub panel: usize,
-    pub mn: usize,
-}
-
-impl Panels {
-    /// The offset of row `k`, position `m`.
-    #[inline(always)]
-    fn at(&self, k: usize, m: usize) -> usize {
-        (m / self.r) * self.panel + k * self.r + m % self.r
-    }
-
-    /// Floats the layout spans.
-    pub fn len(&self) -> usize {
-        self.mn.div_ceil(self.r) * self.panel
-    }
 }
 
 /// f32 in one vector register (AVX2), and the positions computed together: two registers' worth.
@@ -121,13 +96,7 @@ impl Stem {
     pub fn run(&self, frames: &[u8], norm: &Affine, out: &mut [f32]) {
         let cols = self.order.sources.len() / 4;
         assert_eq!(frames.len(), self.order.sources.len() * 3, "the stem reads {} pixels", self.order.sources.len());
-        match self.panels {
-            None => assert_eq!(out.len(), self.cout * cols, "the stem writes [{}, {cols}]", self.cout),
-            Some(p) => {
-                assert!(p.mn == cols / 4 && p.r % LANES == 0 && p.panel >= self.cout * 4 * p.r, "the stem cannot write {p:?}");
-                assert!(out.len() >= p.len(), "the stem writes {} floats of panels, not {}", p.len(), out.len());
-            }
-        }
+        assert_eq!(out.len(), self.cout * cols, "the stem writes [{}, {cols}]", self.cout);
         let mut weight = [0f32; 12 * MAX_COUT];
         let mut bias = [0f32; MAX_COUT];
         for c in 0..self.cout {
@@ -153,17 +122,6 @@ impl Stem {
         self.portable::<false>(frames, weight, bias, out, 0..cols)
     }
 
-    /// Where output channel `c` at column `j` goes: row c · 4 + j / (columns / 4), position j mod (columns / 4) of
-    /// the second layer's input.
-    #[inline(always)]
-    fn index(&self, c: usize, j: usize) -> usize {
-        let cols = self.order.sources.len() / 4;
-        match &self.panels {
-            None => c * cols + j,
-            Some(p) => p.at(c * 4 + j / p.mn, j % p.mn),
-        }
-    }
-
     /// `portable` with fused multiply-adds, as run_fma rounds: a view's features do not depend on which slot of the
     /// frame set it came in.
     #[cfg(target_arch = "x86_64")]
@@ -187,7 +145,7 @@ impl Stem {
             for c in 0..self.cout {
                 let w = &weight[c * 12..c * 12 + 12];
                 let a = (0..12).fold(bias[c], |a, k| if FUSED { w[k].mul_add(x[k], a) } else { w[k] * x[k] + a });
-                out[self.index(c, j)] = a.max(0.0);
+                out[c * cols + j] = a.max(0.0);
             }
         }
     }
@@ -228,12 +186,10 @@ impl Stem {
                         acc[v] = _mm256_fmadd_ps(wk, x[k][v], acc[v]);
                     }
                 }
+                let dst = &mut out[c * cols + j0..c * cols + j0 + BLOCK];
                 for v in 0..BLOCK / LANES {
-                    // LANES positions from a multiple of LANES: contiguous in a row and, as r is a multiple of
-                    // LANES (asserted in run), in a panel
-                    let dst = &mut out[self.index(c, j0 + v * LANES)..][..LANES];
-                    // SAFETY: dst holds LANES f32
-                    unsafe { _mm256_storeu_ps(dst.as_mut_ptr(), _mm256_max_ps(acc[v], zero)) };
+                    // SAFETY: dst holds BLOCK f32
+                    unsafe { _mm256_storeu_ps(dst.as_mut_ptr().add(v * LANES), _mm256_max_ps(acc[v], zero)) };
                 }
             }
         }
@@ -319,56 +275,13 @@ pub fn plan(proto: &pb::ModelProto, file: &Path, views: usize, h: usize, w: usiz
     // run_fma reads the byte before each pixel: only the first frame's first pixel has none, and it must be column 0
     // (computed one at a time)
     ensure!(order.sources.iter().position(|&s| s == 0) == Some(0), "the order does not start at the first pixel");
-    let mut typed = typed;
-    let panels = packed_source(&mut typed).with_context(|| format!("{}: the second layer's packed input", file.display()))?;
     let stem = Stem {
         order,
-        panels,
         cout,
         weight: first.weight.try_as_plain_ram()?.as_slice::<f32>()?.to_vec(),
         bias: first.bias.try_as_plain_ram()?.as_slice::<f32>()?.to_vec(),
     };
     Ok(Some((typed, stem)))
-}
-
-/// Makes the planned products' source the packed value tract's first pack node made of it, and drops that node:
-/// the stem then writes its output in the panels (`Panels`) instead of tract copying it there, 13 µs of a 211 µs
-/// call (runtime/PERFORMANCE.md, "Twenty-second session"). `None`, and the model as it was, where the source is
-/// not read by one plain pack of its [k, mn] alone.
-fn packed_source(m: &mut TypedModel) -> Result<Option<Panels>> {
-    use tract_linalg::mmm::{EagerPackedInput, MMMInputFormat, PackedMatrixStorage};
-    use tract_linalg::pack::PackedFormat;
-    use tract_onnx::tract_core::ops::matmul::pack::{DynPackedExoticFact, OptMatMulPack};
-    use tract_onnx::tract_core::ops::source::TypedSource;
-    use tract_onnx::tract_core::internal::DimLike;
-    let src = m.input_outlets()?[0];
-    let &[pack] = m.outlet_successors(src) else { return Ok(None) };
-    if !m.node(pack.node).op_is::<OptMatMulPack>() || m.outputs.contains(&OutletId::new(pack.node, 0)) {
-        return Ok(None);
-    }
-    let packed = m.outlet_fact(OutletId::new(pack.node, 0))?.clone();
-    let Some(dynamic) = packed.exotic_fact().and_then(|e| e.downcast_ref::<DynPackedExoticFact>()) else { return Ok(None) };
-    let (Some(k), Some(mn)) = (dynamic.k.to_usize().ok(), dynamic.mn.to_usize().ok()) else { return Ok(None) };
-    let Some(format) = dynamic.packers.first().filter(|_| dynamic.packers.len() == 1).and_then(|p| p.downcast_ref::<PackedFormat>()) else {
-        return Ok(None);
-    };
-    if m.outlet_fact(src)?.shape.as_concrete() != Some(&[k, mn][..]) || k == mn || format.dt != f32::datum_type() {
-        return Ok(None);
-    }
-    let zero = format.prepare_tensor(&Tensor::zero::<f32>(&[k, mn])?, 0, 1)?;
-    let panel = zero
-        .storage_as::<PackedMatrixStorage>()
-        .and_then(|s| s.values().first()?.downcast_ref::<EagerPackedInput>().map(|e| e.panel_bytes))
-        .context("tract's pack made no plain packed value")?;
-    let panels = Panels { r: format.r, panel: panel / 4, mn };
-    let successors = m.node(pack.node).outputs[0].successors.to_vec();
-    m.nodes[src.node].op = Box::new(TypedSource::new(packed.clone()));
-    m.nodes[src.node].outputs[0].fact = packed;
-    for inlet in successors {
-        m.add_edge(src, inlet)?;
-    }
-    *m = std::mem::take(m).into_compact()?;
-    Ok(Some(panels))
 }
 
 /// The layers after the first, from its output [`channels`, `cols`], and the mean over each view. The source is
@@ -435,7 +348,7 @@ mod tests {
         let cout = 5;
         let weight: Vec<f32> = (0..cout * 12).map(|_| (next() % 2001) as f32 / 1000.0 - 1.0).collect();
         let bias: Vec<f32> = (0..cout).map(|_| (next() % 201) as f32 / 100.0 - 1.0).collect();
-        let stem = Stem { order: Order::new(views, h, w, levels), panels: None, cout, weight: weight.clone(), bias: bias.clone() };
+        let stem = Stem { order: Order::new(views, h, w, levels), cout, weight: weight.clone(), bias: bias.clone() };
         let norm = [(1.0 / 57.0, -0.4), (1.0 / 60.0, -0.5), (1.0 / 58.0, -0.45)];
         let cols = views * h * w / 4;
         let mut out = vec![f32::NAN; cout * cols];
@@ -475,38 +388,6 @@ mod tests {
         let mut plain = vec![f32::NAN; cout * cols];
         stem.portable::<false>(&frames, &wf, &bf, &mut plain, 0..cols);
         assert!(plain.iter().zip(&out).all(|(a, b)| (a - b).abs() < 1e-4));
-    }
-
-    /// Written in panels (positions r at a time, r a multiple of the vector width, the last panel partial), each
-    /// value is the row-major output's, to the bit, and nothing else is written.
-    #[test]
-    fn the_stem_writes_the_same_values_into_tract_s_panels() {
-        let (views, h, w, levels) = (4, 32, 32, 2);
-        let frames: Vec<u8> = (0..views * h * w * 3).map(|k| (k * 7 % 251) as u8).collect();
-        let cout = 6;
-        let weight: Vec<f32> = (0..cout * 12).map(|k| ((k * 13 % 29) as f32 - 14.0) / 500.0).collect();
-        let bias: Vec<f32> = (0..cout).map(|k| k as f32 / 10.0 - 0.2).collect();
-        let norm = [(1.0 / 57.0, -0.4), (1.0 / 60.0, -0.5), (1.0 / 58.0, -0.45)];
-        let cols = views * h * w / 4;
-        let mn = cols / 4;
-        let plain_stem = Stem { order: Order::new(views, h, w, levels), panels: None, cout, weight: weight.clone(), bias: bias.clone() };
-        let mut plain = vec![f32::NAN; cout * cols];
-        plain_stem.run(&frames, &norm, &mut plain);
-        let panels = super::Panels { r: 24, panel: cout * 4 * 24 + 40, mn };
-        assert!(mn % panels.r != 0, "the test wants a partial last panel");
-        let stem = Stem { panels: Some(panels), ..plain_stem };
-        let mut packed = vec![f32::NAN; panels.len()];
-        stem.run(&frames, &norm, &mut packed);
-        let mut written = vec![false; packed.len()];
-        for k in 0..cout * 4 {
-            for m in 0..mn {
-                let at = panels.at(k, m);
-                assert_eq!(packed[at].to_bits(), plain[k * mn + m].to_bits(), "row {k} position {m}");
-                written[at] = true;
-            }
-        }
-        assert!(plain.iter().any(|v| *v > 0.1), "the test's outputs are all near zero");
-        assert!(packed.iter().zip(&written).all(|(v, w)| *w || v.is_nan()), "the stem wrote outside its panels' records");
     }
 
     #[test]

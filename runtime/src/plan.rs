@@ -4,10 +4,8 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::{bail, ensure, Context, Result};
-use tract_linalg::mmm::{EagerPackedInput, MMMInputFormat, PackedMatrixStorage};
-use tract_linalg::pack::PackedFormat;
-use tract_onnx::tract_core::internal::DimLike;
+use anyhow::{ensure, Context, Result};
+use tract_linalg::mmm::EagerPackedInput;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::matmul::optimized::{MatMulOperand, OptMatMul, ProtoFusedSpec};
 
@@ -284,9 +282,6 @@ impl TractPlan {
     /// (`Prelude`) when `prepare` is called after they are written.
     /// `shared`: the packed weights of the model's other plans, which this one's point at where they are the same.
     pub fn new(typed: TypedModel, file: &Path, ins: &[Io], per_instruction: &[usize], shared: &mut SharedWeights) -> Result<TractPlan> {
-        // An input planned packed (morton.rs: the backbone's, which the stem writes in tract's panels) is allocated
-        // as tract's pack would make it.
-        let packed: Vec<Option<Tensor>> = (0..ins.len()).map(|ix| packed_zero(typed.input_fact(ix)?)).collect::<Result<_>>()?;
         let (mut typed, prelude) = split(typed, per_instruction).with_context(|| format!("{}: splitting off the per-instruction work", file.display()))?;
         shared.share(&mut typed);
         let (prelude, feeds) = match prelude {
@@ -301,13 +296,8 @@ impl TractPlan {
         let state = TypedSimpleState::new(&plan)?;
         let inputs = ins
             .iter()
-            .zip(packed)
-            .map(|(io, packed)| {
-                let t = match packed {
-                    Some(t) => t,
-                    None if io.dtype == i64::datum_type() => Tensor::zero::<i64>(&io.shape)?,
-                    None => Tensor::zero::<f32>(&io.shape)?,
-                };
+            .map(|io| {
+                let t = if io.dtype == i64::datum_type() { Tensor::zero::<i64>(&io.shape)? } else { Tensor::zero::<f32>(&io.shape)? };
                 Ok(Arc::new(t))
             })
             .collect::<Result<Vec<_>>>()?;
@@ -347,30 +337,10 @@ impl TractPlan {
     }
 }
 
-/// The zero value of an input planned packed, laid out as tract packs an f32 [k, mn]; `None` for a plain input.
-fn packed_zero(fact: &TypedFact) -> Result<Option<Tensor>> {
-    use tract_onnx::tract_core::ops::matmul::pack::DynPackedExoticFact;
-    let Some(packed) = fact.exotic_fact().and_then(|e| e.downcast_ref::<DynPackedExoticFact>()) else { return Ok(None) };
-    let format = packed.packers.first().and_then(|p| p.downcast_ref::<PackedFormat>()).context("an input packed in a format other than tract's plain panels")?;
-    let (k, mn) = (packed.k.to_usize()?, packed.mn.to_usize()?);
-    Ok(Some(format.prepare_tensor(&Tensor::zero::<f32>(&[k, mn])?, 0, 1)?))
-}
-
 impl Plan for TractPlan {
-    /// A packed input's floats are its panels (the caller writes them in the layout, morton::Panels).
     fn input_f32(&mut self, ix: usize) -> Result<&mut [f32]> {
         self.writing(ix);
         let t = Arc::get_mut(&mut self.inputs[ix]).context("graph input still shared with tract")?;
-        if t.storage_as::<PackedMatrixStorage>().is_some() {
-            let storage = t.storage_as_mut::<PackedMatrixStorage>().expect("checked just above");
-            let [value] = storage.values_mut() else { bail!("a packed graph input of several matrices") };
-            let e = value.downcast_mut::<EagerPackedInput>().context("a packed graph input that is not tract's plain panels")?;
-            let blob = Arc::get_mut(&mut e.packed).context("packed graph input still shared with tract")?;
-            let bytes = blob.as_bytes_mut();
-            ensure!(bytes.as_ptr() as usize % std::mem::align_of::<f32>() == 0 && bytes.len() % 4 == 0, "packed graph input not f32-aligned");
-            // SAFETY: aligned and sized for f32 (checked above), and every bit pattern is an f32
-            return Ok(unsafe { std::slice::from_raw_parts_mut(bytes.as_mut_ptr() as *mut f32, bytes.len() / 4) });
-        }
         t.to_plain_array_view_mut::<f32>()?.into_slice().context("graph input is not contiguous")
     }
 
