@@ -241,13 +241,14 @@ def summary(recs=None):
 
 
 def table():
-    lines = ["| configuration | seeds | dev beam (mean over folds) | test grid | test jelly | test l | **test avg** |",
+    lines = ["| configuration | seeds (grid / jelly / l where they differ) | dev beam (mean over folds) | test grid | test jelly | test l | **test avg** |",
              "|---|---|---|---|---|---|---|"]
     mean = lambda xs: sum(xs) / len(xs)
     for c, folds in summary().items():
         if not all(f in folds for f in data.MAPS):
             continue
-        n = min(len(folds[f]["test"]) for f in data.MAPS)
+        counts = [len(folds[f]["test"]) for f in data.MAPS]
+        n = counts[0] if len(set(counts)) == 1 else " / ".join(map(str, counts))  # per fold where they differ
         dev = mean([mean(folds[f]["dev"]) for f in data.MAPS])
         cells = [f"{100 * mean(folds[f]['test']):.2f} ({100 * min(folds[f]['test']):.1f}–{100 * max(folds[f]['test']):.1f})"
                  for f in data.MAPS]
