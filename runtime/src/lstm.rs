@@ -53,30 +53,23 @@ impl EvalOp for LstmCell {
             let c_out = c_out_ram.as_slice_mut::<f32>()?;
             let mut h_out_ram = h_out.try_as_plain_ram_mut()?;
             let h_out = h_out_ram.as_slice_mut::<f32>()?;
-            // Each kernel runs once over all rows: a call costs more than its ten rows' values (each slice goes
-            // through the kernel's alignment buffer), and the activations are the same per value either way.
-            // The cell gates' pre-activations, tanh'ed, in c_out (then c' over them, value by value)
             for r in 0..rows {
-                c_out[r * h..][..h].copy_from_slice(&g[r * 4 * h + 2 * h..][..h]);
-            }
-            tanh.run(c_out)?;
-            // sigmoid over every gate, the cell gate's too (read from c_out instead)
-            sigmoid.run(g)?;
-            for r in 0..rows {
-                let row = &g[r * 4 * h..][..4 * h];
-                let (i, f) = (&row[..h], &row[h..2 * h]);
-                let (c, c_new) = (&c[r * h..][..h], &mut c_out[r * h..][..h]);
+                let row = &mut g[r * 4 * h..][..4 * h];
+                sigmoid.run(&mut row[..2 * h])?;
+                tanh.run(&mut row[2 * h..3 * h])?;
+                sigmoid.run(&mut row[3 * h..])?;
+                let (i, rest) = row.split_at(h);
+                let (f, rest) = rest.split_at(h);
+                let (cell, o) = rest.split_at(h);
+                let (c, c_new, h_new) = (&c[r * h..][..h], &mut c_out[r * h..][..h], &mut h_out[r * h..][..h]);
                 // as the graph: two products, then their sum, each rounded (no fused multiply-add)
                 for j in 0..h {
-                    c_new[j] = f[j] * c[j] + i[j] * c_new[j];
+                    c_new[j] = f[j] * c[j] + i[j] * cell[j];
                 }
-            }
-            h_out.copy_from_slice(c_out);
-            tanh.run(h_out)?;
-            for r in 0..rows {
-                let o = &g[r * 4 * h + 3 * h..][..h];
-                for (hv, ov) in h_out[r * h..][..h].iter_mut().zip(o) {
-                    *hv *= ov;
+                h_new.copy_from_slice(c_new);
+                tanh.run(h_new)?;
+                for j in 0..h {
+                    h_new[j] *= o[j];
                 }
             }
         }
