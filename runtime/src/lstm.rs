@@ -92,12 +92,6 @@ impl TypedOp for LstmCell {
 #[derive(Clone, Debug, Default)]
 pub struct JoinGateProducts;
 
-impl JoinGateProducts {
-    pub fn optimizer() -> tract_onnx::tract_core::optim::Optimizer {
-        tract_onnx::tract_core::optim::Optimizer { passes: vec![Box::new(JoinGateProducts)], steps: None }
-    }
-}
-
 impl TypedPass for JoinGateProducts {
     fn reset(&mut self) -> TractResult<()> {
         Ok(())
@@ -172,8 +166,9 @@ fn gate_products(model: &TypedModel, id: usize) -> Option<GateProducts> {
             _ => None,
         }
     };
-    let (ih, hh) = [(ins[0].node, ins[1].node), (ins[1].node, ins[0].node)].into_iter().find(|&(a, _)| biased(a).is_some())?;
-    let (xw, b) = biased(ih)?;
+    let (ih, hh, (xw, b)) = [(ins[0].node, ins[1].node), (ins[1].node, ins[0].node)]
+        .into_iter()
+        .find_map(|(a, other)| Some((a, other, biased(a)?)))?;
     if !alone(ih) {
         return None;
     }
@@ -202,12 +197,6 @@ struct Cell {
 /// product still fuses its bias and the recurrent product's sum).
 #[derive(Clone, Debug, Default)]
 pub struct FuseCells;
-
-impl FuseCells {
-    pub fn optimizer() -> tract_onnx::tract_core::optim::Optimizer {
-        tract_onnx::tract_core::optim::Optimizer { passes: vec![Box::new(FuseCells)], steps: None }
-    }
-}
 
 impl TypedPass for FuseCells {
     fn reset(&mut self) -> TractResult<()> {
@@ -352,11 +341,10 @@ mod tests {
         m
     }
 
-    fn run(model: TypedModel, gates: &[f32], c: &[f32], rows: usize, h: usize) -> Vec<Vec<f32>> {
+    /// every output of the planned model
+    fn run(model: TypedModel, inputs: &[Tensor]) -> Vec<Vec<f32>> {
         let plan = model.into_optimized().unwrap().into_runnable().unwrap();
-        let gates = tensor1(gates).into_shape(&[rows, 4 * h]).unwrap();
-        let c = tensor1(c).into_shape(&[rows, h]).unwrap();
-        let out = plan.run(tvec!(gates.into_tvalue(), c.into_tvalue())).unwrap();
+        let out = plan.run(inputs.iter().map(|t| t.clone().into_tvalue()).collect()).unwrap();
         out.iter().map(|t| t.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()).collect()
     }
 
@@ -371,13 +359,14 @@ mod tests {
         let gates: Vec<f32> = (0..rows * 4 * h).map(|k| ((k * 13 % 17) as f32 - 8.0) / 2.0).collect();
         let c: Vec<f32> = (0..rows * h).map(|k| ((k * 7 % 23) as f32 - 11.0) / 4.0).collect();
         let mut fused = graph(rows, h);
-        FuseCells::optimizer().optimize(&mut fused).unwrap();
+        crate::plan::run_pass(&mut fused, FuseCells).unwrap();
         let fused = fused.into_compact().unwrap();
         let names = ops(&fused);
         assert_eq!(names.iter().filter(|n| *n == "LstmCell").count(), 1, "{names:?}");
         assert!(!names.iter().any(|n| n == "Slice" || n == "Sigmoid" || n == "Tanh"), "{names:?}");
-        let want = run(graph(rows, h), &gates, &c, rows, h);
-        let got = run(fused, &gates, &c, rows, h);
+        let inputs = [tensor1(&gates).into_shape(&[rows, 4 * h]).unwrap(), tensor1(&c).into_shape(&[rows, h]).unwrap()];
+        let want = run(graph(rows, h), &inputs);
+        let got = run(fused, &inputs);
         assert_eq!(got, want);
         assert!(want[0].iter().any(|v| v.abs() > 0.1), "the test's values are not all near zero: {:?}", want[0]);
     }
@@ -390,7 +379,7 @@ mod tests {
         let mut outs = m.output_outlets().unwrap().to_vec();
         outs.push(OutletId::new(f, 0));
         m.select_output_outlets(&outs).unwrap();
-        FuseCells::optimizer().optimize(&mut m).unwrap();
+        crate::plan::run_pass(&mut m, FuseCells).unwrap();
         assert!(!ops(&m).iter().any(|n| n == "LstmCell"));
     }
 
@@ -415,24 +404,18 @@ mod tests {
         (m, inputs.to_vec())
     }
 
-    fn run_all(model: TypedModel, inputs: &[Tensor]) -> Vec<f32> {
-        let plan = model.into_optimized().unwrap().into_runnable().unwrap();
-        let out = plan.run(inputs.iter().map(|t| t.clone().into_tvalue()).collect()).unwrap();
-        out[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()
-    }
-
     #[test]
     fn a_cells_two_gate_products_become_one_over_the_joined_inputs_with_the_same_gates() {
         let (rows, n) = (3, 12);
         let (m, inputs) = gate_graph(rows, n);
         let mut joined = m.clone();
-        JoinGateProducts::optimizer().optimize(&mut joined).unwrap();
+        crate::plan::run_pass(&mut joined, JoinGateProducts).unwrap();
         let joined = joined.into_compact().unwrap();
         let names = ops(&joined);
         assert_eq!(names.iter().filter(|n| *n == "EinSum").count(), 1, "{names:?}");
         assert_eq!(names.iter().filter(|n| *n == "Concat").count(), 1, "x's concat and [x, h] are one: {names:?}");
-        let want = run_all(m, &inputs);
-        let got = run_all(joined, &inputs);
+        let want = run(m, &inputs).remove(0);
+        let got = run(joined, &inputs).remove(0);
         assert_eq!(got.len(), rows * n);
         for (k, (g, w)) in got.iter().zip(&want).enumerate() {
             assert!((g - w).abs() <= 1e-5 * w.abs().max(1.0), "{k}: {g} vs {w}");
@@ -448,7 +431,7 @@ mod tests {
             let mut outs = m.output_outlets().unwrap().to_vec();
             outs.push(OutletId::new(n, 0));
             m.select_output_outlets(&outs).unwrap();
-            JoinGateProducts::optimizer().optimize(&mut m).unwrap();
+            crate::plan::run_pass(&mut m, JoinGateProducts).unwrap();
             let names = ops(&m);
             assert_eq!(names.iter().filter(|n| *n == "EinSum").count(), 2, "{also_read}: {names:?}");
             assert!(m.node_by_name("gates.xh").is_err(), "{also_read}: {names:?}");

@@ -659,12 +659,12 @@ fn optimize(model: InferenceModel, graph: &str) -> TractResult<TypedModel> {
     }
     declutter.session().optimize(&mut typed)?;
     if matches!(graph, "encoder" | "decoder") {
-        crate::lstm::JoinGateProducts::optimizer().optimize(&mut typed)?;
-        crate::lstm::FuseCells::optimizer().optimize(&mut typed)?;
-        crate::softmax::FuseSoftmax::optimizer().optimize(&mut typed)?;
+        crate::plan::run_pass(&mut typed, crate::lstm::JoinGateProducts)?;
+        crate::plan::run_pass(&mut typed, crate::lstm::FuseCells)?;
+        crate::plan::run_pass(&mut typed, crate::softmax::FuseSoftmax)?;
     }
     if graph == "backbone" {
-        ConvThenRelu::optimizer().optimize(&mut typed)?;
+        crate::plan::run_pass(&mut typed, ConvThenRelu)?;
     }
     typed.optimize()?;
     Ok(typed)
@@ -677,12 +677,6 @@ fn optimize(model: InferenceModel, graph: &str) -> TractResult<TypedModel> {
 /// moving their reshapes below the ReLUs lets the products apply the ReLU as they store.
 #[derive(Clone, Debug, Default)]
 struct ConvThenRelu;
-
-impl ConvThenRelu {
-    fn optimizer() -> tract_onnx::tract_core::optim::Optimizer {
-        tract_onnx::tract_core::optim::Optimizer { passes: vec![Box::new(ConvThenRelu)], steps: None }
-    }
-}
 
 impl tract_onnx::tract_core::optim::TypedPass for ConvThenRelu {
     fn reset(&mut self) -> TractResult<()> {

@@ -31,6 +31,11 @@ pub trait Plan: Send {
     }
 }
 
+/// Runs one of the runtime's graph passes (lstm.rs, softmax.rs, model.rs) until it finds nothing more to change.
+pub fn run_pass(model: &mut TypedModel, pass: impl tract_onnx::tract_core::optim::TypedPass + 'static) -> TractResult<()> {
+    tract_onnx::tract_core::optim::Optimizer { passes: vec![Box::new(pass)], steps: None }.optimize(model)
+}
+
 /// One node's share of a graph run (`Plan::profile`): mean seconds per run.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct NodeTime {

@@ -81,12 +81,6 @@ impl TypedOp for RowSoftmax {
 #[derive(Clone, Debug, Default)]
 pub struct FuseSoftmax;
 
-impl FuseSoftmax {
-    pub fn optimizer() -> tract_onnx::tract_core::optim::Optimizer {
-        tract_onnx::tract_core::optim::Optimizer { passes: vec![Box::new(FuseSoftmax)], steps: None }
-    }
-}
-
 impl TypedPass for FuseSoftmax {
     fn reset(&mut self) -> TractResult<()> {
         Ok(())
@@ -137,7 +131,7 @@ mod tests {
     }
 
     fn fused(mut m: TypedModel) -> (Vec<String>, TypedModel) {
-        FuseSoftmax::optimizer().optimize(&mut m).unwrap();
+        crate::plan::run_pass(&mut m, FuseSoftmax).unwrap();
         let m = m.into_compact().unwrap();
         (m.eval_order().unwrap().into_iter().map(|id| m.node(id).op.name().to_string()).collect(), m)
     }
