@@ -13,12 +13,14 @@
 //! and its Im2col, which gathers the patches of an NCHW image, was 37 % of the call (`runtime profile --graph
 //! backbone`).
 //!
-//! The first layer (k = 12: 2×2 pixels × RGB) is computed while the pixels are read (`Stem`): as a product it was
-//! tract's slowest per multiply (38 GFLOP/s against 72-80 for the others), and its input, twelve floats a position
-//! written by preprocessing and packed again by tract, was the largest tensor of the call.
+//! The first two layers are computed while the pixels are read (`Stem`). As a product the first (k = 12: 2×2 pixels
+//! × RGB) was tract's slowest per multiply (38 GFLOP/s against 72-80 for the others), and its input, twelve floats a
+//! position written by preprocessing and packed again by tract, was the largest tensor of the call. Then the second
+//! (k = 64) was: 29 GMAC/s against 37-42 for the rest, and its input, the first layer's output, was packed again
+//! (a third of the call between them; runtime/PERFORMANCE.md, "Twenty-third session").
 //!
-//! The ONNX file and the contract are unchanged. Preprocessing reads the order and runs the first layer (`Stem`);
-//! the peers run the file.
+//! The ONNX file and the contract are unchanged. Preprocessing reads the order and runs the first two layers
+//! (`Stem`); the peers run the file.
 
 use std::path::Path;
 
@@ -33,6 +35,7 @@ use tract_onnx::tract_core::ops::math;
 /// at byte `sources[c]` of the frame set [view, H, W, RGB]. Written column after column, the input is filled in
 /// order; scattered pixel by pixel, nearby pixels land a quarter of the columns apart and every store missed the
 /// cache (0.10-0.12 ms a frame set, against 0.04).
+#[derive(Clone)]
 pub struct Order {
     pub sources: Vec<u32>,
 }
@@ -69,131 +72,215 @@ impl Order {
     }
 }
 
-/// The pixels read in `Order` and the first layer computed as they are read: its output [C_out, columns / 4]
-/// (row-major) is the input of the products that follow, as the first product's output was.
+/// The pixels read in `Order` and the first two layers computed as they are read: the second layer's output [C2,
+/// columns / 16] (row-major) is the input of the products that follow, as that layer's product's output was. The first
+/// layer's output for a block of positions lives in registers and a few KiB of stack, never in the plan's memory.
+#[derive(Clone)]
 pub struct Stem {
     pub order: Order,
-    cout: usize,
-    /// [C_out, 12]: input channel, then the patch place 2 · dy + dx, as the ONNX weight is stored
-    weight: Vec<f32>,
-    bias: Vec<f32>,
+    c1: usize,
+    c2: usize,
+    /// [C1, 12]: input channel, then the patch place 2 · dy + dx, as the ONNX weight is stored
+    weight1: Vec<f32>,
+    bias1: Vec<f32>,
+    /// [C2, C1 · 4]: the first layer's channel, then the place of its position in the second layer's patch
+    weight2: Vec<f32>,
+    bias2: Vec<f32>,
+    /// Whether the first block's pixels (pixel 0, which has no byte before it, among them) can be gathered from their
+    /// own first byte: none is the frame set's last pixel. Otherwise that block is computed one position at a time.
+    forward_first: bool,
 }
 
-/// f32 in one vector register (AVX2), and the positions computed together: two registers' worth.
+/// f32 in one vector register (AVX2), and the positions computed together: V registers' worth (each broadcast
+/// weight feeds V multiply-adds).
 const LANES: usize = 8;
-const BLOCK: usize = 2 * LANES;
-/// The most output channels the stem computes (its folded weights live on the stack); a wider first layer is planned
-/// as the file says.
-const MAX_COUT: usize = 64;
+const V: usize = 2;
+const BLOCK: usize = V * LANES;
+/// The most channels the first layer may have (its folded weights and a block's output live on the stack); a wider
+/// first layer is planned as the file says.
+const MAX_C1: usize = 32;
+/// The output channels accumulated together (V registers each).
+const GROUP: usize = 4;
 
 /// Pixel normalisation per channel, x = byte · a + b (the manifest's (byte · scale − mean) / std).
 pub type Affine = [(f32, f32); 3];
 
 impl Stem {
+    fn with_forward_first(mut self) -> Stem {
+        let (cols, q) = (self.order.sources.len() / 4, self.order.sources.len() / 16);
+        let bytes = 3 * self.order.sources.len();
+        self.forward_first = (0..16).all(|p| (0..BLOCK.min(q)).all(|j| self.order.sources[(p / 4) * cols + (p % 4) * q + j] as usize + 4 <= bytes));
+        self
+    }
+
     /// `frames`: the frame set [view, H, W, RGB] the order was made for; `norm`: each channel's normalisation;
-    /// `out`: [C_out, columns / 4]. The normalisation is folded into the weights (W · (a · byte + b) = (W · a) ·
-    /// byte + W · b), so a pixel's bytes enter the products as they are.
+    /// `out`: [C2, columns / 16]. The normalisation is folded into the first layer's weights (W · (a · byte + b) =
+    /// (W · a) · byte + W · b), so a pixel's bytes enter the products as they are.
     pub fn run(&self, frames: &[u8], norm: &Affine, out: &mut [f32]) {
-        let cols = self.order.sources.len() / 4;
+        let q = self.order.sources.len() / 16;
         assert_eq!(frames.len(), self.order.sources.len() * 3, "the stem reads {} pixels", self.order.sources.len());
-        assert_eq!(out.len(), self.cout * cols, "the stem writes [{}, {cols}]", self.cout);
-        let mut weight = [0f32; 12 * MAX_COUT];
-        let mut bias = [0f32; MAX_COUT];
-        for c in 0..self.cout {
-            bias[c] = self.bias[c];
+        assert_eq!(out.len(), self.c2 * q, "the stem writes [{}, {q}]", self.c2);
+        let mut weight = [0f32; 12 * MAX_C1];
+        let mut bias = [0f32; MAX_C1];
+        for c in 0..self.c1 {
+            bias[c] = self.bias1[c];
             for k in 0..12 {
                 let (a, b) = norm[k / 4];
-                weight[c * 12 + k] = self.weight[c * 12 + k] * a;
-                bias[c] += self.weight[c * 12 + k] * b;
+                weight[c * 12 + k] = self.weight1[c * 12 + k] * a;
+                bias[c] += self.weight1[c * 12 + k] * b;
             }
         }
-        let (weight, bias) = (&weight[..12 * self.cout], &bias[..self.cout]);
+        let first = (&weight[..12 * self.c1], &bias[..self.c1]);
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has the features the functions are compiled for (checked just above).
             unsafe {
-                // Columns 0..BLOCK read pixel 0, which has no byte before it (see run_fma): one at a time.
-                self.portable_fma(frames, weight, bias, out, 0..BLOCK.min(cols));
-                let done = self.run_fma(frames, weight, bias, out);
-                self.portable_fma(frames, weight, bias, out, done..cols);
+                if !self.forward_first {
+                    self.portable_fma(frames, first, out, 0..BLOCK.min(q));
+                }
+                let done = self.run_fma(frames, first, out);
+                self.portable_fma(frames, first, out, done..q);
             }
             return;
         }
-        self.portable::<false>(frames, weight, bias, out, 0..cols)
+        self.portable::<false>(frames, first, out, 0..q)
     }
 
     /// `portable` with fused multiply-adds, as run_fma rounds: a view's features do not depend on which slot of the
     /// frame set it came in.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn portable_fma(&self, frames: &[u8], weight: &[f32], bias: &[f32], out: &mut [f32], range: std::ops::Range<usize>) {
-        self.portable::<true>(frames, weight, bias, out, range)
+    unsafe fn portable_fma(&self, frames: &[u8], first: (&[f32], &[f32]), out: &mut [f32], range: std::ops::Range<usize>) {
+        self.portable::<true>(frames, first, out, range)
     }
 
-    /// The positions in `range` one at a time (a CPU without AVX2 and FMA; with them, the first and last few).
+    /// The second layer's positions in `range` one at a time (a CPU without AVX2 and FMA; with them, the first and
+    /// last few), in run_fma's order of operations.
     #[inline(always)]
-    fn portable<const FUSED: bool>(&self, frames: &[u8], weight: &[f32], bias: &[f32], out: &mut [f32], range: std::ops::Range<usize>) {
+    fn portable<const FUSED: bool>(&self, frames: &[u8], (weight1, bias1): (&[f32], &[f32]), out: &mut [f32], range: std::ops::Range<usize>) {
         let cols = self.order.sources.len() / 4;
+        let q = cols / 4;
+        let dot = |w: &[f32], x: &[f32], b: f32| -> f32 {
+            w.iter().zip(x).fold(b, |a, (w, x)| if FUSED { w.mul_add(*x, a) } else { w * x + a }).max(0.0)
+        };
+        let mut y = [0f32; 4 * MAX_C1];
         for j in range {
-            let mut x = [0f32; 12];
-            for d in 0..4 {
-                let at = self.order.sources[d * cols + j] as usize;
-                for ch in 0..3 {
-                    x[ch * 4 + d] = frames[at + ch] as f32;
-                }
-            }
-            for c in 0..self.cout {
-                let w = &weight[c * 12..c * 12 + 12];
-                let a = (0..12).fold(bias[c], |a, k| if FUSED { w[k].mul_add(x[k], a) } else { w[k] * x[k] + a });
-                out[c * cols + j] = a.max(0.0);
-            }
-        }
-    }
-
-    /// Positions BLOCK at a time from BLOCK on: per patch place one gather per vector of the four bytes that end with
-    /// each position's pixel (the byte before it, R, G, B), split into three vectors of f32; then per output channel
-    /// 12 broadcast weights, each multiplied into both vectors (a broadcast is half as many instructions per FMA as
-    /// with one vector), the ReLU and the stores into the channel's row. Returns where it stopped.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn run_fma(&self, frames: &[u8], weight: &[f32], bias: &[f32], out: &mut [f32]) -> usize {
-        use std::arch::x86_64::*;
-        let cols = self.order.sources.len() / 4;
-        let full = cols / BLOCK * BLOCK;
-        let (zero, one, byte) = (_mm256_setzero_ps(), _mm256_set1_epi32(1), _mm256_set1_epi32(0xff));
-        let mut x = [[zero; BLOCK / LANES]; 12];
-        for j0 in (BLOCK..full).step_by(BLOCK) {
-            for d in 0..4 {
-                for v in 0..BLOCK / LANES {
-                    let at = &self.order.sources[d * cols + j0 + v * LANES..d * cols + j0 + (v + 1) * LANES];
-                    // SAFETY: `at` holds LANES u32; every source s is a pixel's first byte with s ≥ 1 (only column 0
-                    // reads byte 0) and s + 3 ≤ frames.len() (asserted in run), so bytes s − 1 .. s + 3 are in `frames`.
-                    let word = unsafe {
-                        let idx = _mm256_sub_epi32(_mm256_loadu_si256(at.as_ptr() as *const __m256i), one);
-                        _mm256_i32gather_epi32::<1>(frames.as_ptr() as *const i32, idx)
-                    };
-                    x[d][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<8>(word), byte));
-                    x[4 + d][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<16>(word), byte));
-                    x[8 + d][v] = _mm256_cvtepi32_ps(_mm256_srli_epi32::<24>(word));
-                }
-            }
-            for c in 0..self.cout {
-                let w = &weight[c * 12..c * 12 + 12];
-                let mut acc = [_mm256_set1_ps(bias[c]); BLOCK / LANES];
-                for k in 0..12 {
-                    let wk = _mm256_set1_ps(w[k]);
-                    for v in 0..BLOCK / LANES {
-                        acc[v] = _mm256_fmadd_ps(wk, x[k][v], acc[v]);
+            for d2 in 0..4 {
+                let mut x = [0f32; 12];
+                for d1 in 0..4 {
+                    let at = self.order.sources[d1 * cols + d2 * q + j] as usize;
+                    for ch in 0..3 {
+                        x[ch * 4 + d1] = frames[at + ch] as f32;
                     }
                 }
-                let dst = &mut out[c * cols + j0..c * cols + j0 + BLOCK];
-                for v in 0..BLOCK / LANES {
-                    // SAFETY: dst holds BLOCK f32
-                    unsafe { _mm256_storeu_ps(dst.as_mut_ptr().add(v * LANES), _mm256_max_ps(acc[v], zero)) };
+                for c in 0..self.c1 {
+                    y[c * 4 + d2] = dot(&weight1[c * 12..c * 12 + 12], &x, bias1[c]);
                 }
             }
+            let k = 4 * self.c1;
+            for c in 0..self.c2 {
+                out[c * q + j] = dot(&self.weight2[c * k..(c + 1) * k], &y[..k], self.bias2[c]);
+            }
         }
-        full.max(BLOCK.min(cols))
+    }
+
+    /// Positions BLOCK at a time. Per place of the second layer's patch: per place of the first layer's patch one
+    /// gather per vector of the four bytes around each position's pixel, split into three vectors of f32, then the
+    /// first layer (`dense`), its output kept on the stack; then the second layer on that, stored into the channels'
+    /// rows. Returns where it stopped.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_fma(&self, frames: &[u8], (weight1, bias1): (&[f32], &[f32]), out: &mut [f32]) -> usize {
+        use std::arch::x86_64::*;
+        let cols = self.order.sources.len() / 4;
+        let q = cols / 4;
+        let full = q / BLOCK * BLOCK;
+        let k2 = 4 * self.c1;
+        let (zero, byte) = (_mm256_setzero_ps(), _mm256_set1_epi32(0xff));
+        // the first layer's output at a block's positions, [C1 · 4] (channel, then place) as the second layer reads it
+        let mut y = [[zero; V]; 4 * MAX_C1];
+        let first = if self.forward_first { 0 } else { BLOCK };
+        for j0 in (first..full).step_by(BLOCK) {
+            // The word gathered per pixel: from the byte before it (R, G, B in its upper three bytes) or, in the first
+            // block, which holds pixel 0, from its own first byte (R, G, B in the lower three).
+            let back = (j0 > 0) as i32;
+            let (shift_r, shift_g, shift_b) = (_mm_cvtsi32_si128(8 * back), _mm_cvtsi32_si128(8 + 8 * back), _mm_cvtsi32_si128(16 + 8 * back));
+            let from = _mm256_set1_epi32(back);
+            for d2 in 0..4 {
+                let mut x = [[zero; V]; 12];
+                for d1 in 0..4 {
+                    for v in 0..V {
+                        let at = &self.order.sources[d1 * cols + d2 * q + j0 + v * LANES..][..LANES];
+                        // SAFETY: `at` holds LANES u32 and every source s is a pixel's first byte; past the first block
+                        // s ≥ 1 (only column 0 reads byte 0) and s + 3 ≤ frames.len() (asserted in run), so bytes s − 1
+                        // .. s + 3 are in `frames`; in the first block, s + 4 ≤ frames.len() (forward_first).
+                        let word = unsafe {
+                            let idx = _mm256_sub_epi32(_mm256_loadu_si256(at.as_ptr() as *const __m256i), from);
+                            _mm256_i32gather_epi32::<1>(frames.as_ptr() as *const i32, idx)
+                        };
+                        x[d1][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_r), byte));
+                        x[4 + d1][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_g), byte));
+                        x[8 + d1][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_b), byte));
+                    }
+                }
+                // y[c · 4 + d2] for channel c: BLOCK f32 each, 4 · BLOCK apart
+                let at = y[d2..].as_mut_ptr() as *mut f32;
+                let mut c = 0;
+                while c < self.c1 {
+                    // SAFETY: the CPU has the features (the caller's); channel c's vectors are y[c · 4 + d2], c < c1
+                    c += unsafe { dense(&x, weight1, bias1, c, at, 4 * BLOCK) };
+                }
+            }
+            let mut c = 0;
+            while c < self.c2 {
+                // SAFETY: the CPU has the features (the caller's); j0 + BLOCK ≤ q, so each row's BLOCK values are in `out`
+                c += unsafe { dense(&y[..k2], &self.weight2, &self.bias2, c, out[j0..].as_mut_ptr(), q) };
+            }
+        }
+        full.max(first)
+    }
+}
+
+/// Output channels `c0 ..` of a dense layer with its ReLU at BLOCK positions, GROUP of them (fewer at the end) at
+/// once: each input vector loaded once and multiplied by GROUP broadcast weights, so that 2 · GROUP accumulators hide
+/// the multiply-adds' latency. `x`: the inputs [k][V]; `weight`: [C_out, k]; channel c's BLOCK outputs are stored at
+/// `dst + c · stride` (the caller vouches for the memory). Returns how many channels it computed. The sums run as
+/// `portable` runs them: bias, then k in order.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn dense(x: &[[std::arch::x86_64::__m256; V]], weight: &[f32], bias: &[f32], c0: usize, dst: *mut f32, stride: usize) -> usize {
+    if c0 + GROUP <= bias.len() {
+        unsafe { dense_group::<GROUP>(x, weight, bias, c0, dst, stride) };
+        GROUP
+    } else {
+        unsafe { dense_group::<1>(x, weight, bias, c0, dst, stride) };
+        1
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn dense_group<const G: usize>(x: &[[std::arch::x86_64::__m256; V]], weight: &[f32], bias: &[f32], c0: usize, dst: *mut f32, stride: usize) {
+    use std::arch::x86_64::*;
+    let k = x.len();
+    let w = &weight[c0 * k..(c0 + G) * k];
+    let mut acc: [[__m256; V]; G] = std::array::from_fn(|g| [_mm256_set1_ps(bias[c0 + g]); V]);
+    for (i, xi) in x.iter().enumerate() {
+        for g in 0..G {
+            // SAFETY: g · k + i < G · k = w.len()
+            let wi = unsafe { _mm256_broadcast_ss(w.get_unchecked(g * k + i)) };
+            for v in 0..V {
+                acc[g][v] = _mm256_fmadd_ps(wi, xi[v], acc[g][v]);
+            }
+        }
+    }
+    for (g, a) in acc.iter().enumerate() {
+        for (v, a) in a.iter().enumerate() {
+            // SAFETY: the caller's
+            unsafe { _mm256_storeu_ps(dst.add((c0 + g) * stride + v * LANES), _mm256_max_ps(*a, _mm256_setzero_ps())) };
+        }
     }
 }
 
@@ -258,33 +345,38 @@ fn layers(proto: &pb::ModelProto, file: &Path) -> Result<Option<Vec<Layer>>> {
     Ok(mean.then_some(out))
 }
 
-/// The plan and its stem when `proto` (read from `file`) is such a backbone for `views` × 3 × `h` × `w` images (the
-/// plan's input is then the stem's output, [C_out of the first layer, views · h · w / 4], in the shape the plan's
-/// source declares), else `None`.
+/// The plan and its stem when `proto` (read from `file`) is such a backbone of two layers or more for `views` × 3 × `h`
+/// × `w` images (the plan's input is then the stem's output, [C_out of the second layer, views · h · w / 16], in the
+/// shape the plan's source declares), else `None`.
 pub fn plan(proto: &pb::ModelProto, file: &Path, views: usize, h: usize, w: usize) -> Result<Option<(TypedModel, Stem)>> {
     let Some(layers) = layers(proto, file)? else { return Ok(None) };
     let levels = layers.len() as u32;
-    if levels == 0 || levels > 15 || h % (1 << levels) != 0 || w % (1 << levels) != 0 || layers[0].weight.shape()[0] > MAX_COUT {
+    if levels < 2 || levels > 15 || h % (1 << levels) != 0 || w % (1 << levels) != 0 || layers[0].weight.shape()[0] > MAX_C1 {
         return Ok(None);
     }
-    let (first, rest) = layers.split_first().expect("one layer at least");
-    let cout = first.weight.shape()[0];
-    let cols = views * h * w / 4;
-    let typed = products(rest, cout, cols, views).with_context(|| format!("{}: planning the backbone as products", file.display()))?;
+    let (c1, c2) = (layers[0].weight.shape()[0], layers[1].weight.shape()[0]);
+    let q = views * h * w / 16;
+    let typed = products(&layers[2..], c2, q, views).with_context(|| format!("{}: planning the backbone as products", file.display()))?;
     let order = Order::new(views, h, w, levels);
-    // run_fma reads the byte before each pixel: only the first frame's first pixel has none, and it must be column 0
-    // (computed one at a time)
+    // run_fma reads the byte before each pixel past the first block: only the first frame's first pixel has none, and
+    // it must be column 0
     ensure!(order.sources.iter().position(|&s| s == 0) == Some(0), "the order does not start at the first pixel");
+    let plain = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.try_as_plain_ram()?.as_slice::<f32>()?.to_vec()) };
     let stem = Stem {
         order,
-        cout,
-        weight: first.weight.try_as_plain_ram()?.as_slice::<f32>()?.to_vec(),
-        bias: first.bias.try_as_plain_ram()?.as_slice::<f32>()?.to_vec(),
-    };
+        c1,
+        c2,
+        weight1: plain(&layers[0].weight)?,
+        bias1: plain(&layers[0].bias)?,
+        weight2: plain(&layers[1].weight)?,
+        bias2: plain(&layers[1].bias)?,
+        forward_first: false,
+    }
+    .with_forward_first();
     Ok(Some((typed, stem)))
 }
 
-/// The layers after the first, from its output [`channels`, `cols`], and the mean over each view. The source is
+/// The layers after the stem's, from its output [`channels`, `cols`], and the mean over each view. The source is
 /// declared as the second layer's input, [`channels` · 4, `cols` / 4] (the same bytes): a reshape of a source made
 /// tract copy it (the caller holds the input tensor).
 fn products(layers: &[Layer], channels: usize, cols: usize, views: usize) -> Result<TypedModel> {
@@ -334,59 +426,98 @@ fn products(layers: &[Layer], channels: usize, cols: usize, views: usize) -> Res
 mod tests {
     use super::{Order, Stem};
 
-    /// The stem against the first layer computed from pixel coordinates: view v's output at patch (py, px) sits at
-    /// the column the order gives the patch's corner pixel (its place digit 0), for every channel.
+    /// The stem against the first two layers computed from pixel coordinates in f64: view v's output at second-layer
+    /// patch (py, px) sits at the column the order gives the patch's corner pixel (its place digits 0), for every
+    /// channel; and every position as the one-at-a-time path computes it, to the bit (a view's features do not depend
+    /// on its slot in the frame set).
     #[test]
-    fn the_stem_is_the_first_convolution_at_each_patch_s_column() {
-        let (views, h, w, levels) = (4, 16, 16, 2);
+    fn the_stem_is_the_first_two_convolutions_at_each_patch_s_column() {
+        // 16 x 32 views: 128 second-layer positions, so the vector path runs between the one-at-a-time ends; c2 is
+        // one group and a remainder
+        let (views, h, w, levels) = (4, 16, 32, 3);
+        let (c1, c2) = (5, 11);
         let mut state = 7u64;
         let mut next = || {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             (state >> 33) as u32
         };
         let frames: Vec<u8> = (0..views * h * w * 3).map(|_| (next() % 256) as u8).collect();
-        let cout = 5;
-        let weight: Vec<f32> = (0..cout * 12).map(|_| (next() % 2001) as f32 / 1000.0 - 1.0).collect();
-        let bias: Vec<f32> = (0..cout).map(|_| (next() % 201) as f32 / 100.0 - 1.0).collect();
-        let stem = Stem { order: Order::new(views, h, w, levels), cout, weight: weight.clone(), bias: bias.clone() };
+        let mut uniform = |n: usize, scale: f32| -> Vec<f32> { (0..n).map(|_| ((next() % 2001) as f32 / 1000.0 - 1.0) * scale).collect() };
+        let (weight1, bias1) = (uniform(c1 * 12, 1.0), uniform(c1, 1.0));
+        let (weight2, bias2) = (uniform(c2 * c1 * 4, 0.5), uniform(c2, 0.5));
+        let stem = Stem {
+            order: Order::new(views, h, w, levels),
+            c1,
+            c2,
+            weight1: weight1.clone(),
+            bias1: bias1.clone(),
+            weight2: weight2.clone(),
+            bias2: bias2.clone(),
+            forward_first: false,
+        }
+        .with_forward_first();
+        assert!(stem.forward_first, "the first block does not hold the last pixel here");
         let norm = [(1.0 / 57.0, -0.4), (1.0 / 60.0, -0.5), (1.0 / 58.0, -0.45)];
-        let cols = views * h * w / 4;
-        let mut out = vec![f32::NAN; cout * cols];
+        let q = views * h * w / 16;
+        let mut out = vec![f32::NAN; c2 * q];
         stem.run(&frames, &norm, &mut out);
         let column = |v: usize, y: usize, x: usize| {
             let at = (3 * (v * h * w + y * w + x)) as u32;
             stem.order.sources.iter().position(|&s| s == at).unwrap()
         };
+        let places = [(0, 0), (0, 1), (1, 0), (1, 1)];
+        let mut positive = 0;
         for v in 0..views {
-            for py in 0..h / 2 {
-                for px in 0..w / 2 {
-                    let j = column(v, 2 * py, 2 * px);
-                    assert!(j < cols, "the corner of patch ({py}, {px}) is not at place 0");
-                    for c in 0..cout {
-                        let mut want = bias[c] as f64;
-                        for ch in 0..3 {
-                            for (d, (dy, dx)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
-                                let byte = frames[3 * (v * h * w + (2 * py + dy) * w + 2 * px + dx) + ch] as f64;
-                                let x = byte * norm[ch].0 as f64 + norm[ch].1 as f64;
-                                want += weight[c * 12 + ch * 4 + d] as f64 * x;
+            for py in 0..h / 4 {
+                for px in 0..w / 4 {
+                    let j = column(v, 4 * py, 4 * px);
+                    assert!(j < q, "the corner of patch ({py}, {px}) is not at places 0, 0");
+                    let mut y1 = vec![0f64; c1 * 4];
+                    for (d2, (dy2, dx2)) in places.into_iter().enumerate() {
+                        for c in 0..c1 {
+                            let mut a = bias1[c] as f64;
+                            for ch in 0..3 {
+                                for (d1, (dy, dx)) in places.into_iter().enumerate() {
+                                    let (yy, xx) = (4 * py + 2 * dy2 + dy, 4 * px + 2 * dx2 + dx);
+                                    let byte = frames[3 * (v * h * w + yy * w + xx) + ch] as f64;
+                                    a += weight1[c * 12 + ch * 4 + d1] as f64 * (byte * norm[ch].0 as f64 + norm[ch].1 as f64);
+                                }
                             }
+                            y1[c * 4 + d2] = a.max(0.0);
                         }
-                        let got = out[c * cols + j] as f64;
-                        assert!((got - want.max(0.0)).abs() < 1e-4, "view {v} patch ({py}, {px}) channel {c}: {got} against {want}");
+                    }
+                    for c in 0..c2 {
+                        let want = (0..c1 * 4).fold(bias2[c] as f64, |a, k| a + weight2[c * c1 * 4 + k] as f64 * y1[k]).max(0.0);
+                        let got = out[c * q + j] as f64;
+                        positive += (want > 0.1) as usize;
+                        assert!((got - want).abs() < 1e-4, "view {v} patch ({py}, {px}) channel {c}: {got} against {want}");
                     }
                 }
             }
         }
-        // without vector instructions, every column as with them up to rounding
-        let (mut wf, mut bf) = (vec![0f32; cout * 12], bias.clone());
-        for c in 0..cout {
+        assert!(positive > c2 * q / 4, "too few outputs above the ReLU ({positive}) to test anything");
+        let (mut wf, mut bf) = (vec![0f32; c1 * 12], bias1.clone());
+        for c in 0..c1 {
             for k in 0..12 {
-                wf[c * 12 + k] = weight[c * 12 + k] * norm[k / 4].0;
-                bf[c] += weight[c * 12 + k] * norm[k / 4].1;
+                wf[c * 12 + k] = weight1[c * 12 + k] * norm[k / 4].0;
+                bf[c] += weight1[c * 12 + k] * norm[k / 4].1;
             }
         }
-        let mut plain = vec![f32::NAN; cout * cols];
-        stem.portable::<false>(&frames, &wf, &bf, &mut plain, 0..cols);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            let mut one = vec![f32::NAN; c2 * q];
+            // SAFETY: the CPU has the features (checked above)
+            unsafe { stem.portable_fma(&frames, (&wf, &bf), &mut one, 0..q) };
+            assert!(one.iter().zip(&out).all(|(a, b)| a.to_bits() == b.to_bits()), "the vector path rounds otherwise than one at a time");
+            // the first block one at a time, as when it holds the frame set's last pixel
+            let backward = Stem { forward_first: false, ..stem.clone() };
+            let mut other = vec![f32::NAN; c2 * q];
+            backward.run(&frames, &norm, &mut other);
+            assert!(other.iter().zip(&out).all(|(a, b)| a.to_bits() == b.to_bits()), "the first block gathered forward differs");
+        }
+        // without vector instructions, every column as with them up to rounding
+        let mut plain = vec![f32::NAN; c2 * q];
+        stem.portable::<false>(&frames, (&wf, &bf), &mut plain, 0..q);
         assert!(plain.iter().zip(&out).all(|(a, b)| (a - b).abs() < 1e-4));
     }
 
