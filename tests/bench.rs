@@ -310,10 +310,10 @@ fn the_backbone_s_products_apply_its_relus_as_they_store() {
     assert!(!ops.iter().any(|o| o.contains("Max")), "a ReLU runs apart from its product: {ops:?}");
     let products: Vec<String> = nodes.iter().filter(|n| n["op"] == "OptMatMul")
         .map(|n| n["info"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect::<Vec<_>>().join(" ")).collect();
-    // the four convolutions after the first (which preprocessing runs: morton.rs's Stem), each with its ReLU, and the
-    // mean over each view's blocks as a fifth product
-    assert_eq!(products.len(), 5, "{products:#?}");
-    assert_eq!(products.iter().filter(|p| p.contains("scalarMax >>> store")).count(), 4, "{products:#?}");
+    // the two convolutions after the first three (which preprocessing runs: morton.rs's Stem takes the layers whose
+    // input has at most 32 channels), each with its ReLU, and the mean over each view's blocks as a third product
+    assert_eq!(products.len(), 3, "{products:#?}");
+    assert_eq!(products.iter().filter(|p| p.contains("scalarMax >>> store")).count(), 2, "{products:#?}");
 }
 
 #[test]

@@ -13,14 +13,15 @@
 //! and its Im2col, which gathers the patches of an NCHW image, was 37 % of the call (`runtime profile --graph
 //! backbone`).
 //!
-//! The first two layers are computed while the pixels are read (`Stem`). As a product the first (k = 12: 2×2 pixels
-//! × RGB) was tract's slowest per multiply (38 GFLOP/s against 72-80 for the others), and its input, twelve floats a
-//! position written by preprocessing and packed again by tract, was the largest tensor of the call. Then the second
-//! (k = 64) was: 29 GMAC/s against 37-42 for the rest, and its input, the first layer's output, was packed again
-//! (a third of the call between them; runtime/PERFORMANCE.md, "Twenty-third session").
+//! The first layers are computed while the pixels are read (`Stem`), those whose input has at most 32 channels (the
+//! shipped backbone's first three). As a product the first (k = 12: 2×2 pixels × RGB) was tract's slowest per
+//! multiply (38 GFLOP/s against 72-80 for the others), and its input, twelve floats a position written by
+//! preprocessing and packed again by tract, was the largest tensor of the call. Then the second (k = 64) was: 29
+//! GMAC/s against 37-42 for the rest, its input packed again; the stem runs such short sums at about 60
+//! (runtime/PERFORMANCE.md, "Twenty-third session").
 //!
-//! The ONNX file and the contract are unchanged. Preprocessing reads the order and runs the first two layers
-//! (`Stem`); the peers run the file.
+//! The ONNX file and the contract are unchanged. Preprocessing reads the order and runs the stem's layers; the peers
+//! run the file.
 
 use std::path::Path;
 
@@ -72,23 +73,27 @@ impl Order {
     }
 }
 
-/// The pixels read in `Order` and the first two layers computed as they are read: the second layer's output [C2,
-/// columns / 16] (row-major) is the input of the products that follow, as that layer's product's output was. The first
-/// layer's output for a block of positions lives in registers and a few KiB of stack, never in the plan's memory.
+/// The pixels read in `Order` and the backbone's first layers computed as they are read, block by block: the last
+/// stem layer's output [C, positions] (row-major) is the input of the products that follow, as that layer's
+/// product's output was. The earlier layers' outputs for a block live in registers and a few KiB of stack, never in
+/// the plan's memory. A layer's output position p reads its input layer's positions d · P + p, d the place in the
+/// patch and P the layer's own count of positions (the order's digits); the first layer reads pixels.
 #[derive(Clone)]
 pub struct Stem {
     pub order: Order,
-    c1: usize,
-    c2: usize,
-    /// [C1, 12]: input channel, then the patch place 2 · dy + dx, as the ONNX weight is stored
-    weight1: Vec<f32>,
-    bias1: Vec<f32>,
-    /// [C2, C1 · 4]: the first layer's channel, then the place of its position in the second layer's patch
-    weight2: Vec<f32>,
-    bias2: Vec<f32>,
+    /// layers[0] reads the pixels, each next one its predecessor's output
+    layers: Vec<Dense>,
     /// Whether the first block's pixels (pixel 0, which has no byte before it, among them) can be gathered from their
     /// own first byte: none is the frame set's last pixel. Otherwise that block is computed one position at a time.
     forward_first: bool,
+}
+
+/// A stem layer: weights [C_out, C_in · 4] (input channel, then the place 2 · dy + dx in the patch, as the ONNX weight
+/// is stored; for the first layer the input channels are R, G, B) and biases [C_out].
+#[derive(Clone)]
+struct Dense {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
 }
 
 /// f32 in one vector register (AVX2), and the positions computed together: V registers' worth (each broadcast
@@ -96,9 +101,11 @@ pub struct Stem {
 const LANES: usize = 8;
 const V: usize = 2;
 const BLOCK: usize = V * LANES;
-/// The most channels the first layer may have (its folded weights and a block's output live on the stack); a wider
-/// first layer is planned as the file says.
-const MAX_C1: usize = 32;
+/// The stem takes the layers after the first while their input has at most MAX_CIN channels (a block's input is
+/// 4 · C_in · V registers of stack) and their output at most MAX_COUT (the one-at-a-time path's arrays); tract
+/// plans the rest, whose longer sums its kernels run well.
+const MAX_CIN: usize = 32;
+const MAX_COUT: usize = 64;
 /// The output channels accumulated together (V registers each).
 const GROUP: usize = 4;
 
@@ -106,47 +113,56 @@ const GROUP: usize = 4;
 pub type Affine = [(f32, f32); 3];
 
 impl Stem {
-    fn with_forward_first(mut self) -> Stem {
-        let (cols, q) = (self.order.sources.len() / 4, self.order.sources.len() / 16);
-        let bytes = 3 * self.order.sources.len();
-        self.forward_first = (0..16).all(|p| (0..BLOCK.min(q)).all(|j| self.order.sources[(p / 4) * cols + (p % 4) * q + j] as usize + 4 <= bytes));
-        self
+    fn new(order: Order, layers: Vec<Dense>) -> Stem {
+        let mut stem = Stem { order, layers, forward_first: false };
+        let (cols, bytes) = (stem.positions(0), 3 * stem.order.sources.len());
+        stem.forward_first = (0..4).all(|d| (0..BLOCK.min(cols)).all(|p| stem.order.sources[d * cols + p] as usize + 4 <= bytes));
+        stem
+    }
+
+    /// Output positions of layer `l`
+    fn positions(&self, l: usize) -> usize {
+        self.order.sources.len() >> (2 * (l + 1))
     }
 
     /// `frames`: the frame set [view, H, W, RGB] the order was made for; `norm`: each channel's normalisation;
-    /// `out`: [C2, columns / 16]. The normalisation is folded into the first layer's weights (W · (a · byte + b) =
-    /// (W · a) · byte + W · b), so a pixel's bytes enter the products as they are.
+    /// `out`: [C, positions] of the last stem layer. The normalisation is folded into the first layer's weights (W ·
+    /// (a · byte + b) = (W · a) · byte + W · b), so a pixel's bytes enter the products as they are.
     pub fn run(&self, frames: &[u8], norm: &Affine, out: &mut [f32]) {
-        let q = self.order.sources.len() / 16;
+        let top = self.layers.len() - 1;
+        let q = self.positions(top);
         assert_eq!(frames.len(), self.order.sources.len() * 3, "the stem reads {} pixels", self.order.sources.len());
-        assert_eq!(out.len(), self.c2 * q, "the stem writes [{}, {q}]", self.c2);
-        let mut weight = [0f32; 12 * MAX_C1];
-        let mut bias = [0f32; MAX_C1];
-        for c in 0..self.c1 {
-            bias[c] = self.bias1[c];
+        assert_eq!(out.len(), self.layers[top].bias.len() * q, "the stem writes [{}, {q}]", self.layers[top].bias.len());
+        let c1 = self.layers[0].bias.len();
+        let mut weight = [0f32; 12 * MAX_COUT];
+        let mut bias = [0f32; MAX_COUT];
+        for c in 0..c1 {
+            bias[c] = self.layers[0].bias[c];
             for k in 0..12 {
                 let (a, b) = norm[k / 4];
-                weight[c * 12 + k] = self.weight1[c * 12 + k] * a;
-                bias[c] += self.weight1[c * 12 + k] * b;
+                weight[c * 12 + k] = self.layers[0].weight[c * 12 + k] * a;
+                bias[c] += self.layers[0].weight[c * 12 + k] * b;
             }
         }
-        let first = (&weight[..12 * self.c1], &bias[..self.c1]);
+        let first = (&weight[..12 * c1], &bias[..c1]);
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has the features the functions are compiled for (checked just above).
             unsafe {
-                if !self.forward_first {
-                    self.portable_fma(frames, first, out, 0..BLOCK.min(q));
+                let from = if self.forward_first { 0 } else { BLOCK.min(q) };
+                self.portable_fma(frames, first, out, 0..from);
+                let full = q / BLOCK * BLOCK;
+                for p0 in (from..full).step_by(BLOCK) {
+                    self.block(top, p0, frames, first, out[p0..].as_mut_ptr(), q);
                 }
-                let done = self.run_fma(frames, first, out);
-                self.portable_fma(frames, first, out, done..q);
+                self.portable_fma(frames, first, out, full.max(from)..q);
             }
             return;
         }
         self.portable::<false>(frames, first, out, 0..q)
     }
 
-    /// `portable` with fused multiply-adds, as run_fma rounds: a view's features do not depend on which slot of the
+    /// `portable` with fused multiply-adds, as `block` rounds: a view's features do not depend on which slot of the
     /// frame set it came in.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
@@ -154,108 +170,124 @@ impl Stem {
         self.portable::<true>(frames, first, out, range)
     }
 
-    /// The second layer's positions in `range` one at a time (a CPU without AVX2 and FMA; with them, the first and
-    /// last few), in run_fma's order of operations.
+    /// The last layer's positions in `range` one at a time (a CPU without AVX2 and FMA; with them, the ends that are
+    /// not a whole block), in `block`'s order of operations.
     #[inline(always)]
-    fn portable<const FUSED: bool>(&self, frames: &[u8], (weight1, bias1): (&[f32], &[f32]), out: &mut [f32], range: std::ops::Range<usize>) {
-        let cols = self.order.sources.len() / 4;
-        let q = cols / 4;
-        let dot = |w: &[f32], x: &[f32], b: f32| -> f32 {
-            w.iter().zip(x).fold(b, |a, (w, x)| if FUSED { w.mul_add(*x, a) } else { w * x + a }).max(0.0)
-        };
-        let mut y = [0f32; 4 * MAX_C1];
-        for j in range {
-            for d2 in 0..4 {
-                let mut x = [0f32; 12];
-                for d1 in 0..4 {
-                    let at = self.order.sources[d1 * cols + d2 * q + j] as usize;
-                    for ch in 0..3 {
-                        x[ch * 4 + d1] = frames[at + ch] as f32;
-                    }
-                }
-                for c in 0..self.c1 {
-                    y[c * 4 + d2] = dot(&weight1[c * 12..c * 12 + 12], &x, bias1[c]);
-                }
-            }
-            let k = 4 * self.c1;
-            for c in 0..self.c2 {
-                out[c * q + j] = dot(&self.weight2[c * k..(c + 1) * k], &y[..k], self.bias2[c]);
+    fn portable<const FUSED: bool>(&self, frames: &[u8], first: (&[f32], &[f32]), out: &mut [f32], range: std::ops::Range<usize>) {
+        let top = self.layers.len() - 1;
+        let q = self.positions(top);
+        let mut y = [0f32; MAX_COUT];
+        for p in range {
+            self.at::<FUSED>(top, p, frames, first, &mut y);
+            for (c, y) in y[..self.layers[top].bias.len()].iter().enumerate() {
+                out[c * q + p] = *y;
             }
         }
     }
 
-    /// Positions BLOCK at a time. Per place of the second layer's patch: per place of the first layer's patch one
-    /// gather per vector of the four bytes around each position's pixel, split into three vectors of f32, then the
-    /// first layer (`dense`), its output kept on the stack; then the second layer on that, stored into the channels'
-    /// rows. Returns where it stopped.
+    /// Layer `l`'s outputs at position `p` into `y`.
+    #[inline(always)]
+    fn at<const FUSED: bool>(&self, l: usize, p: usize, frames: &[u8], (weight1, bias1): (&[f32], &[f32]), y: &mut [f32; MAX_COUT]) {
+        let mut x = [0f32; 4 * MAX_CIN];
+        let (weight, bias) = if l == 0 {
+            let cols = self.positions(0);
+            for d in 0..4 {
+                let at = self.order.sources[d * cols + p] as usize;
+                for ch in 0..3 {
+                    x[ch * 4 + d] = frames[at + ch] as f32;
+                }
+            }
+            (weight1, bias1)
+        } else {
+            let (cin, pl) = (self.layers[l - 1].bias.len(), self.positions(l));
+            let mut below = [0f32; MAX_COUT];
+            for d in 0..4 {
+                self.at::<FUSED>(l - 1, d * pl + p, frames, (weight1, bias1), &mut below);
+                for c in 0..cin {
+                    x[c * 4 + d] = below[c];
+                }
+            }
+            (&self.layers[l].weight[..], &self.layers[l].bias[..])
+        };
+        let k = weight.len() / bias.len();
+        for (c, y) in y[..bias.len()].iter_mut().enumerate() {
+            let w = &weight[c * k..(c + 1) * k];
+            *y = w.iter().zip(&x[..k]).fold(bias[c], |a, (w, x)| if FUSED { w.mul_add(*x, a) } else { w * x + a }).max(0.0);
+        }
+    }
+
+    /// Layer `l`'s outputs at BLOCK positions from `p0`, channel c's stored at `dst + c · stride`. The first layer
+    /// gathers per patch place one vector of the four bytes around each position's pixel and splits them into three
+    /// vectors of f32; a later one computes its input layer's four blocks (one per patch place) onto the stack. Then
+    /// `dense`.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn run_fma(&self, frames: &[u8], (weight1, bias1): (&[f32], &[f32]), out: &mut [f32]) -> usize {
+    unsafe fn block(&self, l: usize, p0: usize, frames: &[u8], first: (&[f32], &[f32]), dst: *mut f32, stride: usize) {
         use std::arch::x86_64::*;
-        let cols = self.order.sources.len() / 4;
-        let q = cols / 4;
-        let full = q / BLOCK * BLOCK;
-        let k2 = 4 * self.c1;
-        let (zero, byte) = (_mm256_setzero_ps(), _mm256_set1_epi32(0xff));
-        // the first layer's output at a block's positions, [C1 · 4] (channel, then place) as the second layer reads it
-        let mut y = [[zero; V]; 4 * MAX_C1];
-        let first = if self.forward_first { 0 } else { BLOCK };
-        for j0 in (first..full).step_by(BLOCK) {
-            // The word gathered per pixel: from the byte before it (R, G, B in its upper three bytes) or, in the first
-            // block, which holds pixel 0, from its own first byte (R, G, B in the lower three).
-            let back = (j0 > 0) as i32;
+        use std::mem::MaybeUninit;
+        let zero = _mm256_setzero_ps();
+        if l == 0 {
+            let cols = self.positions(0);
+            // The word gathered per pixel: from the byte before it (R, G, B in its upper three bytes) or, in the block
+            // that holds pixel 0, from its own first byte (R, G, B in the lower three).
+            let back = (p0 > 0) as i32;
             let (shift_r, shift_g, shift_b) = (_mm_cvtsi32_si128(8 * back), _mm_cvtsi32_si128(8 + 8 * back), _mm_cvtsi32_si128(16 + 8 * back));
-            let from = _mm256_set1_epi32(back);
-            for d2 in 0..4 {
-                let mut x = [[zero; V]; 12];
-                for d1 in 0..4 {
-                    for v in 0..V {
-                        let at = &self.order.sources[d1 * cols + d2 * q + j0 + v * LANES..][..LANES];
-                        // SAFETY: `at` holds LANES u32 and every source s is a pixel's first byte; past the first block
-                        // s ≥ 1 (only column 0 reads byte 0) and s + 3 ≤ frames.len() (asserted in run), so bytes s − 1
-                        // .. s + 3 are in `frames`; in the first block, s + 4 ≤ frames.len() (forward_first).
-                        let word = unsafe {
-                            let idx = _mm256_sub_epi32(_mm256_loadu_si256(at.as_ptr() as *const __m256i), from);
-                            _mm256_i32gather_epi32::<1>(frames.as_ptr() as *const i32, idx)
-                        };
-                        x[d1][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_r), byte));
-                        x[4 + d1][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_g), byte));
-                        x[8 + d1][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_b), byte));
-                    }
-                }
-                // y[c · 4 + d2] for channel c: BLOCK f32 each, 4 · BLOCK apart
-                let at = y[d2..].as_mut_ptr() as *mut f32;
-                let mut c = 0;
-                while c < self.c1 {
-                    // SAFETY: the CPU has the features (the caller's); channel c's vectors are y[c · 4 + d2], c < c1
-                    c += unsafe { dense(&x, weight1, bias1, c, at, 4 * BLOCK) };
+            let (from, byte) = (_mm256_set1_epi32(back), _mm256_set1_epi32(0xff));
+            let mut x = [[zero; V]; 12];
+            for d in 0..4 {
+                for v in 0..V {
+                    let at = &self.order.sources[d * cols + p0 + v * LANES..][..LANES];
+                    // SAFETY: `at` holds LANES u32 and every source s is a pixel's first byte; past position 0, s ≥ 1
+                    // (only column 0 reads byte 0) and s + 3 ≤ frames.len() (asserted in run), so bytes s − 1 .. s + 3
+                    // are in `frames`; at 0, s + 4 ≤ frames.len() (forward_first, else run does not get here).
+                    let word = unsafe {
+                        let idx = _mm256_sub_epi32(_mm256_loadu_si256(at.as_ptr() as *const __m256i), from);
+                        _mm256_i32gather_epi32::<1>(frames.as_ptr() as *const i32, idx)
+                    };
+                    x[d][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_r), byte));
+                    x[4 + d][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_g), byte));
+                    x[8 + d][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_b), byte));
                 }
             }
-            let mut c = 0;
-            while c < self.c2 {
-                // SAFETY: the CPU has the features (the caller's); j0 + BLOCK ≤ q, so each row's BLOCK values are in `out`
-                c += unsafe { dense(&y[..k2], &self.weight2, &self.bias2, c, out[j0..].as_mut_ptr(), q) };
-            }
+            // SAFETY: the caller's
+            unsafe { dense(&x, first.0, first.1, dst, stride) };
+            return;
         }
-        full.max(first)
+        let (cin, pl) = (self.layers[l - 1].bias.len(), self.positions(l));
+        // x[c · 4 + d]: input channel c at place d, BLOCK f32 each; every one of the 4 · cin is written before it is read
+        let mut x = [MaybeUninit::<[__m256; V]>::uninit(); 4 * MAX_CIN];
+        for d in 0..4 {
+            // SAFETY: channel c's vectors land in x[c · 4 + d], c < cin ≤ MAX_CIN
+            unsafe { self.block(l - 1, d * pl + p0, frames, first, (x.as_mut_ptr().add(d)) as *mut f32, 4 * BLOCK) };
+        }
+        // SAFETY: the four blocks wrote x[..4 · cin]; then the caller's
+        unsafe {
+            let x = std::slice::from_raw_parts(x.as_ptr() as *const [__m256; V], 4 * cin);
+            dense(x, &self.layers[l].weight, &self.layers[l].bias, dst, stride)
+        };
     }
 }
 
-/// Output channels `c0 ..` of a dense layer with its ReLU at BLOCK positions, GROUP of them (fewer at the end) at
-/// once: each input vector loaded once and multiplied by GROUP broadcast weights, so that 2 · GROUP accumulators hide
-/// the multiply-adds' latency. `x`: the inputs [k][V]; `weight`: [C_out, k]; channel c's BLOCK outputs are stored at
-/// `dst + c · stride` (the caller vouches for the memory). Returns how many channels it computed. The sums run as
-/// `portable` runs them: bias, then k in order.
+/// A dense layer with its ReLU at BLOCK positions, GROUP output channels (fewer at the end) at once: each input vector
+/// loaded once and multiplied by GROUP broadcast weights, so that 2 · GROUP accumulators hide the multiply-adds'
+/// latency. `x`: the inputs [k][V]; `weight`: [C_out, k]; channel c's BLOCK outputs are stored at `dst + c · stride`
+/// (the caller vouches for the memory). The sums run as `Stem::at` runs them: bias, then k in order.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn dense(x: &[[std::arch::x86_64::__m256; V]], weight: &[f32], bias: &[f32], c0: usize, dst: *mut f32, stride: usize) -> usize {
-    if c0 + GROUP <= bias.len() {
-        unsafe { dense_group::<GROUP>(x, weight, bias, c0, dst, stride) };
-        GROUP
-    } else {
-        unsafe { dense_group::<1>(x, weight, bias, c0, dst, stride) };
-        1
+unsafe fn dense(x: &[[std::arch::x86_64::__m256; V]], weight: &[f32], bias: &[f32], dst: *mut f32, stride: usize) {
+    let mut c = 0;
+    while c < bias.len() {
+        // SAFETY: the caller's
+        c += unsafe {
+            if c + GROUP <= bias.len() {
+                dense_group::<GROUP>(x, weight, bias, c, dst, stride);
+                GROUP
+            } else {
+                dense_group::<1>(x, weight, bias, c, dst, stride);
+                1
+            }
+        };
     }
 }
 
@@ -345,34 +377,27 @@ fn layers(proto: &pb::ModelProto, file: &Path) -> Result<Option<Vec<Layer>>> {
     Ok(mean.then_some(out))
 }
 
-/// The plan and its stem when `proto` (read from `file`) is such a backbone of two layers or more for `views` × 3 × `h`
-/// × `w` images (the plan's input is then the stem's output, [C_out of the second layer, views · h · w / 16], in the
-/// shape the plan's source declares), else `None`.
+/// The plan and its stem when `proto` (read from `file`) is such a backbone for `views` × 3 × `h` × `w` images (the
+/// plan's input is then the stem's output, [C_out of its last layer, views · h · w / 4^layers], in the shape the
+/// plan's source declares), else `None`.
 pub fn plan(proto: &pb::ModelProto, file: &Path, views: usize, h: usize, w: usize) -> Result<Option<(TypedModel, Stem)>> {
     let Some(layers) = layers(proto, file)? else { return Ok(None) };
     let levels = layers.len() as u32;
-    if levels < 2 || levels > 15 || h % (1 << levels) != 0 || w % (1 << levels) != 0 || layers[0].weight.shape()[0] > MAX_C1 {
+    if levels == 0 || levels > 15 || h % (1 << levels) != 0 || w % (1 << levels) != 0 || layers[0].weight.shape()[0] > MAX_COUT {
         return Ok(None);
     }
-    let (c1, c2) = (layers[0].weight.shape()[0], layers[1].weight.shape()[0]);
-    let q = views * h * w / 16;
-    let typed = products(&layers[2..], c2, q, views).with_context(|| format!("{}: planning the backbone as products", file.display()))?;
+    let fits = |l: &Layer| l.weight.shape()[1] / 4 <= MAX_CIN && l.weight.shape()[0] <= MAX_COUT;
+    let n = 1 + layers[1..].iter().take_while(|l| fits(l)).count();
+    let cout = layers[n - 1].weight.shape()[0];
+    let q = views * h * w >> (2 * n);
+    let typed = products(&layers[n..], cout, q, views).with_context(|| format!("{}: planning the backbone as products", file.display()))?;
     let order = Order::new(views, h, w, levels);
-    // run_fma reads the byte before each pixel past the first block: only the first frame's first pixel has none, and
-    // it must be column 0
+    // `block` reads the byte before each pixel past position 0: only the first frame's first pixel has none, and it
+    // must be column 0
     ensure!(order.sources.iter().position(|&s| s == 0) == Some(0), "the order does not start at the first pixel");
     let plain = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.try_as_plain_ram()?.as_slice::<f32>()?.to_vec()) };
-    let stem = Stem {
-        order,
-        c1,
-        c2,
-        weight1: plain(&layers[0].weight)?,
-        bias1: plain(&layers[0].bias)?,
-        weight2: plain(&layers[1].weight)?,
-        bias2: plain(&layers[1].bias)?,
-        forward_first: false,
-    }
-    .with_forward_first();
+    let dense = layers[..n].iter().map(|l| Ok(Dense { weight: plain(&l.weight)?, bias: plain(&l.bias)? })).collect::<Result<Vec<_>>>()?;
+    let stem = Stem::new(order, dense);
     Ok(Some((typed, stem)))
 }
 
@@ -424,18 +449,18 @@ fn products(layers: &[Layer], channels: usize, cols: usize, views: usize) -> Res
 
 #[cfg(test)]
 mod tests {
-    use super::{Order, Stem};
+    use super::{Affine, Dense, Order, Stem};
 
-    /// The stem against the first two layers computed from pixel coordinates in f64: view v's output at second-layer
-    /// patch (py, px) sits at the column the order gives the patch's corner pixel (its place digits 0), for every
-    /// channel; and every position as the one-at-a-time path computes it, to the bit (a view's features do not depend
-    /// on its slot in the frame set).
+    /// The stem against its layers computed from pixel coordinates in f64: view v's output at a last-layer patch
+    /// (py, px) sits at the column the order gives the patch's corner pixel (its place digits 0), for every channel;
+    /// and every position as the one-at-a-time path computes it, to the bit (a view's features do not depend on its
+    /// slot in the frame set).
     #[test]
-    fn the_stem_is_the_first_two_convolutions_at_each_patch_s_column() {
-        // 16 x 32 views: 128 second-layer positions, so the vector path runs between the one-at-a-time ends; c2 is
-        // one group and a remainder
-        let (views, h, w, levels) = (4, 16, 32, 3);
-        let (c1, c2) = (5, 11);
+    fn the_stem_is_its_convolutions_at_each_patch_s_column() {
+        // 16 x 32 views, three layers: 32 positions, so the vector path runs two blocks; channel counts that leave a
+        // group's remainder
+        let (views, h, w, levels) = (4, 16, 32, 4);
+        let channels = [3, 5, 11, 6];
         let mut state = 7u64;
         let mut next = || {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
@@ -443,80 +468,83 @@ mod tests {
         };
         let frames: Vec<u8> = (0..views * h * w * 3).map(|_| (next() % 256) as u8).collect();
         let mut uniform = |n: usize, scale: f32| -> Vec<f32> { (0..n).map(|_| ((next() % 2001) as f32 / 1000.0 - 1.0) * scale).collect() };
-        let (weight1, bias1) = (uniform(c1 * 12, 1.0), uniform(c1, 1.0));
-        let (weight2, bias2) = (uniform(c2 * c1 * 4, 0.5), uniform(c2, 0.5));
-        let stem = Stem {
-            order: Order::new(views, h, w, levels),
-            c1,
-            c2,
-            weight1: weight1.clone(),
-            bias1: bias1.clone(),
-            weight2: weight2.clone(),
-            bias2: bias2.clone(),
-            forward_first: false,
-        }
-        .with_forward_first();
+        let layers: Vec<Dense> = channels.windows(2).map(|c| Dense { weight: uniform(c[1] * c[0] * 4, 0.6), bias: uniform(c[1], 0.5) }).collect();
+        let stem = Stem::new(Order::new(views, h, w, levels), layers.clone());
         assert!(stem.forward_first, "the first block does not hold the last pixel here");
         let norm = [(1.0 / 57.0, -0.4), (1.0 / 60.0, -0.5), (1.0 / 58.0, -0.45)];
-        let q = views * h * w / 16;
-        let mut out = vec![f32::NAN; c2 * q];
+        let n = layers.len();
+        let q = views * h * w >> (2 * n);
+        let mut out = vec![f32::NAN; channels[n] * q];
         stem.run(&frames, &norm, &mut out);
+        // layer l's outputs for the patch of side 2^(l + 1) at pixel (y, x) of view v, in f64
+        fn reference(l: usize, v: usize, y: usize, x: usize, layers: &[Dense], frames: &[u8], norm: &Affine, hw: (usize, usize)) -> Vec<f64> {
+            let half = 1 << l;
+            let mut input = Vec::new();
+            for (d, (dy, dx)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
+                let (yy, xx) = (y + dy * half, x + dx * half);
+                let below: Vec<f64> = if l == 0 {
+                    (0..3).map(|ch| frames[3 * (v * hw.0 * hw.1 + yy * hw.1 + xx) + ch] as f64 * norm[ch].0 as f64 + norm[ch].1 as f64).collect()
+                } else {
+                    reference(l - 1, v, yy, xx, layers, frames, norm, hw)
+                };
+                input.push((d, below));
+            }
+            let cin = input[0].1.len();
+            let layer = &layers[l];
+            (0..layer.bias.len())
+                .map(|c| {
+                    let mut a = layer.bias[c] as f64;
+                    for (d, below) in &input {
+                        for (ci, b) in below.iter().enumerate() {
+                            a += layer.weight[c * cin * 4 + ci * 4 + d] as f64 * b;
+                        }
+                    }
+                    a.max(0.0)
+                })
+                .collect()
+        }
         let column = |v: usize, y: usize, x: usize| {
             let at = (3 * (v * h * w + y * w + x)) as u32;
             stem.order.sources.iter().position(|&s| s == at).unwrap()
         };
-        let places = [(0, 0), (0, 1), (1, 0), (1, 1)];
+        let side = 1 << n;
         let mut positive = 0;
         for v in 0..views {
-            for py in 0..h / 4 {
-                for px in 0..w / 4 {
-                    let j = column(v, 4 * py, 4 * px);
-                    assert!(j < q, "the corner of patch ({py}, {px}) is not at places 0, 0");
-                    let mut y1 = vec![0f64; c1 * 4];
-                    for (d2, (dy2, dx2)) in places.into_iter().enumerate() {
-                        for c in 0..c1 {
-                            let mut a = bias1[c] as f64;
-                            for ch in 0..3 {
-                                for (d1, (dy, dx)) in places.into_iter().enumerate() {
-                                    let (yy, xx) = (4 * py + 2 * dy2 + dy, 4 * px + 2 * dx2 + dx);
-                                    let byte = frames[3 * (v * h * w + yy * w + xx) + ch] as f64;
-                                    a += weight1[c * 12 + ch * 4 + d1] as f64 * (byte * norm[ch].0 as f64 + norm[ch].1 as f64);
-                                }
-                            }
-                            y1[c * 4 + d2] = a.max(0.0);
-                        }
-                    }
-                    for c in 0..c2 {
-                        let want = (0..c1 * 4).fold(bias2[c] as f64, |a, k| a + weight2[c * c1 * 4 + k] as f64 * y1[k]).max(0.0);
+            for py in 0..h / side {
+                for px in 0..w / side {
+                    let j = column(v, side * py, side * px);
+                    assert!(j < q, "the corner of patch ({py}, {px}) is not at places 0");
+                    let want = reference(n - 1, v, side * py, side * px, &layers, &frames, &norm, (h, w));
+                    for (c, want) in want.iter().enumerate() {
                         let got = out[c * q + j] as f64;
-                        positive += (want > 0.1) as usize;
+                        positive += (*want > 0.1) as usize;
                         assert!((got - want).abs() < 1e-4, "view {v} patch ({py}, {px}) channel {c}: {got} against {want}");
                     }
                 }
             }
         }
-        assert!(positive > c2 * q / 4, "too few outputs above the ReLU ({positive}) to test anything");
-        let (mut wf, mut bf) = (vec![0f32; c1 * 12], bias1.clone());
-        for c in 0..c1 {
+        assert!(positive > channels[n] * q / 4, "too few outputs above the ReLU ({positive}) to test anything");
+        let (mut wf, mut bf) = (vec![0f32; channels[1] * 12], layers[0].bias.clone());
+        for c in 0..channels[1] {
             for k in 0..12 {
-                wf[c * 12 + k] = weight1[c * 12 + k] * norm[k / 4].0;
-                bf[c] += weight1[c * 12 + k] * norm[k / 4].1;
+                wf[c * 12 + k] = layers[0].weight[c * 12 + k] * norm[k / 4].0;
+                bf[c] += layers[0].weight[c * 12 + k] * norm[k / 4].1;
             }
         }
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            let mut one = vec![f32::NAN; c2 * q];
+            let mut one = vec![f32::NAN; out.len()];
             // SAFETY: the CPU has the features (checked above)
             unsafe { stem.portable_fma(&frames, (&wf, &bf), &mut one, 0..q) };
             assert!(one.iter().zip(&out).all(|(a, b)| a.to_bits() == b.to_bits()), "the vector path rounds otherwise than one at a time");
             // the first block one at a time, as when it holds the frame set's last pixel
             let backward = Stem { forward_first: false, ..stem.clone() };
-            let mut other = vec![f32::NAN; c2 * q];
+            let mut other = vec![f32::NAN; out.len()];
             backward.run(&frames, &norm, &mut other);
             assert!(other.iter().zip(&out).all(|(a, b)| a.to_bits() == b.to_bits()), "the first block gathered forward differs");
         }
         // without vector instructions, every column as with them up to rounding
-        let mut plain = vec![f32::NAN; c2 * q];
+        let mut plain = vec![f32::NAN; out.len()];
         stem.portable::<false>(&frames, (&wf, &bf), &mut plain, 0..q);
         assert!(plain.iter().zip(&out).all(|(a, b)| (a - b).abs() < 1e-4));
     }
