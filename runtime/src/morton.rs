@@ -83,8 +83,9 @@ pub struct Stem {
     pub order: Order,
     /// layers[0] reads the pixels, each next one its predecessor's output
     layers: Vec<Dense>,
-    /// Bytes from a pixel to the one below it (3 · W): a first-layer patch is 6 bytes at its corner and 6 a row on.
-    row: usize,
+    /// Whether the first block's pixels (pixel 0, which has no byte before it, among them) can be gathered from their
+    /// own first byte: none is the frame set's last pixel. Otherwise that block is computed one position at a time.
+    forward_first: bool,
 }
 
 /// A stem layer: weights [C_out, C_in · 4] (input channel, then the place 2 · dy + dx in the patch, as the ONNX weight
@@ -113,15 +114,10 @@ pub type Affine = [(f32, f32); 3];
 
 impl Stem {
     fn new(order: Order, layers: Vec<Dense>) -> Stem {
-        let cols = order.sources.len() / 4;
-        let row = (order.sources[2 * cols] - order.sources[0]) as usize;
-        // every patch's pixels lie as the first one's: (0, 0), (0, 1), (1, 0), (1, 1) from its corner
-        let place = [0, 3, row, row + 3];
-        assert!(
-            (0..4).all(|d| (0..cols).all(|c| order.sources[d * cols + c] as usize == order.sources[c] as usize + place[d])),
-            "the order's patches are not alike"
-        );
-        Stem { order, layers, row }
+        let mut stem = Stem { order, layers, forward_first: false };
+        let (cols, bytes) = (stem.positions(0), 3 * stem.order.sources.len());
+        stem.forward_first = (0..4).all(|d| (0..BLOCK.min(cols)).all(|p| stem.order.sources[d * cols + p] as usize + 4 <= bytes));
+        stem
     }
 
     /// Output positions of layer `l`
@@ -153,11 +149,13 @@ impl Stem {
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has the features the functions are compiled for (checked just above).
             unsafe {
+                let from = if self.forward_first { 0 } else { BLOCK.min(q) };
+                self.portable_fma(frames, first, out, 0..from);
                 let full = q / BLOCK * BLOCK;
-                for p0 in (0..full).step_by(BLOCK) {
+                for p0 in (from..full).step_by(BLOCK) {
                     self.block(top, p0, frames, first, out[p0..].as_mut_ptr(), q);
                 }
-                self.portable_fma(frames, first, out, full..q);
+                self.portable_fma(frames, first, out, full.max(from)..q);
             }
             return;
         }
@@ -219,16 +217,38 @@ impl Stem {
     }
 
     /// Layer `l`'s outputs at BLOCK positions from `p0`, channel c's stored at `dst + c · stride`. The first layer
-    /// reads its inputs with `pixels`; a later one computes its input layer's four blocks (one per patch place) onto
-    /// the stack. Then `dense`.
+    /// gathers per patch place one vector of the four bytes around each position's pixel and splits them into three
+    /// vectors of f32; a later one computes its input layer's four blocks (one per patch place) onto the stack. Then
+    /// `dense`.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn block(&self, l: usize, p0: usize, frames: &[u8], first: (&[f32], &[f32]), dst: *mut f32, stride: usize) {
         use std::arch::x86_64::*;
         use std::mem::MaybeUninit;
+        let zero = _mm256_setzero_ps();
         if l == 0 {
-            // SAFETY: the CPU has the features (the caller's)
-            let x = unsafe { self.pixels(p0, frames) };
+            let cols = self.positions(0);
+            // The word gathered per pixel: from the byte before it (R, G, B in its upper three bytes) or, in the block
+            // that holds pixel 0, from its own first byte (R, G, B in the lower three).
+            let back = (p0 > 0) as i32;
+            let (shift_r, shift_g, shift_b) = (_mm_cvtsi32_si128(8 * back), _mm_cvtsi32_si128(8 + 8 * back), _mm_cvtsi32_si128(16 + 8 * back));
+            let (from, byte) = (_mm256_set1_epi32(back), _mm256_set1_epi32(0xff));
+            let mut x = [[zero; V]; 12];
+            for d in 0..4 {
+                for v in 0..V {
+                    let at = &self.order.sources[d * cols + p0 + v * LANES..][..LANES];
+                    // SAFETY: `at` holds LANES u32 and every source s is a pixel's first byte; past position 0, s ≥ 1
+                    // (only column 0 reads byte 0) and s + 3 ≤ frames.len() (asserted in run), so bytes s − 1 .. s + 3
+                    // are in `frames`; at 0, s + 4 ≤ frames.len() (forward_first, else run does not get here).
+                    let word = unsafe {
+                        let idx = _mm256_sub_epi32(_mm256_loadu_si256(at.as_ptr() as *const __m256i), from);
+                        _mm256_i32gather_epi32::<1>(frames.as_ptr() as *const i32, idx)
+                    };
+                    x[d][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_r), byte));
+                    x[4 + d][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_g), byte));
+                    x[8 + d][v] = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srl_epi32(word, shift_b), byte));
+                }
+            }
             // SAFETY: the caller's
             unsafe { dense(&x, first.0, first.1, dst, stride) };
             return;
@@ -245,54 +265,6 @@ impl Stem {
             let x = std::slice::from_raw_parts(x.as_ptr() as *const [__m256; V], 4 * cin);
             dense(x, &self.layers[l].weight, &self.layers[l].bias, dst, stride)
         };
-    }
-}
-
-impl Stem {
-    /// The first layer's inputs at BLOCK positions from `p0`: [12][V] (input channel · 4 + place), as f32. Each
-    /// position's patch is two rows of 6 bytes; both are read as 8 bytes into one 16-byte register, the 16 registers
-    /// are transposed (four rounds of interleaving), and byte b of every position is then one register, widened to
-    /// f32. AVX2's gathers did the same at about 60 cycles a gather on this machine: 28 µs of the layer's 41 a frame
-    /// set (runtime/PERFORMANCE.md, "Twenty-third session").
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn pixels(&self, p0: usize, frames: &[u8]) -> [[std::arch::x86_64::__m256; V]; 12] {
-        use std::arch::x86_64::*;
-        const { assert!(BLOCK == 16, "the transpose below is of 16 positions × 16 bytes") };
-        // 8 bytes from `at`, zeros past the frame set's end (its last patch's rows end 2 bytes before their 8)
-        let word = |at: usize| -> i64 {
-            match frames.get(at..at + 8) {
-                Some(b) => i64::from_le_bytes(b.try_into().expect("8 bytes")),
-                None => {
-                    let mut pad = [0u8; 8];
-                    pad[..frames.len() - at].copy_from_slice(&frames[at..]);
-                    i64::from_le_bytes(pad)
-                }
-            }
-        };
-        // r[i] byte b: position i's first row (b < 8) or second row (b - 8) at byte b % 8
-        let mut r: [__m128i; BLOCK] = std::array::from_fn(|i| {
-            let at = self.order.sources[p0 + i] as usize;
-            _mm_set_epi64x(word(at + self.row), word(at))
-        });
-        // A round takes (register i, byte b), as the 8 bits i3 i2 i1 i0 b3 b2 b1 b0, to their rotation by one to the
-        // left; four rounds swap i and b: register b holds byte b of every position.
-        for _ in 0..4 {
-            let mut next = r;
-            for m in 0..BLOCK / 2 {
-                next[2 * m] = _mm_unpacklo_epi8(r[m], r[m + BLOCK / 2]);
-                next[2 * m + 1] = _mm_unpackhi_epi8(r[m], r[m + BLOCK / 2]);
-            }
-            r = next;
-        }
-        let zero = _mm256_setzero_ps();
-        let mut x = [[zero; V]; 12];
-        for (k, x) in x.iter_mut().enumerate() {
-            let (ch, d) = (k / 4, k % 4);
-            let plane = r[(d / 2) * 8 + (d % 2) * 3 + ch];
-            *x = [_mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(plane)), _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(_mm_srli_si128::<8>(plane)))];
-        }
-        x
     }
 }
 
@@ -420,6 +392,9 @@ pub fn plan(proto: &pb::ModelProto, file: &Path, views: usize, h: usize, w: usiz
     let q = views * h * w >> (2 * n);
     let typed = products(&layers[n..], cout, q, views).with_context(|| format!("{}: planning the backbone as products", file.display()))?;
     let order = Order::new(views, h, w, levels);
+    // `block` reads the byte before each pixel past position 0: only the first frame's first pixel has none, and it
+    // must be column 0
+    ensure!(order.sources.iter().position(|&s| s == 0) == Some(0), "the order does not start at the first pixel");
     let plain = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.try_as_plain_ram()?.as_slice::<f32>()?.to_vec()) };
     let dense = layers[..n].iter().map(|l| Ok(Dense { weight: plain(&l.weight)?, bias: plain(&l.bias)? })).collect::<Result<Vec<_>>>()?;
     let stem = Stem::new(order, dense);
@@ -495,6 +470,7 @@ mod tests {
         let mut uniform = |n: usize, scale: f32| -> Vec<f32> { (0..n).map(|_| ((next() % 2001) as f32 / 1000.0 - 1.0) * scale).collect() };
         let layers: Vec<Dense> = channels.windows(2).map(|c| Dense { weight: uniform(c[1] * c[0] * 4, 0.6), bias: uniform(c[1], 0.5) }).collect();
         let stem = Stem::new(Order::new(views, h, w, levels), layers.clone());
+        assert!(stem.forward_first, "the first block does not hold the last pixel here");
         let norm = [(1.0 / 57.0, -0.4), (1.0 / 60.0, -0.5), (1.0 / 58.0, -0.45)];
         let n = layers.len();
         let q = views * h * w >> (2 * n);
@@ -561,6 +537,11 @@ mod tests {
             // SAFETY: the CPU has the features (checked above)
             unsafe { stem.portable_fma(&frames, (&wf, &bf), &mut one, 0..q) };
             assert!(one.iter().zip(&out).all(|(a, b)| a.to_bits() == b.to_bits()), "the vector path rounds otherwise than one at a time");
+            // the first block one at a time, as when it holds the frame set's last pixel
+            let backward = Stem { forward_first: false, ..stem.clone() };
+            let mut other = vec![f32::NAN; out.len()];
+            backward.run(&frames, &norm, &mut other);
+            assert!(other.iter().zip(&out).all(|(a, b)| a.to_bits() == b.to_bits()), "the first block gathered forward differs");
         }
         // without vector instructions, every column as with them up to rounding
         let mut plain = vec![f32::NAN; out.len()];
