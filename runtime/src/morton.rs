@@ -389,7 +389,7 @@ pub fn plan(proto: &pb::ModelProto, file: &Path, views: usize, h: usize, w: usiz
     let fits = |l: &Layer| l.weight.shape()[1] / 4 <= MAX_CIN && l.weight.shape()[0] <= MAX_COUT;
     let n = 1 + layers[1..].iter().take_while(|l| fits(l)).count();
     let cout = layers[n - 1].weight.shape()[0];
-    let q = views * h * w >> (2 * n);
+    let q = (views * h * w) >> (2 * n);
     let typed = products(&layers[n..], cout, q, views).with_context(|| format!("{}: planning the backbone as products", file.display()))?;
     let order = Order::new(views, h, w, levels);
     // `block` reads the byte before each pixel past position 0: only the first frame's first pixel has none, and it
@@ -473,7 +473,7 @@ mod tests {
         assert!(stem.forward_first, "the first block does not hold the last pixel here");
         let norm = [(1.0 / 57.0, -0.4), (1.0 / 60.0, -0.5), (1.0 / 58.0, -0.45)];
         let n = layers.len();
-        let q = views * h * w >> (2 * n);
+        let q = (views * h * w) >> (2 * n);
         let mut out = vec![f32::NAN; channels[n] * q];
         stem.run(&frames, &norm, &mut out);
         // layer l's outputs for the patch of side 2^(l + 1) at pixel (y, x) of view v, in f64
