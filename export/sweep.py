@@ -127,6 +127,13 @@ CONFIGS = {
                                         "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
                                         "--distill-from", "models/vg@7c7ef63", "models/lo@7c7ef63", "--distill", "0.5",
                                         "--chains"],
+    # the shipped recipe and teachers on a backbone of 800 generated worlds, 30 % of its views overexposed in each
+    # epoch (train.OVEREXPOSURE): under `bright` a third of a SAIL frame's pixels clip, beyond the worlds' camera
+    "px-patch800x30-swap-md-nohead-kdvl-ch": ["--kind", "vg", "--features", "perception", "--cnn", "patch",
+                                              "--perception-worlds", "800", "--overexpose", "0.3", *SHIPPED, "--swap",
+                                              "1", "--modality-dropout", "0.3", "--no-heading", "--distill-from",
+                                              "models/vg@7c7ef63", "models/lo@7c7ef63", "--distill", "0.5",
+                                              "--chains"],
     # kdvl2 with three sequences in ten trained through one wrong action and the fewest actions back to the route
     # (data.detour): teacher forcing only shows the gold route, while the beam scores poses off it
     "oracle-swap-md-nohead-kdvl2-dt3": ["--kind", "vg", "--features", "oracle", *SHIPPED, "--swap", "1",
@@ -328,7 +335,7 @@ def ensemble(configs, folds=data.MAPS, K=10):
     from .model import load_navigator
     from .train import load_features, trained_seeds
     torch.set_num_threads(1)
-    features = {feature_of(c) for c in configs} - {("lo", None, None, None)}  # language only reads none
+    features = {feature_of(c) for c in configs} - {("lo", None, None, None, None)}  # language only reads none
     if len(features) > 1:
         raise SystemExit(f"ensemble: {', '.join(configs)} read different features {sorted(features)}; "
                          "name configurations that share one")
@@ -348,7 +355,7 @@ def ensemble(configs, folds=data.MAPS, K=10):
 
 
 def feature_of(config):
-    """(kind, features, cnn, perception worlds) that a configuration's runs read (language only: none), or a
+    """(kind, features, cnn, perception worlds, overexposure) that a configuration's runs read (language only: none), or a
     shipped model prefix's (models/vg: its training record's)."""
     if config.startswith("models/"):
         from .train import shipped_file
@@ -358,7 +365,8 @@ def feature_of(config):
             raise SystemExit(f"{d}/training.json is missing: name a shipped model prefix (models/vg, models/lo)")
         cfg = json.loads(shipped_file(d / "training.json", commit or None))["config"]
         args = ["--kind", cfg["kind"], "--features", cfg.get("features", "cnn"), "--cnn", cfg.get("cnn", "compact"),
-                "--perception-worlds", str(cfg.get("perception_worlds", 400))]
+                "--perception-worlds", str(cfg.get("perception_worlds", 400)),
+                "--overexpose", str(cfg.get("overexpose", 0.0))]
     elif config not in CONFIGS:
         raise SystemExit(f"unknown configuration {config!r}; known: {', '.join(CONFIGS)}, or models/<prefix>")
     else:
@@ -366,8 +374,9 @@ def feature_of(config):
     def arg(flag, default):
         return args[args.index(flag) + 1] if flag in args else default
     if arg("--kind", "vg") == "lo":
-        return "lo", None, None, None
-    return arg("--kind", "vg"), arg("--features", "cnn"), arg("--cnn", "compact"), int(arg("--perception-worlds", 400))
+        return "lo", None, None, None, None
+    return (arg("--kind", "vg"), arg("--features", "cnn"), arg("--cnn", "compact"), int(arg("--perception-worlds", 400)),
+            float(arg("--overexpose", 0.0)))
 
 
 def main():

@@ -192,10 +192,12 @@ def trained_seeds(configs, heldout, runs=None):
 
 
 def feature_spec(cfg):
-    """(features, cnn, perception worlds) that a run of training config `cfg` read; None for language only."""
+    """(features, cnn, perception worlds, overexposure) that a run of training config `cfg` read; None for language
+    only."""
     if cfg.get("kind") == "lo":
         return None
-    return cfg.get("features", "cnn"), cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400)
+    return (cfg.get("features", "cnn"), cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400),
+            cfg.get("overexpose", 0.0))
 
 
 def load_teachers(configs, heldout, vocab, runs=None, worlds=None, student=None):
@@ -225,15 +227,16 @@ def load_teachers(configs, heldout, vocab, runs=None, worlds=None, student=None)
     return teachers, names
 
 
-def perception_files(cnn, perception_worlds=400):
-    """The perception backbone of CNN kind `cnn` (model.CNN_KERNEL) trained on `perception_worlds` generated worlds:
-    its checkpoint and its SAIL feature tables."""
+def perception_files(cnn, perception_worlds=400, overexpose=0.0):
+    """The perception backbone of CNN kind `cnn` (model.CNN_KERNEL) trained on `perception_worlds` generated worlds
+    (a share `overexpose` of its views overexposed in each epoch): its checkpoint and its SAIL feature tables."""
     stem = "perception" if cnn == "compact" else f"perception-{cnn}"
     stem += "" if perception_worlds == 400 else f"-n{perception_worlds}"
+    stem += f"-x{round(100 * overexpose)}" if overexpose else ""
     return TRAIN_DIR / f"{stem}.pt", TRAIN_DIR / f"{stem}-features.npz"
 
 
-def load_features(heldout, worlds, features="cnn", cnn="compact", perception_worlds=400):
+def load_features(heldout, worlds, features="cnn", cnn="compact", perception_worlds=400, overexpose=0.0):
     """cnn: the fold's frozen backbone features (train backbone); oracle: the renderer's ground-truth labels, one-hot
     per head and view (an upper bound for training experiments, never shipped); oracle-visible: the same with the
     perception backbone's heads (item_visible, what each view shows, instead of item_here)."""
@@ -248,10 +251,10 @@ def load_features(heldout, worlds, features="cnn", cnn="compact", perception_wor
         z = np.load(p)
         return Features({m: z[m] for m in data.MAPS}, worlds, columns=None)
     if features == "perception":  # one backbone for every fold, trained on generated worlds only
-        p = perception_files(cnn, perception_worlds)[1]
+        p = perception_files(cnn, perception_worlds, overexpose)[1]
         if not p.exists():
             raise SystemExit(f"{p} is missing: run `python -m export.train perception --cnn {cnn} "
-                             f"--perception-worlds {perception_worlds}` first")
+                             f"--perception-worlds {perception_worlds} --overexpose {overexpose}` first")
         z = np.load(p)
         return Features({m: z[m] for m in data.MAPS}, worlds, columns=label_columns(PERCEPTION_HEADS))
     p = TRAIN_DIR / f"features-{heldout}.npz"
@@ -392,7 +395,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
               features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0,
               ema=0.0, distill_from=None, distill=0.5, perception_worlds=400, camera=0.0,
-              clean_teacher=False, enc_hidden=ENC_HIDDEN, chains=False, detours=0.0):
+              clean_teacher=False, enc_hidden=ENC_HIDDEN, chains=False, detours=0.0, overexpose=0.0):
     """ema > 0: dev selection, best.pt and the exported model use an exponential moving average of the weights
     (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
     that best-of-epochs selection on a small dev half otherwise picks up.
@@ -418,16 +421,19 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
                                   np.random.default_rng(10_000 + seed))
     for e in train + dev + test:
         vocab.encode(e["text"])  # asserts 1..64 tokens
-    feats = load_features(heldout, worlds, features, cnn, perception_worlds) if kind == "vg" else None
+    feats = load_features(heldout, worlds, features, cnn, perception_worlds, overexpose) if kind == "vg" else None
     feat_dim = feats.table[data.MAPS[0]].shape[-1] if feats else 0
     if camera > 0 and features != "perception":
         raise SystemExit("--camera trains on the perception backbone's tables of other cameras: it needs --features perception")
     if clean_teacher and not (camera > 0 and distill_from):
         raise SystemExit("--clean-teacher gives the teachers the clean features in camera batches: it needs --camera and --distill-from")
+    if camera > 0 and overexpose:
+        raise SystemExit("--camera reads the tables of the backbone without --overexpose; give one of the two")
     cameras = camera_features(cnn, perception_worlds) if camera > 0 else []
     model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout, heading=heading,
                       late=late, enc_hidden=enc_hidden)
-    student = feature_spec(dict(kind=kind, features=features, cnn=cnn, perception_worlds=perception_worlds))
+    student = feature_spec(dict(kind=kind, features=features, cnn=cnn, perception_worlds=perception_worlds,
+                                overexpose=overexpose))
     teachers, teacher_paths = load_teachers(distill_from, heldout, vocab, worlds=worlds, student=student) \
         if distill_from else ((), [])
     opt = torch.optim.Adam(model.parameters())
@@ -455,6 +461,8 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         cfg.update(cnn=cnn)
         if perception_worlds != 400:  # the runs before this option read the 400-world backbone and say nothing
             cfg.update(perception_worlds=perception_worlds)
+        if overexpose:  # likewise: absent, a backbone trained without overexposed views
+            cfg.update(overexpose=overexpose)
     if enc_hidden != ENC_HIDDEN:  # absent: the paper's width (runs recorded before the option)
         cfg.update(enc_hidden=enc_hidden)
     if ema > 0:
@@ -544,8 +552,8 @@ def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, b
         # ensemble member for other oracle runs
         ck.update(arch="oracle")
     elif kind == "vg" and cfg.get("features") == "perception":
-        bb = torch.load(perception_files(cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400))[0],
-                        weights_only=False)
+        bb = torch.load(perception_files(cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400),
+                                         cfg.get("overexpose", 0.0))[0], weights_only=False)
         ck.update(arch="perception", cnn=bb.get("cnn", "compact"), backbone=bb["model"], image=bb["image"],
                   backbone_weights=bb["weights"], head_sizes=bb["head_sizes"])
         training["backbone"] = bb["record"]
@@ -725,7 +733,21 @@ def recognition(net, x, y, heads, mean, std):
     return out
 
 
-def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-3, cnn="compact"):
+OVEREXPOSURE = ((1.0, 1.6), (0.0, 40.0))  # gain and offset (0-255) ranges of pretrain_perception's overexposed views
+
+
+def overexposed(x, g):
+    """uint8 frames [n, h, w, 3] through an overexposed camera, one draw of OVEREXPOSURE per frame: x * gain +
+    offset, rounded and clamped, so highlights clip (under `bright`, x 1.3 + 20, a third of a SAIL frame's pixels
+    do; the generated worlds' camera reaches x 1.4 and never adds an offset)."""
+    (g0, g1), (o0, o1) = OVEREXPOSURE
+    n = len(x)
+    gain = g0 + (g1 - g0) * torch.rand(n, 1, 1, 1, generator=g)
+    offset = o0 + (o1 - o0) * torch.rand(n, 1, 1, 1, generator=g)
+    return (torch.from_numpy(x).float() * gain + offset).round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-3, cnn="compact", overexpose=0.0):
     """The perception backbone (model.Perception) on generated worlds only: no SAIL map in any training step, so one
     backbone serves every fold and its features err alike on training and held-out maps. Writes
     build/train/perception.pt and the SAIL maps' posterior tables (perception-features.npz)."""
@@ -741,16 +763,22 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     g = torch.Generator().manual_seed(seed)
-    ck_path, table_path = perception_files(cnn, count)
+    gx = torch.Generator().manual_seed(seed + 1)  # its own stream: the batches are those of the run without
+    ck_path, table_path = perception_files(cnn, count, overexpose)
     log = ck_path.with_suffix(".log")
     n = len(Xn)
     for ep in range(epochs):
         net.train()
         perm = torch.randperm(n, generator=g)
+        pick = torch.rand(n, generator=gx) < overexpose  # drawn afresh each epoch
         tot = 0.0
         for i in range(0, n, batch):
             idx = perm[i:i + batch]
-            loss = sum(F.cross_entropy(z, Yt[idx, k]) for k, z in enumerate(net.logits(Xn[idx])))
+            xb = Xn[idx]
+            if pick[idx].any():
+                over = idx[pick[idx]].numpy()
+                xb[pick[idx]] = torch.from_numpy(normalise(overexposed(X[over], gx), mean, std))
+            loss = sum(F.cross_entropy(z, Yt[idx, k]) for k, z in enumerate(net.logits(xb)))
             opt.zero_grad(); loss.backward(); opt.step()
             tot += loss.item() * len(idx)
         sched.step()
@@ -761,8 +789,10 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
     image = {"height": 64, "width": 64, "layout": "NCHW", "scale": 1.0 / 255.0, "mean": mean, "std": std}
     record = {"arch": "perception", "cnn": cnn, "heads": PERCEPTION_HEADS, "head_sizes": sizes, "worlds": str(d.name),
               "frames": int(n), "epochs": epochs, "seed": seed, "sail_node_frame_recognition": sail,
+              **({"overexpose": overexpose, "overexposure": OVEREXPOSURE} if overexpose else {}),
               "wall_time_seconds": round(time.time() - t0, 1)}
     weights = f"trained on {count} generated worlds ({n} frames), no SAIL map; frozen"
+    weights += f" ({100 * overexpose:.0f} % of the views overexposed in each epoch)" if overexpose else ""
     torch.save({"model": net.state_dict(), "image": image, "record": record, "weights": weights,
                 "head_sizes": sizes, "cnn": cnn}, ck_path)
     return record
@@ -818,7 +848,8 @@ def restore_perception(model_dir):
     net.load_state_dict(ck["backbone"])
     training = json.loads((Path(model_dir) / "training.json").read_text())
     manifest = json.loads((Path(model_dir) / "manifest.json").read_text())
-    ck_path, table_path = perception_files(ck["cnn"], training["config"].get("perception_worlds", 400))
+    ck_path, table_path = perception_files(ck["cnn"], training["config"].get("perception_worlds", 400),
+                                           training["config"].get("overexpose", 0.0))
     sail = sail_tables(net, ck["image"]["mean"], ck["image"]["std"], table_path)
     if sail != training["backbone"]["sail_node_frame_recognition"]:
         raise SystemExit(f"{model_dir}: the restored backbone does not recognise the SAIL maps as its training.json says")
@@ -867,6 +898,9 @@ def main():
     ap.add_argument("--distill", type=float, default=0.5, help="weight of the teachers' distribution in the loss")
     ap.add_argument("--perception-worlds", type=int, default=400,
                     help="generated worlds the perception backbone is trained on (perception), or was (nav)")
+    ap.add_argument("--overexpose", type=float, default=0.0, metavar="SHARE",
+                    help="perception: overexpose this share of the views afresh in every epoch (OVEREXPOSURE's "
+                         "gain and offset, clipped); nav: the backbone read was trained so")
     ap.add_argument("--restore", metavar="MODEL_DIR",
                     help="perception: take a shipped model's backbone (models/vg-grid) instead of training one")
     ap.add_argument("--name")
@@ -881,7 +915,8 @@ def main():
         print(json.dumps(restore_perception(a.restore), indent=1))
         return
     if a.what == "perception":
-        print(json.dumps(pretrain_perception(count=a.perception_worlds, epochs=a.bb_epochs, cnn=a.cnn), indent=1))
+        print(json.dumps(pretrain_perception(count=a.perception_worlds, epochs=a.bb_epochs, cnn=a.cnn,
+                                             overexpose=a.overexpose), indent=1))
         return
     if a.heldout is None:
         ap.error(f"{a.what} needs --heldout (one of {', '.join(data.MAPS)})")
@@ -892,7 +927,7 @@ def main():
                   out_dir=a.out_dir, feat_dropout=a.feat_dropout, features=a.features, swap=a.swap,
                   modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn,
                   templates=a.templates, ema=a.ema, distill_from=a.distill_from, distill=a.distill,
-                  perception_worlds=a.perception_worlds, camera=a.camera,
+                  perception_worlds=a.perception_worlds, overexpose=a.overexpose, camera=a.camera,
                   clean_teacher=a.clean_teacher, enc_hidden=a.encoder_hidden, chains=a.chains,
                   detours=a.detours)
     tr = finish(a.kind, a.heldout, *r)

@@ -189,10 +189,33 @@ def test_a_perception_backbone_is_named_by_its_cnn_and_worlds_and_ensembles_do_n
     assert train.perception_files("patch")[0].name == "perception-patch.pt"  # the shipped one keeps its name
     assert train.perception_files("patch", 800)[1].name == "perception-patch-n800-features.npz"
     assert train.perception_files("compact", 800)[0].name == "perception-n800.pt"
-    assert sweep.feature_of("px-patch800-swap-md-nohead") == ("vg", "perception", "patch", 800)
-    assert sweep.feature_of("px-patch-swap-md-nohead") == ("vg", "perception", "patch", 400)
+    assert train.perception_files("patch", 800, 0.3)[0].name == "perception-patch-n800-x30.pt"
+    assert sweep.feature_of("px-patch800-swap-md-nohead") == ("vg", "perception", "patch", 800, 0.0)
+    assert sweep.feature_of("px-patch-swap-md-nohead") == ("vg", "perception", "patch", 400, 0.0)
+    assert sweep.feature_of("px-patch800x30-swap-md-nohead-kdvl-ch") == ("vg", "perception", "patch", 800, 0.3)
     with pytest.raises(SystemExit, match="read different features"):
         sweep.ensemble(["px-patch-swap-md-nohead", "px-patch800-swap-md-nohead"])
+    # a run's record names the backbone it read, so its teachers and ensembles read the same tables
+    assert train.feature_spec({"kind": "vg", "features": "perception", "cnn": "patch", "perception_worlds": 800,
+                               "overexpose": 0.3}) == ("perception", "patch", 800, 0.3)
+    assert train.feature_spec({"kind": "vg", "features": "perception", "cnn": "patch"}) == ("perception", "patch", 400, 0.0)
+
+
+def test_overexposed_frames_clip_their_highlights_and_keep_their_order():
+    g = torch.Generator().manual_seed(0)
+    x = np.tile(np.arange(0, 256, 5, dtype=np.uint8), (2, 4, 1))[..., None].repeat(3, -1)[:, :, :48]  # [2, 4, 48, 3]
+    y = train.overexposed(x, g)
+    assert y.dtype == np.uint8 and y.shape == x.shape
+    (g0, g1), (o0, o1) = train.OVEREXPOSURE
+    for a, b in zip(x, y):
+        a, b = a.astype(int), b.astype(int)
+        assert (b >= a).all()  # never darker: gain >= 1, offset >= 0
+        assert (np.diff(b[0, :, 0]) >= 0).all()  # monotone in the input
+        assert b.max() == 255  # the highlights clip
+        lo = np.floor(a * g0 + o0 + 0.5 - 1e-6).clip(0, 255)
+        hi = np.floor(a * g1 + o1 + 0.5 + 1e-6).clip(0, 255)
+        assert ((b >= lo) & (b <= hi)).all()
+    assert not np.array_equal(y[0], y[1])  # one draw per frame
 
 
 def test_a_shipped_perception_model_converts_back_to_training_form_with_the_same_function():
@@ -300,9 +323,9 @@ def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students
 
 def test_an_ensemble_of_shipped_models_mixes_kinds_and_names_an_unknown_prefix():
     from export import sweep
-    assert sweep.feature_of("models/vg") == ("vg", "perception", "patch", 400)
-    assert sweep.feature_of("models/lo") == ("lo", None, None, None)
-    assert sweep.feature_of("lo-kd") == ("lo", None, None, None)
+    assert sweep.feature_of("models/vg") == ("vg", "perception", "patch", 400, 0.0)
+    assert sweep.feature_of("models/lo") == ("lo", None, None, None, None)
+    assert sweep.feature_of("lo-kd") == ("lo", None, None, None, None)
     with pytest.raises(SystemExit, match=r"models/nope-grid/training\.json is missing"):
         sweep.feature_of("models/nope")
     with pytest.raises(SystemExit, match=r"unknown configuration 'nope'"):
