@@ -242,7 +242,7 @@ def test_a_shipped_perception_model_converts_back_to_training_form_with_the_same
 
 def test_shipped_models_are_teachers_and_a_language_only_teacher_reads_the_words_as_written(episodes):
     vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), "grid")[0])
-    models, paths = train.load_teachers(["models/vg", "models/lo"], "grid", vocab, student=("perception", "patch", 400))
+    models, paths = train.load_teachers(["models/vg", "models/lo"], "grid", vocab, student=("perception", "patch", 400, 0.0))
     assert [p.split(" (sha256 ")[0] for p in paths] == ["models/vg-grid/reference.pt", "models/lo-grid/reference.pt"]
     assert all(len(p.split(" (sha256 ")[1]) == 17 for p in paths)  # 16 hex digits and the bracket
     assert [m.kind for m, _ in models] == ["vg", "lo"]
@@ -420,7 +420,7 @@ def test_an_oracle_run_keeps_a_final_checkpoint_to_teach_with_that_is_never_ship
     assert all(torch.equal(made["model"][k], again["model"][k]) for k in made["model"])
     assert {k: v for k, v in made.items() if k != "model"} == {k: v for k, v in again.items() if k != "model"}
     (teacher, tf), = train.load_teachers(["oracle"], "grid", vocab, runs=tmp_path, worlds=worlds,
-                                         student=("oracle", "compact", 400))[0]
+                                         student=("oracle", "compact", 400, 0.0))[0]
     assert tf is None and not teacher.use_heading
     monkeypatch.setattr(sweep, "RUNS", tmp_path)
     monkeypatch.setattr(sweep, "recorded", lambda: {("oracle", f, 1): {"dev_beam": 0.5, "seed": 1} for f in data.MAPS})
