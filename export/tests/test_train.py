@@ -290,7 +290,7 @@ def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students
     train.restore_perception(data.ROOT / "models" / "vg-grid")
     vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), "grid")[0])
     worlds = data.load_worlds()
-    student_spec = ("oracle", "compact", 400)
+    student_spec = ("oracle", "compact", 400, 0.0)
     models, paths = train.load_teachers(["models/vg@HEAD", "models/lo"], "grid", vocab, worlds=worlds,
                                         student=student_spec)
     assert paths[0].startswith("models/vg-grid/reference.pt@HEAD (sha256 ")
