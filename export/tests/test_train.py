@@ -346,6 +346,21 @@ def test_restoring_the_shipped_perception_backbone_gives_the_recognition_pretrai
         train.restore_perception(data.ROOT / "models" / "lo-grid")
 
 
+def test_the_kept_800_world_backbone_gives_its_kept_tables_and_recorded_recognition(tmp_path):
+    """export/backbones/ stands in for build/train/ on another machine: its tables must be the backbone's own."""
+    kept = data.ROOT / "export" / "backbones"
+    ck = torch.load(kept / "perception-patch-n800.pt", weights_only=False)
+    assert ck["record"]["worlds"] == "s1-n800-v60" and "overexpose" not in ck["record"]
+    net = train.Perception(ck["head_sizes"], kernel=train.CNN_KERNEL[ck["cnn"]])
+    net.load_state_dict(ck["model"])
+    sail = train.sail_tables(net, ck["image"]["mean"], ck["image"]["std"], tmp_path / "t.npz")
+    assert sail == ck["record"]["sail_node_frame_recognition"]
+    assert all(sail[m]["item_visible"]["accuracy"] >= 0.90 for m in data.MAPS)  # why it is a candidate
+    now, kept_tables = np.load(tmp_path / "t.npz"), np.load(kept / "perception-patch-n800-features.npz")
+    for m in data.MAPS:
+        np.testing.assert_allclose(now[m], kept_tables[m], atol=1e-6)
+
+
 def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(episodes, tmp_path, monkeypatch):
     """--camera trains on the perception backbone's tables of the maps rendered through a random camera per frame:
     the same labels' evidence, blurred by the camera (not the clean tables, not equal to each other), cached, and
