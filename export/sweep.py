@@ -4,6 +4,8 @@ python -m export.sweep run oracle-swap-md oracle-nohead      # runs what is miss
 python -m export.sweep table                                  # mean and spread per configuration from runs.jsonl
 python -m export.sweep ship px-swap-md-nohead --as vg         # best-on-dev seed per fold -> models/vg-<fold>
                                                               # (a fresh checkout: trained again, must repeat its record)
+python -m export.sweep ship C --as vg --models build/cand-C   # the same into another folder, to measure it first
+                                                              # (runtime robustness --models build/cand-C --split dev)
 python -m export.sweep ensemble px-patch-swap-md-nohead       # the seeds deciding together (mean probabilities);
                                                               # several configurations: all their seeds together;
 python -m export.sweep ensemble models/vg models/lo           # models/<prefix>: the shipped model of each fold
@@ -392,10 +394,12 @@ def main():
     ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--as", dest="prefix", default="vg", help="ship: model folder prefix (models/<prefix>-<fold>)")
+    ap.add_argument("--models", type=Path, default=data.ROOT / "models",
+                    help="ship: the folder to export into (another than models/ to measure a candidate first)")
     a = ap.parse_args()
     if a.what == "ship":
         for c in a.configs:
-            ship(c, a.prefix, parallel=a.parallel)
+            ship(c, a.prefix, models=a.models, parallel=a.parallel)
     elif a.what == "ensemble":
         ensemble(a.configs, a.folds)
     elif a.what == "run":

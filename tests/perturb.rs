@@ -221,8 +221,11 @@ fn robustness_runs_every_vg_folder_clean_and_under_each_change() {
     assert_eq!(names, ["clean", "dark", "bright", "tint", "blur", "noise"]);
     let clean = eval(&sail, "vg-l", 4, None, None).unwrap();
     assert_eq!(m.conditions[0].success, clean.success);
+    assert_eq!(m.conditions[0].sign_p, 1.0);
     for c in &m.conditions[1..] {
         assert!((c.drop - (clean.success - c.success)).abs() < 1e-9, "{}", c.change);
+        assert!(c.lost + c.gained <= c.actions_changed, "{}: a success changes only with the actions", c.change);
+        assert_eq!(c.sign_p, sailnav::robustness::sign_test(c.lost, c.gained), "{}", c.change);
     }
     // Two of the changes against eval --perturb directly (each run loads the model anew).
     for k in [Perturbation::Dark, Perturbation::Noise] {

@@ -54,6 +54,9 @@ pub struct Condition {
     /// Episodes that succeed clean and fail here, and the reverse.
     pub lost: usize,
     pub gained: usize,
+    /// Two-sided exact sign test of `lost` against `gained` (1 for clean): how often chance alone,
+    /// each changed outcome a fair coin, splits them at least this unevenly.
+    pub sign_p: f64,
     pub wall_s: f64,
 }
 
@@ -123,8 +126,31 @@ fn condition(change: String, description: String, r: &EvalReport, clean: Option<
         actions_changed: changed,
         lost,
         gained,
+        sign_p: sign_test(lost, gained),
         wall_s,
     }
+}
+
+/// Two-sided exact sign test: P(|X − n/2| ≥ |a − n/2|) for X ~ Binomial(n = a + b, 1/2). The
+/// binomial terms are summed in log space, so halves of any size are exact to f64.
+pub fn sign_test(a: usize, b: usize) -> f64 {
+    let n = a + b;
+    if n == 0 {
+        return 1.0;
+    }
+    let k = a.max(b);
+    // ln P(X = i), from ln P(X = 0) = −n ln 2 by the ratio (n − i) / (i + 1).
+    let mut ln_p = -(n as f64) * std::f64::consts::LN_2;
+    let mut tail = 0.0;
+    for i in 0..=n {
+        if i >= k {
+            tail += ln_p.exp();
+        }
+        if i < n {
+            ln_p += ((n - i) as f64).ln() - ((i + 1) as f64).ln();
+        }
+    }
+    (2.0 * tail).min(1.0)
 }
 
 /// Runs every vg model clean and under each change, one progress bar over all runs.
@@ -219,9 +245,9 @@ pub fn table(r: &RobustnessReport) -> String {
         }
         s.push('\n');
     }
-    s.push_str("episodes whose actions change from clean (lost / gained successes):\n");
+    s.push_str("episodes whose actions change from clean (lost / gained successes, two-sided sign test p):\n");
     for m in &r.models {
-        let parts: Vec<String> = m.conditions[1..].iter().map(|c| format!("{} {} ({}/{})", c.change, c.actions_changed, c.lost, c.gained)).collect();
+        let parts: Vec<String> = m.conditions[1..].iter().map(|c| format!("{} {} ({}/{}, p {:.3})", c.change, c.actions_changed, c.lost, c.gained, c.sign_p)).collect();
         s.push_str(&format!("  {:<10} {}\n", m.model, parts.join(", ")));
     }
     for d in &r.skipped {
@@ -245,5 +271,38 @@ fn split_name(s: Split) -> &'static str {
         Split::Train => "train",
         Split::Dev => "dev",
         Split::Test => "test",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::sign_test;
+
+    /// The same tail by exact integer binomials (n ≤ 120 fits u128).
+    fn exact(a: usize, b: usize) -> f64 {
+        let n = a + b;
+        let k = a.max(b);
+        let choose = |n: u128, r: u128| (0..r).fold(1u128, |c, i| c * (n - i) / (i + 1));
+        let tail: u128 = (k..=n).map(|i| choose(n as u128, i as u128)).sum();
+        (2.0 * tail as f64 / 2f64.powi(n as i32)).min(1.0)
+    }
+
+    #[test]
+    fn the_sign_test_gives_the_binomial_tails() {
+        assert_eq!(sign_test(0, 0), 1.0, "nothing changed: no evidence");
+        assert_eq!(sign_test(1, 0), 1.0);
+        assert_eq!(sign_test(3, 3), 1.0);
+        assert!((sign_test(10, 0) - 2.0 / 1024.0).abs() < 1e-15, "ten of ten one way: 2 / 2^10");
+        assert!((sign_test(10, 4) - 2.0 * 1471.0 / 16384.0).abs() < 1e-12, "C(14, 10..14) = 1471");
+        for a in 0..40 {
+            for b in 0..40 {
+                assert_eq!(sign_test(a, b), sign_test(b, a));
+                assert!((sign_test(a, b) - exact(a, b)).abs() < 1e-12, "{a}/{b}");
+            }
+        }
+        // A whole half's worth: still a probability, and the lopsided tail is 2^(1 − n).
+        assert_eq!(sign_test(400, 400), 1.0);
+        let p = sign_test(600, 0);
+        assert!(p > 0.0 && (p.log2() - (1.0 - 600.0)).abs() < 1e-6, "{p}");
     }
 }
