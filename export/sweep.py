@@ -395,7 +395,7 @@ def main():
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--as", dest="prefix", default="vg", help="ship: model folder prefix (models/<prefix>-<fold>)")
     ap.add_argument("--models", type=Path, default=data.ROOT / "models",
-                    help="ship: the folder to export into (another than models/ to measure a candidate first)")
+                    help="ship: the folder to export into (one other than models/ to measure a candidate first)")
     a = ap.parse_args()
     if a.what == "ship":
         for c in a.configs:
