@@ -26,6 +26,7 @@ from .templates import episodes as templated
 from .model import CNN_KERNEL, ENC_HIDDEN, CompactCNN, Navigator, Perception, load_navigator
 
 TRAIN_DIR = data.ROOT / "build" / "train"
+KEPT_DIR = data.ROOT / "export" / "backbones"  # candidate backbones that recorded runs read (export/README)
 
 
 def set_seed(seed):
@@ -236,6 +237,14 @@ def perception_files(cnn, perception_worlds=400, overexpose=0.0):
     return TRAIN_DIR / f"{stem}.pt", TRAIN_DIR / f"{stem}-features.npz"
 
 
+def kept_perception_files(cnn, perception_worlds=400, overexpose=0.0):
+    """perception_files to read: build/train/'s, or where that has none, the copy committed in export/backbones/
+    (a backbone trained again on another machine is not the same bytes, so runs on it need that copy)."""
+    ck, table = perception_files(cnn, perception_worlds, overexpose)
+    kept = KEPT_DIR / ck.name, KEPT_DIR / table.name
+    return kept if not ck.exists() and kept[0].exists() else (ck, table)
+
+
 def load_features(heldout, worlds, features="cnn", cnn="compact", perception_worlds=400, overexpose=0.0):
     """cnn: the fold's frozen backbone features (train backbone); oracle: the renderer's ground-truth labels, one-hot
     per head and view (an upper bound for training experiments, never shipped); oracle-visible: the same with the
@@ -251,7 +260,7 @@ def load_features(heldout, worlds, features="cnn", cnn="compact", perception_wor
         z = np.load(p)
         return Features({m: z[m] for m in data.MAPS}, worlds, columns=None)
     if features == "perception":  # one backbone for every fold, trained on generated worlds only
-        p = perception_files(cnn, perception_worlds, overexpose)[1]
+        p = kept_perception_files(cnn, perception_worlds, overexpose)[1]
         if not p.exists():
             raise SystemExit(f"{p} is missing: run `python -m export.train perception --cnn {cnn} "
                              f"--perception-worlds {perception_worlds} --overexpose {overexpose}` first")
@@ -552,8 +561,8 @@ def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, b
         # ensemble member for other oracle runs
         ck.update(arch="oracle")
     elif kind == "vg" and cfg.get("features") == "perception":
-        bb = torch.load(perception_files(cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400),
-                                         cfg.get("overexpose", 0.0))[0], weights_only=False)
+        bb = torch.load(kept_perception_files(cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400),
+                                              cfg.get("overexpose", 0.0))[0], weights_only=False)
         ck.update(arch="perception", cnn=bb.get("cnn", "compact"), backbone=bb["model"], image=bb["image"],
                   backbone_weights=bb["weights"], head_sizes=bb["head_sizes"])
         training["backbone"] = bb["record"]

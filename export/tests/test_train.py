@@ -361,6 +361,21 @@ def test_the_kept_800_world_backbone_gives_its_kept_tables_and_recorded_recognit
         np.testing.assert_allclose(now[m], kept_tables[m], atol=1e-6)
 
 
+def test_a_checkout_without_the_800_world_backbone_reads_the_kept_copy(tmp_path, monkeypatch):
+    """build/train/ first, export/backbones/ where build/train/ has none, and a named error where neither has it."""
+    monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)
+    kept = data.ROOT / "export" / "backbones"
+    assert train.kept_perception_files("patch", 800) == (kept / "perception-patch-n800.pt",
+                                                          kept / "perception-patch-n800-features.npz")
+    f = train.load_features("grid", data.load_worlds(), "perception", "patch", 800)
+    z = np.load(kept / "perception-patch-n800-features.npz")
+    assert all(np.array_equal(f.table[m], z[m]) for m in data.MAPS)
+    (tmp_path / "perception-patch-n800.pt").write_bytes(b"")  # one trained here wins
+    assert train.kept_perception_files("patch", 800)[0] == tmp_path / "perception-patch-n800.pt"
+    with pytest.raises(SystemExit, match="perception-patch-n800-x30-features.npz is missing"):
+        train.load_features("grid", data.load_worlds(), "perception", "patch", 800, 0.3)
+
+
 def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(episodes, tmp_path, monkeypatch):
     """--camera trains on the perception backbone's tables of the maps rendered through a random camera per frame:
     the same labels' evidence, blurred by the camera (not the clean tables, not equal to each other), cached, and

@@ -131,24 +131,16 @@ fn condition(change: String, description: String, r: &EvalReport, clean: Option<
     }
 }
 
-/// Two-sided exact sign test: P(|X − n/2| ≥ |a − n/2|) for X ~ Binomial(n = a + b, 1/2). The
-/// binomial terms are summed in log space, so halves of any size are exact to f64.
+/// Two-sided exact sign test: P(|X − n/2| ≥ |a − n/2|) for X ~ Binomial(n = a + b, 1/2), twice
+/// the lower tail P(X ≤ min(a, b)). The terms go in log space, so no half's size overflows f64.
 pub fn sign_test(a: usize, b: usize) -> f64 {
     let n = a + b;
-    if n == 0 {
-        return 1.0;
-    }
-    let k = a.max(b);
     // ln P(X = i), from ln P(X = 0) = −n ln 2 by the ratio (n − i) / (i + 1).
     let mut ln_p = -(n as f64) * std::f64::consts::LN_2;
     let mut tail = 0.0;
-    for i in 0..=n {
-        if i >= k {
-            tail += ln_p.exp();
-        }
-        if i < n {
-            ln_p += ((n - i) as f64).ln() - ((i + 1) as f64).ln();
-        }
+    for i in 0..=a.min(b) {
+        tail += ln_p.exp();
+        ln_p += ((n - i) as f64).ln() - ((i + 1) as f64).ln();
     }
     (2.0 * tail).min(1.0)
 }
