@@ -466,21 +466,17 @@ def flops_report(model_dir, beam=None, runtime_report=None, threads=None):
 
 # ---------------------------------------------------------------- side by side
 
-def runtime_bin():
-    return data.runtime_bin()
-
-
 def run_runtime(model, beam, steps, warmup, threads, backbone_only, extra=()):
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "r.json"
-        cmd = [str(runtime_bin()), "bench", "--backbone-only" if backbone_only else "--latency", "--model", str(model),
-               "--steps", str(steps), "--warmup", str(warmup), "--json", str(out)]
+        cmd = ["bench", "--backbone-only" if backbone_only else "--latency", "--model", model, "--steps", steps,
+               "--warmup", warmup, "--json", out]
         if beam:
-            cmd += ["--beam", str(beam)]
+            cmd += ["--beam", beam]
         if threads:
-            cmd += ["--threads", str(threads)]
+            cmd += ["--threads", threads]
         cmd += list(extra)
-        subprocess.run(cmd, check=True, cwd=data.ROOT, stdout=subprocess.DEVNULL)
+        data.runtime(*cmd, stdout=subprocess.DEVNULL)
         return json.loads(out.read_text())
 
 

@@ -23,10 +23,18 @@ def runtime_bin():
     return Path(os.environ.get("SAILNAV_RUNTIME", ROOT / "target" / "release" / "runtime"))
 
 
+def runtime(*args, **kw):
+    """Runs the Rust runtime with `args` from the repository root; a missing binary is an error that says what to do."""
+    exe = runtime_bin()
+    if not exe.exists():
+        raise SystemExit(f"{exe} is missing: build it with `cargo build --release` (or point SAILNAV_RUNTIME at one)")
+    return subprocess.run([str(exe), *map(str, args)], check=True, cwd=ROOT, **kw)
+
+
 def data_dir():
     d = Path(os.environ.get("SAILNAV_DATA", ROOT / "build" / "data"))
     if not (d / "l.episodes.json").exists():
-        subprocess.run([str(runtime_bin()), "dataset", "--out", str(d)], check=True, cwd=ROOT)
+        runtime("dataset", "--out", d)
     return d
 
 
@@ -235,14 +243,14 @@ def frames_dir(m, size=64, camera=None, change=None):
 
 
 def render(m, out, size=64, augment=0, seed=0, camera=None, change=None):
-    cmd = [str(runtime_bin()), "render", "--map", m, "--out", str(out), "--size", str(size)]
+    cmd = ["render", "--map", m, "--out", out, "--size", size]
     if augment:
-        cmd += ["--augment", str(augment), "--seed", str(seed)]
+        cmd += ["--augment", augment, "--seed", seed]
     if camera is not None:
-        cmd += ["--perturb", "random", "--seed", str(camera)]
+        cmd += ["--perturb", "random", "--seed", camera]
     if change is not None:
         cmd += ["--perturb", change]
-    subprocess.run(cmd, check=True, cwd=ROOT)
+    runtime(*cmd)
 
 
 def ensure_frames(m, size=64, camera=None, change=None):

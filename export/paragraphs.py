@@ -21,7 +21,6 @@ into RESULTS.md's "Paragraphs (issue 11)" section; with --runtime (JSON of `runt
 import argparse
 import json
 import re
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -54,7 +53,7 @@ def load_paragraphs(d=None):
     """Per map: paragraphs (id, text, start/goal poses, the runtime's split) with their gold P-k sentences."""
     d = Path(d) if d else data.data_dir()
     if not (d / "l.paragraphs.json").exists():
-        subprocess.run([str(data.runtime_bin()), "dataset", "--out", str(d)], check=True, cwd=data.ROOT)
+        data.runtime("dataset", "--out", d)
     episodes = data.load_episodes(d)
     out = {}
     for m in data.MAPS:

@@ -17,6 +17,7 @@ Configurations are decided on mean dev beam success over folds and seeds, never 
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -300,38 +301,89 @@ def reproduce(recs, parallel=2):
     return out
 
 
-def ship(config, prefix, models=data.ROOT / "models", parallel=2):
+def ship(config, prefix, models=data.ROOT / "models", parallel=2, seeds=None, within=None):
     """Exports, per fold, the seed of `config` with the best dev beam success (never test) to models/<prefix>-<fold>;
-    best seeds whose checkpoints are missing are trained again first, `parallel` at a time."""
+    best seeds whose checkpoints are missing are trained again first, `parallel` at a time. `seeds` limits the choice to
+    those seeds; `within` (points) to the seeds that lose at most that much dev success under each of `runtime
+    robustness`'s camera changes (dev_drops). A fold with no such seed ships nothing on any fold."""
     import torch
     from .export import export_checkpoint
     never = f"{config} reads ground-truth labels (an upper bound, no camera): oracle runs are never shipped"
     if config in CONFIGS and feature_of(config)[1] == "oracle":
         raise SystemExit(never)
     done = recorded()
-    chosen = {}
+    runs = {}
     for fold in data.MAPS:
-        runs = [r for (c, f, _), r in done.items() if c == config and f == fold]
-        if not runs:
-            raise SystemExit(f"no recorded run of {config} on {fold}: run it first")
-        chosen[fold] = (max(runs, key=lambda r: (r["dev_beam"], -r["seed"])), runs)
-    checkpoint = {fold: run_dir(config, fold, best["seed"]) / "final.pt" for fold, (best, _) in chosen.items()}
-    loaded = {fold: torch.load(ck, map_location="cpu", weights_only=False) for fold, ck in checkpoint.items() if ck.exists()}
-    if any(c.get("arch") == "oracle" for c in loaded.values()):  # before training any again
+        runs[fold] = [r for (c, f, _), r in done.items() if c == config and f == fold and (seeds is None or r["seed"] in seeds)]
+        if not runs[fold]:
+            raise SystemExit(f"no recorded run of {config} on {fold}" + (f" among seeds {sorted(seeds)}" if seeds else "")
+                             + ": run it first")
+    every = [run_dir(config, fold, r["seed"]) / "final.pt" for fold in data.MAPS for r in runs[fold]]
+    if any(torch.load(ck, map_location="cpu", weights_only=False).get("arch") == "oracle"
+           for ck in every if ck.exists()):  # before training any again
         raise SystemExit(never)
-    reproduce([dict(best, config=config, heldout=fold) for fold, (best, _) in chosen.items() if not checkpoint[fold].exists()],
+    drops = dev_drops(config, runs, parallel) if within is not None else None
+    chosen = pick(runs, drops, within)
+    how = "" if within is None else f" among those within {within} points of dev under every camera change"
+    checkpoint = {fold: run_dir(config, fold, best["seed"]) / "final.pt" for fold, best in chosen.items()}
+    reproduce([dict(best, config=config, heldout=fold) for fold, best in chosen.items() if not checkpoint[fold].exists()],
               parallel)
-    for fold, (best, runs) in chosen.items():
+    for fold, best in chosen.items():
         ck = checkpoint[fold]
-        c = loaded.get(fold) or torch.load(ck, map_location="cpu", weights_only=False)  # trained again just now
+        c = torch.load(ck, map_location="cpu", weights_only=False)
         c["name"] = f"{prefix}-{fold}"
         c["training"]["name"] = c["name"]
-        c["training"]["selection"] += (f"; seed {best['seed']} of seeds {sorted(r['seed'] for r in runs)} by dev beam "
-                                       f"success (configuration {config}, export/sweep.py)")
+        c["training"]["selection"] += (f"; seed {best['seed']} of seeds {sorted(r['seed'] for r in runs[fold])} by dev "
+                                       f"beam success{how} (configuration {config}, export/sweep.py)")
         torch.save(c, ck.with_name("ship.pt"))
         out = Path(models) / f"{prefix}-{fold}"
         diffs = export_checkpoint(ck.with_name("ship.pt"), out)
         print(f"{out}: seed {best['seed']} (dev beam {best['dev_beam']:.4f}), parity {diffs}", flush=True)
+
+
+def pick(runs, drops=None, within=None):
+    """Per fold, the run with the best dev beam success (a tie: the lower seed), among those whose every dev drop
+    (drops[(fold, seed)]: change -> points) is at most `within`, when given; a fold with none is an error."""
+    chosen = {}
+    for fold, rs in runs.items():
+        ok = rs if within is None else [r for r in rs if max(drops[(fold, r["seed"])].values()) <= within + 1e-9]
+        if not ok:
+            worst = ", ".join(f"seed {r['seed']} {max(d := drops[(fold, r['seed'])], key=d.get)} -{d[max(d, key=d.get)]:.2f}"
+                              for r in rs)
+            raise SystemExit(f"{fold}: no seed keeps within {within} points of dev success under every camera change "
+                             f"(worst: {worst}); nothing shipped")
+        chosen[fold] = max(ok, key=lambda r: (r["dev_beam"], -r["seed"]))
+    return chosen
+
+
+def dev_drops(config, runs, parallel=2):
+    """(fold, seed) -> {change: points of dev success lost}: each seed's three folds exported alone to
+    build/robustness/<config>-s<seed>/vg-<fold> and run by `runtime robustness --split dev` (beam 10). Missing
+    checkpoints are trained again first."""
+    import torch
+    from .export import export_checkpoint
+    missing = [dict(r, config=config, heldout=fold) for fold, rs in runs.items() for r in rs
+               if not (run_dir(config, fold, r["seed"]) / "final.pt").exists()]
+    reproduce(missing, parallel)
+    out = {}
+    for seed in sorted({r["seed"] for rs in runs.values() for r in rs}):
+        d = data.ROOT / "build" / "robustness" / f"{config}-s{seed}"
+        folds = [fold for fold, rs in runs.items() if any(r["seed"] == seed for r in rs)]
+        for fold in folds:
+            ck = run_dir(config, fold, seed) / "final.pt"
+            c = torch.load(ck, map_location="cpu", weights_only=False)
+            c["name"] = c["training"]["name"] = f"vg-{fold}"
+            torch.save(c, ck.with_name("robustness.pt"))
+            export_checkpoint(ck.with_name("robustness.pt"), d / f"vg-{fold}")
+        for stale in d.glob("vg-*"):  # a fold this seed has no run of
+            if stale.name[3:] not in folds:
+                shutil.rmtree(stale)
+        report = d / "robustness-dev.json"
+        print(f"seed {seed}: runtime robustness --models {d} --split dev", flush=True)
+        data.runtime("robustness", "--models", d, "--split", "dev", "--json", report)
+        for m in json.loads(report.read_text())["models"]:
+            out[(m["heldout"], seed)] = {c["change"]: c["drop"] for c in m["conditions"] if c["change"] != "clean"}
+    return out
 
 
 def ensemble(configs, folds=data.MAPS, K=10):
@@ -391,19 +443,22 @@ def main():
     ap.add_argument("what", choices=["run", "table", "ship", "ensemble"])
     ap.add_argument("configs", nargs="*")
     ap.add_argument("--folds", nargs="+", default=data.MAPS, choices=data.MAPS)
-    ap.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
+    ap.add_argument("--seeds", nargs="+", type=int, help=f"run: default {list(SEEDS)}; ship: the seeds to choose from "
+                    "(default: every recorded one)")
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--as", dest="prefix", default="vg", help="ship: model folder prefix (models/<prefix>-<fold>)")
     ap.add_argument("--models", type=Path, default=data.ROOT / "models",
                     help="ship: the folder to export into (one other than models/ to measure a candidate first)")
+    ap.add_argument("--within", type=float, help="ship: choose only among seeds that lose at most this many points of "
+                    "dev success under each camera change of `runtime robustness`")
     a = ap.parse_args()
     if a.what == "ship":
         for c in a.configs:
-            ship(c, a.prefix, models=a.models, parallel=a.parallel)
+            ship(c, a.prefix, models=a.models, parallel=a.parallel, seeds=a.seeds, within=a.within)
     elif a.what == "ensemble":
         ensemble(a.configs, a.folds)
     elif a.what == "run":
-        run(a.configs, a.folds, a.seeds, a.parallel)
+        run(a.configs, a.folds, a.seeds or list(SEEDS), a.parallel)
     else:
         print(table())
 

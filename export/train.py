@@ -725,8 +725,7 @@ WORLDS_DIR = data.ROOT / "build" / "worlds"
 def ensure_worlds(seed, count, views, d=None):
     d = Path(d) if d else WORLDS_DIR / f"s{seed}-n{count}-v{views}"
     if not (d / "labels.json").exists():
-        subprocess.run([str(data.runtime_bin()), "worlds", "--seed", str(seed), "--count", str(count), "--views",
-                        str(views), "--size", "64", "--out", str(d)], check=True, cwd=data.ROOT)
+        data.runtime("worlds", "--seed", seed, "--count", count, "--views", views, "--size", 64, "--out", d)
     return d
 
 

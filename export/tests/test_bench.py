@@ -84,7 +84,7 @@ def test_macs_counter_on_known_graph():
 def test_peer_takes_the_runtimes_actions():
     """The peer decodes with export/beam.py, the spec beam: on the same episodes it must take the actions that
     `runtime bench` took (a peer that diverged would time different work)."""
-    if not bench.runtime_bin().exists():
+    if not data.runtime_bin().exists():
         pytest.skip("runtime binary not built (cargo build --release)")
     rt = bench.run_runtime(vg_model(), 3, 40, 0, 1, False)
     peer = bench.run_bench(vg_model(), "ort", beam=3, steps=40, warmup=0, threads=1)

@@ -141,3 +141,13 @@ def test_breakdown_bins_a_sentence_by_entity_words_length_and_gold_actions():
     assert lines[0].startswith("all: 2 episodes, baseline 75.00, others 50.00 (-25.00; 95 % interval over the episodes")
     assert any("entity words 1" in l and "baseline 100.00, others   0.00" in l for l in lines)
     assert lines[-1].endswith("every other fails: 1; the baseline's all fail and every other succeeds: 0; all fail: 0")
+
+
+def test_a_missing_runtime_binary_is_an_error_that_names_it_and_says_how_to_build_it(tmp_path, monkeypatch):
+    import pytest
+    missing = tmp_path / "no-such-runtime"
+    monkeypatch.setenv("SAILNAV_RUNTIME", str(missing))
+    monkeypatch.setenv("SAILNAV_DATA", str(tmp_path / "data"))  # empty: data_dir must build the dataset
+    with pytest.raises(SystemExit) as e:
+        data.data_dir()
+    assert str(missing) in str(e.value) and "cargo build --release" in str(e.value)

@@ -585,3 +585,51 @@ def test_reproduce_trains_two_at_a_time_and_returns_every_checkpoint_in_order(tm
     wait = 1
     with pytest.raises(SystemExit, match=r"cfg-grid-s1 again failed"):  # one at a time, the first trains alone
         sweep.reproduce(recs, parallel=1)
+
+
+def test_ship_within_takes_the_best_dev_seed_of_those_that_keep_within_the_bound_under_every_camera_change(
+        tmp_path, monkeypatch):
+    """`sweep ship C --seeds ... --within 1`: per fold the best-on-dev seed among the named seeds whose dev success
+    falls by at most a point under each change; a fold with none ships nothing anywhere."""
+    from export import export as exporter, sweep
+    dev = {("grid", 6): 0.74, ("grid", 7): 0.76, ("grid", 8): 0.73, ("jelly", 6): 0.78, ("jelly", 7): 0.78,
+           ("jelly", 8): 0.77, ("l", 6): 0.73, ("l", 7): 0.72, ("l", 8): 0.75, ("grid", 1): 0.99, ("jelly", 1): 0.99,
+           ("l", 1): 0.99}
+    recs = {("cfg", f, s): {"config": "cfg", "heldout": f, "seed": s, "dev_beam": v} for (f, s), v in dev.items()}
+    calm = {"dark": 0.2, "bright": -0.5, "tint": 0.9, "blur": 0.0, "noise": 1.0}
+    drops = {k: dict(calm) for k in dev}
+    drops[("grid", 7)]["tint"] = 1.24  # grid's best on dev is not robust: seed 6 instead
+    drops[("l", 8)]["bright"] = 1.87  # so is l's: seed 6
+    monkeypatch.setattr(sweep, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(sweep, "recorded", lambda: recs)
+    measured = []
+    monkeypatch.setattr(sweep, "dev_drops", lambda config, runs, parallel=2: measured.append(
+        {f: sorted(r["seed"] for r in rs) for f, rs in runs.items()}) or drops)
+    exported = {}
+    monkeypatch.setattr(exporter, "export_checkpoint", lambda ck, out: exported.setdefault(
+        out.name, torch.load(ck, weights_only=False)) and {})
+    for f, s in dev:
+        d = sweep.run_dir("cfg", f, s)
+        d.mkdir(parents=True)
+        torch.save({"name": "x", "training": {"name": "x", "selection": "best dev"}, "seed": s}, d / "final.pt")
+    sweep.ship("cfg", "vg", models=tmp_path / "models", seeds=[6, 7, 8], within=1.0)
+    assert measured == [{f: [6, 7, 8] for f in data.MAPS}]  # seed 1, best on dev everywhere, is not among them
+    assert {n: c["seed"] for n, c in exported.items()} == {"vg-grid": 6, "vg-jelly": 6, "vg-l": 6}  # jelly: a tie
+    assert exported["vg-l"]["training"]["selection"] == (
+        "best dev; seed 6 of seeds [6, 7, 8] by dev beam success among those within 1.0 points of dev under every "
+        "camera change (configuration cfg, export/sweep.py)")
+    assert exported["vg-l"]["name"] == exported["vg-l"]["training"]["name"] == "vg-l"
+    # without the bound: the best on dev of the named seeds
+    exported.clear()
+    sweep.ship("cfg", "vg", models=tmp_path / "models", seeds=[6, 7, 8])
+    assert {n: c["seed"] for n, c in exported.items()} == {"vg-grid": 7, "vg-jelly": 6, "vg-l": 8}
+    assert len(measured) == 1  # and no robustness run
+    # a fold where every seed loses more than the bound: an error naming it, and nothing exported on any fold
+    exported.clear()
+    for s in (6, 7, 8):
+        drops[("jelly", s)]["dark"] = 1.5
+    with pytest.raises(SystemExit, match=r"jelly: no seed keeps within 1\.0 points .*seed 6 dark -1\.50.*nothing shipped"):
+        sweep.ship("cfg", "vg", models=tmp_path / "models", seeds=[6, 7, 8], within=1.0)
+    assert exported == {}
+    with pytest.raises(SystemExit, match=r"no recorded run of cfg on grid among seeds \[9\]"):
+        sweep.ship("cfg", "vg", models=tmp_path / "models", seeds=[9])
