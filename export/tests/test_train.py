@@ -361,7 +361,7 @@ def test_the_kept_800_world_backbone_gives_its_kept_tables_and_recorded_recognit
         np.testing.assert_allclose(now[m], kept_tables[m], atol=1e-6)
 
 
-def test_a_checkout_without_the_800_world_backbone_reads_the_kept_copy(tmp_path, monkeypatch):
+def test_a_checkout_without_trained_backbones_reads_the_kept_copies(tmp_path, monkeypatch):
     """build/train/ first, export/backbones/ where build/train/ has none, and a named error where neither has it."""
     monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)
     kept = data.ROOT / "export" / "backbones"
@@ -372,8 +372,17 @@ def test_a_checkout_without_the_800_world_backbone_reads_the_kept_copy(tmp_path,
     assert all(np.array_equal(f.table[m], z[m]) for m in data.MAPS)
     (tmp_path / "perception-patch-n800.pt").write_bytes(b"")  # one trained here wins
     assert train.kept_perception_files("patch", 800)[0] == tmp_path / "perception-patch-n800.pt"
-    with pytest.raises(SystemExit, match="perception-patch-n800-x30-features.npz is missing"):
+    with pytest.raises(SystemExit, match=r"perception-patch-n800-x30-features.npz is missing: run `python -m "
+                       r"export.train perception --cnn patch --perception-worlds 800 --overexpose 0.3` first"):
         train.load_features("grid", data.load_worlds(), "perception", "patch", 800, 0.3)
+    # the shipped models' backbone has a kept copy too, the same tables: a checkout trains on it without --restore
+    restored = tmp_path / "restored"
+    monkeypatch.setattr(train, "TRAIN_DIR", restored)
+    restored.mkdir()
+    train.restore_perception(data.ROOT / "models" / "vg-grid")
+    made, = restored.glob("*-features.npz")
+    z, k = np.load(made), np.load(kept / made.name)
+    assert all(np.array_equal(z[m], k[m]) for m in data.MAPS)
 
 
 def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(episodes, tmp_path, monkeypatch):
