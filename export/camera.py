@@ -2,6 +2,7 @@
 
 python -m export.camera                                   # the shipped backbone (models/vg-l's)
 python -m export.camera --backbone build/train/perception-patch.pt
+python -m export.camera --changed grid tint               # the frames where a change alters what a head reads
 
 The frames are `runtime render --map M --size 64 --perturb KIND`, the same change `runtime eval --perturb KIND` and
 `runtime robustness` apply, rendered once into build/frames/<map>-<kind> (data.ensure_frames). Every SAIL map is
@@ -17,7 +18,7 @@ import torch
 
 from . import data
 from .model import CNN_KERNEL, Perception
-from .train import PERCEPTION_HEADS, load_frames, recognition, shipped
+from .train import PERCEPTION_HEADS, load_frames, normalise, recognition, shipped
 
 CHANGES = ["dark", "bright", "tint", "blur", "noise"]  # runtime/src/perturb.rs, less `random`
 
@@ -51,6 +52,25 @@ def table(net, image, maps=data.MAPS, changes=CHANGES):
     return out
 
 
+def changed(net, image, m, kind):
+    """The node frames of map `m` where change `kind` alters a head's answer: [(node, direction, [(head, right clean,
+    right changed)])], in `runtime render` order."""
+    out = []
+    answers = []
+    for k in (None, kind):
+        x, y, lab = load_frames(data.ensure_frames(m, change=k), PERCEPTION_HEADS)
+        with torch.no_grad():
+            z = net.logits(torch.from_numpy(normalise(x, image["mean"], image["std"])))
+        answers.append(np.stack([z[h].argmax(-1).numpy() for h in range(len(PERCEPTION_HEADS))], 1))
+    (a, b), right = answers, y
+    for i, v in enumerate(lab["views"]):
+        heads = [(h, bool(a[i, k] == right[i, k]), bool(b[i, k] == right[i, k]))
+                 for k, h in enumerate(PERCEPTION_HEADS) if a[i, k] != b[i, k]]
+        if heads:
+            out.append((tuple(v["node"]), v["direction"], heads))
+    return out
+
+
 def markdown(t):
     cols = ["clean", *CHANGES]
     lines = ["| map | what | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
@@ -67,8 +87,19 @@ def main():
     ap.add_argument("--backbone", default="models/vg-l",
                     help="a model folder with a perception backbone, or a perception checkpoint (build/train/...)")
     ap.add_argument("--json", type=Path, help="also write the whole table here")
+    ap.add_argument("--changed", nargs=2, metavar=("MAP", "KIND"), help="list the frames of MAP where change KIND "
+                    "alters a head's answer (+ right, - wrong; clean > changed) instead of the table")
     a = ap.parse_args()
     torch.set_num_threads(1)
+    if a.changed:
+        m, kind = a.changed
+        if m not in data.MAPS or kind not in CHANGES:
+            ap.error(f"--changed MAP KIND: MAP one of {', '.join(data.MAPS)}, KIND one of {', '.join(CHANGES)}")
+        frames = changed(*load_backbone(a.backbone), m, kind)
+        for node, d, heads in frames:
+            print(f"{m} {node[0]}_{node[1]}_{d}: " + ", ".join(f"{h} {'+-'[not c]}>{'+-'[not k]}" for h, c, k in heads))
+        print(f"{len(frames)} frames of {m} read otherwise under {kind}")
+        return
     t = table(*load_backbone(a.backbone))
     print(markdown(t))
     if a.json:

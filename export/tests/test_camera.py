@@ -37,3 +37,17 @@ def test_a_missing_backbone_is_named():
 def test_a_model_without_a_backbone_is_refused_by_name():
     with pytest.raises(SystemExit, match="models/lo-l has no perception backbone \\(a lo model"):
         camera.load_backbone(data.ROOT / "models" / "lo-l")
+
+
+def test_the_changed_frames_account_for_every_head_s_change_in_accuracy(shipped_table):
+    """camera.changed lists frame by frame what camera.table sums: per head, the frames it lists that turn right minus
+    those that turn wrong is the change in correct frames between the clean and the changed column."""
+    net, image = camera.load_backbone("models/vg-l")
+    frames = camera.changed(net, image, "grid", "bright")
+    n = len(load_frames(data.ensure_frames("grid"), PERCEPTION_HEADS)[1])
+    assert 0 < len(frames) < n
+    for h in PERCEPTION_HEADS:
+        moved = sum(k - c for _, _, heads in frames for head, c, k in heads if head == h)
+        by = shipped_table["grid"]
+        assert moved == round((by["bright"][h]["accuracy"] - by["clean"][h]["accuracy"]) * n)
+    assert all(heads for _, _, heads in frames)  # a frame is listed only where some head's answer changed
