@@ -311,6 +311,8 @@ def ship(config, prefix, models=data.ROOT / "models", parallel=2, seeds=None, wi
     never = f"{config} reads ground-truth labels (an upper bound, no camera): oracle runs are never shipped"
     if config in CONFIGS and feature_of(config)[1] == "oracle":
         raise SystemExit(never)
+    if within is not None and config in CONFIGS and feature_of(config)[0] == "lo":
+        raise SystemExit(f"--within: {config} is language only; it never looks, so no camera change can move it")
     done = recorded()
     runs = {}
     for fold in data.MAPS:
@@ -348,8 +350,8 @@ def pick(runs, drops=None, within=None):
     for fold, rs in runs.items():
         ok = rs if within is None else [r for r in rs if max(drops[(fold, r["seed"])].values()) <= within + 1e-9]
         if not ok:
-            worst = ", ".join(f"seed {r['seed']} {max(d := drops[(fold, r['seed'])], key=d.get)} -{d[max(d, key=d.get)]:.2f}"
-                              for r in rs)
+            worst = ", ".join(f"seed {r['seed']} {c} -{v:.2f}" for r in rs
+                              for c, v in [max(drops[(fold, r["seed"])].items(), key=lambda cv: cv[1])])
             raise SystemExit(f"{fold}: no seed keeps within {within} points of dev success under every camera change "
                              f"(worst: {worst}); nothing shipped")
         chosen[fold] = max(ok, key=lambda r: (r["dev_beam"], -r["seed"]))

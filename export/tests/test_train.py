@@ -642,3 +642,5 @@ def test_ship_within_takes_the_best_dev_seed_of_those_that_keep_within_the_bound
     assert exported == {}
     with pytest.raises(SystemExit, match=r"no recorded run of cfg on grid among seeds \[9\]"):
         sweep.ship("cfg", "vg", models=tmp_path / "models", seeds=[9])
+    with pytest.raises(SystemExit, match=r"--within: lo-ch is language only"):
+        sweep.ship("lo-ch", "lo", models=tmp_path / "models", within=1.0)
