@@ -3,6 +3,7 @@ rendered frames (from `runtime render`). Everything here mirrors runtime/src/{sa
 import json
 import os
 import re
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -253,11 +254,29 @@ def render(m, out, size=64, augment=0, seed=0, camera=None, change=None):
     runtime(*cmd)
 
 
-def ensure_frames(m, size=64, camera=None, change=None):
-    d = frames_dir(m, size, camera, change)
-    if not (d / "labels.json").exists():
-        render(m, d, size, camera=camera, change=change)
+def ensure_rendered(d, make):
+    """Folder `d`, made by `make(folder)` unless it holds labels.json already. `make` writes into a folder of this
+    process's own beside `d`, renamed to `d` when done: two jobs that need the same frames at once (two trainings
+    side by side) each find either nothing or every frame, never one the other is still writing."""
+    d = Path(d)
+    if (d / "labels.json").exists():
+        return d
+    tmp = d.with_name(f"{d.name}.part{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    make(tmp)
+    try:
+        tmp.rename(d)
+    except OSError:  # another job finished first (or an empty d was left): keep the complete one
+        if not (d / "labels.json").exists():
+            shutil.rmtree(d)
+            tmp.rename(d)
+    shutil.rmtree(tmp, ignore_errors=True)
     return d
+
+
+def ensure_frames(m, size=64, camera=None, change=None):
+    return ensure_rendered(frames_dir(m, size, camera, change),
+                           lambda d: render(m, d, size, camera=camera, change=change))
 
 
 def load_png(path):

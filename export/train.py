@@ -724,9 +724,8 @@ WORLDS_DIR = data.ROOT / "build" / "worlds"
 
 def ensure_worlds(seed, count, views, d=None):
     d = Path(d) if d else WORLDS_DIR / f"s{seed}-n{count}-v{views}"
-    if not (d / "labels.json").exists():
-        data.runtime("worlds", "--seed", seed, "--count", count, "--views", views, "--size", 64, "--out", d)
-    return d
+    return data.ensure_rendered(d, lambda out: data.runtime("worlds", "--seed", seed, "--count", count, "--views",
+                                                            views, "--size", 64, "--out", out))
 
 
 def recognition(net, x, y, heads, mean, std):

@@ -151,3 +151,33 @@ def test_a_missing_runtime_binary_is_an_error_that_names_it_and_says_how_to_buil
     with pytest.raises(SystemExit) as e:
         data.data_dir()
     assert str(missing) in str(e.value) and "cargo build --release" in str(e.value)
+
+
+def test_a_render_is_seen_whole_or_not_at_all(tmp_path):
+    made = []
+
+    def make(d):
+        made.append(d)
+        d.mkdir()
+        (d / "a.png").write_bytes(b"frame")
+        (d / "labels.json").write_text("{}")
+
+    d = tmp_path / "grid-tint"
+    d.mkdir()
+    (d / "a.png").write_bytes(b"half")  # a render cut off before its labels: redone
+    assert data.ensure_rendered(d, make) == d and (d / "a.png").read_bytes() == b"frame"
+    assert made[0] != d  # written beside d, then renamed
+    data.ensure_rendered(d, make)
+    assert len(made) == 1  # complete: not made again
+
+    def beaten(out):  # another job finishes the same folder while this one renders: its frames are kept
+        make(out)
+        (out / "a.png").write_bytes(b"ours")
+        e.mkdir()
+        (e / "a.png").write_bytes(b"theirs")
+        (e / "labels.json").write_text("{}")
+
+    e = tmp_path / "jelly-tint"
+    data.ensure_rendered(e, beaten)
+    assert (e / "a.png").read_bytes() == b"theirs"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["grid-tint", "jelly-tint"]
