@@ -755,6 +755,18 @@ def overexposed(x, g):
     return (torch.from_numpy(x).float() * gain + offset).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
+WARM = 0.25  # white balance of pretrain_perception's warmed views: R x (1 + w), B x (1 - w), w from -WARM to WARM
+WARM_SHARE = 0.5  # share of the views warmed, drawn afresh in each epoch (branch exp-warm)
+
+
+def warmed(x, g):
+    """uint8 frames [n, h, w, 3] under a white balance along the warm-cold axis, one draw per frame (the issue's
+    `tint`, R x 1.15 and B x 0.85, is w = 0.15; the worlds' camera draws each channel's gain on its own, 0.85-1.15)."""
+    w = WARM * (2 * torch.rand(len(x), 1, 1, 1, generator=g) - 1)
+    gain = torch.cat([1 + w, torch.ones_like(w), 1 - w], dim=-1)
+    return (torch.from_numpy(x).float() * gain).round().clamp(0, 255).to(torch.uint8).numpy()
+
+
 def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-3, cnn="compact", overexpose=0.0):
     """The perception backbone (model.Perception) on generated worlds only: no SAIL map in any training step, so one
     backbone serves every fold and its features err alike on training and held-out maps. Writes
@@ -772,6 +784,7 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     g = torch.Generator().manual_seed(seed)
     gx = torch.Generator().manual_seed(seed + 1)  # its own stream: the batches are those of the run without
+    gw = torch.Generator().manual_seed(seed + 2)  # likewise for the warmed views
     ck_path, table_path = perception_files(cnn, count, overexpose)
     log = ck_path.with_suffix(".log")
     n = len(Xn)
@@ -779,6 +792,7 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
         net.train()
         perm = torch.randperm(n, generator=g)
         pick = torch.rand(n, generator=gx) < overexpose  # drawn afresh each epoch
+        warm = torch.rand(n, generator=gw) < WARM_SHARE
         tot = 0.0
         for i in range(0, n, batch):
             idx = perm[i:i + batch]
@@ -786,6 +800,9 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
             if pick[idx].any():
                 over = idx[pick[idx]].numpy()
                 xb[pick[idx]] = torch.from_numpy(normalise(overexposed(X[over], gx), mean, std))
+            if warm[idx].any():
+                sel = idx[warm[idx]].numpy()
+                xb[warm[idx]] = torch.from_numpy(normalise(warmed(X[sel], gw), mean, std))
             loss = sum(F.cross_entropy(z, Yt[idx, k]) for k, z in enumerate(net.logits(xb)))
             opt.zero_grad(); loss.backward(); opt.step()
             tot += loss.item() * len(idx)
@@ -801,6 +818,8 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
               "wall_time_seconds": round(time.time() - t0, 1)}
     weights = f"trained on {count} generated worlds ({n} frames), no SAIL map; frozen"
     weights += f" ({100 * overexpose:.0f} % of the views overexposed in each epoch)" if overexpose else ""
+    weights += f" ({100 * WARM_SHARE:.0f} % of the views warmed or cooled, |w| <= {WARM}, in each epoch)"
+    record.update(warm=WARM, warm_share=WARM_SHARE)
     torch.save({"model": net.state_dict(), "image": image, "record": record, "weights": weights,
                 "head_sizes": sizes, "cnn": cnn}, ck_path)
     return record
