@@ -135,6 +135,13 @@ CONFIGS = {
                                            "--perception-worlds", "800", *SHIPPED, "--swap", "1", "--modality-dropout",
                                            "0.3", "--no-heading", "--distill-from", "models/vg@7c7ef63",
                                            "models/lo@7c7ef63", "--distill", "0.5", "--chains"],
+    # branch exp-control: the same as px-patch800-swap-md-nohead-kdvl-ch, on the second pair's control backbone
+    # (pretrain_perception seed 1, worlds seed 2); its runs read build/train/perception-patch-n800.pt of this worktree
+    "px-patch800c1-swap-md-nohead-kdvl-ch": ["--kind", "vg", "--features", "perception", "--cnn", "patch",
+                                             "--perception-worlds", "800", *SHIPPED, "--swap", "1",
+                                             "--modality-dropout", "0.3", "--no-heading", "--distill-from",
+                                             "models/vg@7c7ef63", "models/lo@7c7ef63", "--distill", "0.5",
+                                             "--chains"],
     # the shipped recipe and teachers on a backbone of 800 generated worlds, 30 % of its views overexposed in each
     # epoch (train.OVEREXPOSURE): under `bright` a third of a SAIL frame's pixels clip, beyond the worlds' camera
     "px-patch800x30-swap-md-nohead-kdvl-ch": ["--kind", "vg", "--features", "perception", "--cnn", "patch",
