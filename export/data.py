@@ -263,7 +263,11 @@ def ensure_rendered(d, make):
         return d
     tmp = d.with_name(f"{d.name}.part{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    make(tmp)
+    try:
+        make(tmp)
+    except BaseException:  # a failed render leaves nothing behind (its error names what was wrong)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     try:
         tmp.rename(d)
     except OSError:  # another job finished first (or an empty d was left): keep the complete one

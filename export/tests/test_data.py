@@ -1,3 +1,5 @@
+import pytest
+
 from export import data
 
 
@@ -144,7 +146,6 @@ def test_breakdown_bins_a_sentence_by_entity_words_length_and_gold_actions():
 
 
 def test_a_missing_runtime_binary_is_an_error_that_names_it_and_says_how_to_build_it(tmp_path, monkeypatch):
-    import pytest
     missing = tmp_path / "no-such-runtime"
     monkeypatch.setenv("SAILNAV_RUNTIME", str(missing))
     monkeypatch.setenv("SAILNAV_DATA", str(tmp_path / "data"))  # empty: data_dir must build the dataset
@@ -180,4 +181,13 @@ def test_a_render_is_seen_whole_or_not_at_all(tmp_path):
     e = tmp_path / "jelly-tint"
     data.ensure_rendered(e, beaten)
     assert (e / "a.png").read_bytes() == b"theirs"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["grid-tint", "jelly-tint"]
+
+    def fails(out):
+        out.mkdir()
+        (out / "a.png").write_bytes(b"half")
+        raise SystemExit("runtime render failed")
+
+    with pytest.raises(SystemExit, match="render failed"):
+        data.ensure_rendered(tmp_path / "l-tint", fails)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["grid-tint", "jelly-tint"]
