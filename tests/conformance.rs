@@ -168,7 +168,9 @@ fn every_fixture_set_has_a_model() {
 }
 
 /// The decoder planned for 16 tokens computes what the full-length plan computes on an instruction's
-/// first 16 tokens, bit for bit, whatever the full plan's padding states hold (they are masked).
+/// first 16 tokens, whatever the full plan's padding states hold (they are masked): to float rounding,
+/// since the two plans reduce over 16 and over the full length and tract's matmul kernels (AVX-512 on
+/// some machines) may sum those in another order; masked attention stays exactly 0.
 #[test]
 fn the_short_decoder_plans_give_the_full_length_plans_numbers() {
     let mut seed = 0x9e37_79b9_u32;
@@ -208,12 +210,14 @@ fn the_short_decoder_plans_give_the_full_length_plans_numbers() {
                 let (f, s) = (&model.decoders[full][rung], &model.decoders[short][rung]);
                 for out in ["log_probs", "h_out", "c_out"] {
                     let (a, b) = (f.output_f32(f.output_index(out).unwrap()).unwrap(), s.output_f32(s.output_index(out).unwrap()).unwrap());
-                    assert!(a == b, "{name}: {out} at rung {rung}, {n} tokens: the 16-token plan differs");
+                    let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                    assert!(a.len() == b.len() && worst <= 1e-5, "{name}: {out} at rung {rung}, {n} tokens: the 16-token plan differs by {worst}");
                 }
                 let (a, b) = (f.output_f32(f.output_index("attention").unwrap()).unwrap(), s.output_f32(s.output_index("attention").unwrap()).unwrap());
                 let rows = a.len() / max;
                 for r in 0..rows {
-                    assert!(a[r * max..r * max + 16] == b[r * 16..(r + 1) * 16], "{name}: attention row {r} at rung {rung}, {n} tokens");
+                    let worst = a[r * max..r * max + 16].iter().zip(&b[r * 16..(r + 1) * 16]).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                    assert!(worst <= 1e-5, "{name}: attention row {r} at rung {rung}, {n} tokens differs by {worst}");
                     assert!(a[r * max + 16..(r + 1) * max].iter().all(|&x| x == 0.0), "{name}: masked attention is not 0");
                 }
             }
