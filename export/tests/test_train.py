@@ -358,7 +358,8 @@ def test_the_kept_800_world_backbone_gives_its_kept_tables_and_recorded_recognit
     assert all(sail[m]["item_visible"]["accuracy"] >= 0.90 for m in data.MAPS)  # why it is a candidate
     now, kept_tables = np.load(tmp_path / "t.npz"), np.load(kept / "perception-patch-n800-features.npz")
     for m in data.MAPS:
-        np.testing.assert_allclose(now[m], kept_tables[m], atol=1e-6)
+        # to float rounding: another CPU's kernels (AVX-512 on an AMD EPYC) sum in another order, 2.3e-6 apart
+        np.testing.assert_allclose(now[m], kept_tables[m], atol=1e-5)
 
 
 def test_a_checkout_without_trained_backbones_reads_the_kept_copies(tmp_path, monkeypatch):
@@ -382,7 +383,7 @@ def test_a_checkout_without_trained_backbones_reads_the_kept_copies(tmp_path, mo
     train.restore_perception(data.ROOT / "models" / "vg-grid")
     made, = restored.glob("*-features.npz")
     z, k = np.load(made), np.load(kept / made.name)
-    assert all(np.array_equal(z[m], k[m]) for m in data.MAPS)
+    assert all(np.allclose(z[m], k[m], atol=1e-5) for m in data.MAPS)  # recomputed here: to float rounding
 
 
 def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(episodes, tmp_path, monkeypatch):
