@@ -270,11 +270,12 @@ def ensure_rendered(d, make):
         raise
     try:
         tmp.rename(d)
-    except OSError:  # another job finished first (or an empty d was left): keep the complete one
-        if not (d / "labels.json").exists():
+    except OSError:  # d is there and not empty: another job's whole render (kept), or one cut off before its labels
+        if (d / "labels.json").exists():
+            shutil.rmtree(tmp)
+        else:
             shutil.rmtree(d)
             tmp.rename(d)
-    shutil.rmtree(tmp, ignore_errors=True)
     return d
 
 

@@ -210,13 +210,13 @@ fn the_short_decoder_plans_give_the_full_length_plans_numbers() {
                 let (f, s) = (&model.decoders[full][rung], &model.decoders[short][rung]);
                 for out in ["log_probs", "h_out", "c_out"] {
                     let (a, b) = (f.output_f32(f.output_index(out).unwrap()).unwrap(), s.output_f32(s.output_index(out).unwrap()).unwrap());
-                    let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-                    assert!(a.len() == b.len() && worst <= 1e-5, "{name}: {out} at rung {rung}, {n} tokens: the 16-token plan differs by {worst}");
+                    let worst = max_diff(a, b);
+                    assert!(worst <= 1e-5, "{name}: {out} at rung {rung}, {n} tokens: the 16-token plan differs by {worst}");
                 }
                 let (a, b) = (f.output_f32(f.output_index("attention").unwrap()).unwrap(), s.output_f32(s.output_index("attention").unwrap()).unwrap());
                 let rows = a.len() / max;
                 for r in 0..rows {
-                    let worst = a[r * max..r * max + 16].iter().zip(&b[r * 16..(r + 1) * 16]).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                    let worst = max_diff(&a[r * max..r * max + 16], &b[r * 16..(r + 1) * 16]);
                     assert!(worst <= 1e-5, "{name}: attention row {r} at rung {rung}, {n} tokens differs by {worst}");
                     assert!(a[r * max + 16..(r + 1) * max].iter().all(|&x| x == 0.0), "{name}: masked attention is not 0");
                 }
