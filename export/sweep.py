@@ -135,6 +135,22 @@ CONFIGS = {
                                            "--perception-worlds", "800", *SHIPPED, "--swap", "1", "--modality-dropout",
                                            "0.3", "--no-heading", "--distill-from", "models/vg@7c7ef63",
                                            "models/lo@7c7ef63", "--distill", "0.5", "--chains"],
+    # the same on a second training of that backbone (pretraining seed 1, worlds seed 2): the control of
+    # px-patch800w50-* (its first records were trained on branch exp-warm's cdf0a5a, whose backbone had no seed in
+    # its name)
+    "px-patch800c1-swap-md-nohead-kdvl-ch": ["--kind", "vg", "--features", "perception", "--cnn", "patch",
+                                             "--perception-worlds", "800", "--perception-seed", "1", *SHIPPED,
+                                             "--swap", "1", "--modality-dropout", "0.3", "--no-heading",
+                                             "--distill-from", "models/vg@7c7ef63", "models/lo@7c7ef63", "--distill",
+                                             "0.5", "--chains"],
+    # the same on a backbone half of whose views were warmed or cooled in each epoch (train.WARM; the issue's `tint`
+    # moves along that axis), pretraining seed 1 (its first records were trained on branch exp-warm's ad3c94f, whose
+    # backbone always warmed and had neither option in its name)
+    "px-patch800w50-swap-md-nohead-kdvl-ch": ["--kind", "vg", "--features", "perception", "--cnn", "patch",
+                                              "--perception-worlds", "800", "--warm", "0.5", "--perception-seed",
+                                              "1", *SHIPPED, "--swap", "1", "--modality-dropout", "0.3",
+                                              "--no-heading", "--distill-from", "models/vg@7c7ef63",
+                                              "models/lo@7c7ef63", "--distill", "0.5", "--chains"],
     # the shipped recipe and teachers on a backbone of 800 generated worlds, 30 % of its views overexposed in each
     # epoch (train.OVEREXPOSURE): under `bright` a third of a SAIL frame's pixels clip, beyond the worlds' camera
     "px-patch800x30-swap-md-nohead-kdvl-ch": ["--kind", "vg", "--features", "perception", "--cnn", "patch",
@@ -396,14 +412,14 @@ def ensemble(configs, folds=data.MAPS, K=10):
     from .model import load_navigator
     from .train import load_features, trained_seeds
     torch.set_num_threads(1)
-    features = {feature_of(c) for c in configs} - {("lo", None, None, None, None)}  # language only reads none
+    features = {feature_of(c) for c in configs} - {("lo", None, None)}  # language only reads none
     if len(features) > 1:
         raise SystemExit(f"ensemble: {', '.join(configs)} read different features {sorted(features)}; "
                          "name configurations that share one")
     worlds, episodes = data.load_worlds(), data.load_episodes()
     out = {}
     for fold in folds:
-        feats = load_features(fold, worlds, *list(features)[0][1:]) if features else None
+        feats = load_features(fold, worlds, *list(features)[0][1:]) if features else None  # (features, Backbone)
         members = trained_seeds(configs, fold, RUNS)
         agents = [Agent(load_navigator(ck), data.Vocab(ck["vocab"]), worlds, feats if ck["kind"] == "vg" else None)
                   for _, ck in members]
@@ -416,8 +432,9 @@ def ensemble(configs, folds=data.MAPS, K=10):
 
 
 def feature_of(config):
-    """(kind, features, cnn, perception worlds, overexposure) that a configuration's runs read (language only: none), or a
+    """(kind, features, train.Backbone) that a configuration's runs read (language only: ("lo", None, None)), or a
     shipped model prefix's (models/vg: its training record's)."""
+    from .train import Backbone
     if config.startswith("models/"):
         from .train import shipped_file
         prefix, _, commit = config.partition("@")
@@ -425,19 +442,19 @@ def feature_of(config):
         if commit == "" and not (d / "training.json").exists():
             raise SystemExit(f"{d}/training.json is missing: name a shipped model prefix (models/vg, models/lo)")
         cfg = json.loads(shipped_file(d / "training.json", commit or None))["config"]
-        args = ["--kind", cfg["kind"], "--features", cfg.get("features", "cnn"), "--cnn", cfg.get("cnn", "compact"),
-                "--perception-worlds", str(cfg.get("perception_worlds", 400)),
-                "--overexpose", str(cfg.get("overexpose", 0.0))]
-    elif config not in CONFIGS:
+        if cfg["kind"] == "lo":
+            return "lo", None, None
+        return cfg["kind"], cfg.get("features", "cnn"), Backbone.of(cfg)
+    if config not in CONFIGS:
         raise SystemExit(f"unknown configuration {config!r}; known: {', '.join(CONFIGS)}, or models/<prefix>")
-    else:
-        args = CONFIGS[config]
+    args = CONFIGS[config]
     def arg(flag, default):
         return args[args.index(flag) + 1] if flag in args else default
     if arg("--kind", "vg") == "lo":
-        return "lo", None, None, None, None
-    return (arg("--kind", "vg"), arg("--features", "cnn"), arg("--cnn", "compact"), int(arg("--perception-worlds", 400)),
-            float(arg("--overexpose", 0.0)))
+        return "lo", None, None
+    return (arg("--kind", "vg"), arg("--features", "cnn"),
+            Backbone(arg("--cnn", "compact"), int(arg("--perception-worlds", 400)), float(arg("--overexpose", 0.0)),
+                     float(arg("--warm", 0.0)), int(arg("--perception-seed", 0))))
 
 
 def main():

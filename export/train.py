@@ -14,6 +14,7 @@ import subprocess
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -193,12 +194,10 @@ def trained_seeds(configs, heldout, runs=None):
 
 
 def feature_spec(cfg):
-    """(features, cnn, perception worlds, overexposure) that a run of training config `cfg` read; None for language
-    only."""
+    """(features, Backbone) that a run of training config `cfg` read; None for language only."""
     if cfg.get("kind") == "lo":
         return None
-    return (cfg.get("features", "cnn"), cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400),
-            cfg.get("overexpose", 0.0))
+    return cfg.get("features", "cnn"), Backbone.of(cfg)
 
 
 def load_teachers(configs, heldout, vocab, runs=None, worlds=None, student=None):
@@ -228,24 +227,58 @@ def load_teachers(configs, heldout, vocab, runs=None, worlds=None, student=None)
     return teachers, names
 
 
-def perception_files(cnn, perception_worlds=400, overexpose=0.0):
-    """The perception backbone of CNN kind `cnn` (model.CNN_KERNEL) trained on `perception_worlds` generated worlds
-    (a share `overexpose` of its views overexposed in each epoch): its checkpoint and its SAIL feature tables."""
-    stem = "perception" if cnn == "compact" else f"perception-{cnn}"
-    stem += "" if perception_worlds == 400 else f"-n{perception_worlds}"
-    stem += f"-x{round(100 * overexpose)}" if overexpose else ""
+class Backbone(NamedTuple):
+    """Which perception backbone (pretrain_perception): its convolutions (model.CNN_KERNEL), the generated worlds it
+    was trained on, the shares of its views seen in each epoch through an overexposed camera (OVEREXPOSURE) and a
+    warmed or cooled one (WARM), and its training seed. The defaults are the shipped 400-world backbone's."""
+    cnn: str = "compact"
+    worlds: int = 400
+    overexpose: float = 0.0
+    warm: float = 0.0
+    seed: int = 0
+
+    @classmethod
+    def of(cls, cfg):
+        """The backbone a training config read (a key is absent where it has its default, as in the runs recorded
+        before its option)."""
+        return cls(cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400), cfg.get("overexpose", 0.0),
+                   cfg.get("warm", 0.0), cfg.get("perception_seed", 0))
+
+    def config(self):
+        """The keys of `of` that differ from their defaults."""
+        d = Backbone()
+        keys = (("perception_worlds", self.worlds, d.worlds), ("overexpose", self.overexpose, d.overexpose),
+                ("warm", self.warm, d.warm), ("perception_seed", self.seed, d.seed))
+        return {"cnn": self.cnn, **{k: v for k, v, default in keys if v != default}}
+
+    def command(self):
+        """The command that trains it."""
+        out = f"python -m export.train perception --cnn {self.cnn} --perception-worlds {self.worlds}"
+        out += f" --overexpose {self.overexpose}" if self.overexpose else ""
+        out += f" --warm {self.warm}" if self.warm else ""
+        return out + (f" --perception-seed {self.seed}" if self.seed else "")
+
+
+def perception_files(backbone):
+    """A perception backbone's checkpoint and its SAIL feature tables in build/train/."""
+    b = backbone
+    stem = "perception" if b.cnn == "compact" else f"perception-{b.cnn}"
+    stem += "" if b.worlds == 400 else f"-n{b.worlds}"
+    stem += f"-x{round(100 * b.overexpose)}" if b.overexpose else ""
+    stem += f"-w{round(100 * b.warm)}" if b.warm else ""
+    stem += f"-s{b.seed}" if b.seed else ""
     return TRAIN_DIR / f"{stem}.pt", TRAIN_DIR / f"{stem}-features.npz"
 
 
-def kept_perception_files(cnn, perception_worlds=400, overexpose=0.0):
+def kept_perception_files(backbone):
     """perception_files to read: build/train/'s, or where that has none, the copy committed in export/backbones/
     (a backbone trained again on another machine is not the same bytes, so runs on it need that copy)."""
-    ck, table = perception_files(cnn, perception_worlds, overexpose)
+    ck, table = perception_files(backbone)
     kept = KEPT_DIR / ck.name, KEPT_DIR / table.name
     return kept if not ck.exists() and kept[0].exists() else (ck, table)
 
 
-def load_features(heldout, worlds, features="cnn", cnn="compact", perception_worlds=400, overexpose=0.0):
+def load_features(heldout, worlds, features="cnn", backbone=Backbone()):
     """cnn: the fold's frozen backbone features (train backbone); oracle: the renderer's ground-truth labels, one-hot
     per head and view (an upper bound for training experiments, never shipped); oracle-visible: the same with the
     perception backbone's heads (item_visible, what each view shows, instead of item_here)."""
@@ -260,10 +293,9 @@ def load_features(heldout, worlds, features="cnn", cnn="compact", perception_wor
         z = np.load(p)
         return Features({m: z[m] for m in data.MAPS}, worlds, columns=None)
     if features == "perception":  # one backbone for every fold, trained on generated worlds only
-        p = kept_perception_files(cnn, perception_worlds, overexpose)[1]
+        p = kept_perception_files(backbone)[1]
         if not p.exists():
-            raise SystemExit(f"{p} is missing: run `python -m export.train perception --cnn {cnn} "
-                             f"--perception-worlds {perception_worlds} --overexpose {overexpose}` first")
+            raise SystemExit(f"{p} is missing: run `{backbone.command()}` first")
         z = np.load(p)
         return Features({m: z[m] for m in data.MAPS}, worlds, columns=label_columns(PERCEPTION_HEADS))
     p = TRAIN_DIR / f"features-{heldout}.npz"
@@ -276,12 +308,12 @@ def load_features(heldout, worlds, features="cnn", cnn="compact", perception_wor
 CAMERAS = 8  # random-camera renders of the SAIL maps (render --perturb random --seed 1..8) behind --camera
 
 
-def camera_features(cnn="compact", perception_worlds=400, cameras=None):
+def camera_features(backbone=Backbone(), cameras=None):
     """The perception backbone's tables of the SAIL maps' node frames, each frame through a random camera (drawn per
     frame as the generated worlds' views are), one table per seed 1..cameras: what `--camera` trains on. Cached next
     to the clean tables. cameras: CAMERAS unless given."""
     cameras = cameras or CAMERAS
-    ck_path, table_path = perception_files(cnn, perception_worlds)
+    ck_path, table_path = perception_files(backbone)
     path = table_path.with_name(table_path.name.replace("-features.npz", f"-camera{cameras}-features.npz"))
     worlds = data.load_worlds()
     if not path.exists():
@@ -402,9 +434,9 @@ class EntitySwap:
 
 def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=0.0, word_dropout=0.0,
               name=None, max_train=None, log=None, out_dir=TRAIN_DIR, quiet=False, feat_dropout=0.0,
-              features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, cnn="compact", templates=0,
-              ema=0.0, distill_from=None, distill=0.5, perception_worlds=400, camera=0.0,
-              clean_teacher=False, enc_hidden=ENC_HIDDEN, chains=False, detours=0.0, overexpose=0.0):
+              features="cnn", swap=0.0, modality_dropout=0.0, heading=True, late=False, backbone=Backbone(),
+              templates=0, ema=0.0, distill_from=None, distill=0.5, camera=0.0, clean_teacher=False,
+              enc_hidden=ENC_HIDDEN, chains=False, detours=0.0):
     """ema > 0: dev selection, best.pt and the exported model use an exponential moving average of the weights
     (decay `ema` per batch, warmed up as min(ema, (1 + n) / (10 + n))), which smooths the epoch-to-epoch noise
     that best-of-epochs selection on a small dev half otherwise picks up.
@@ -430,19 +462,19 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
                                   np.random.default_rng(10_000 + seed))
     for e in train + dev + test:
         vocab.encode(e["text"])  # asserts 1..64 tokens
-    feats = load_features(heldout, worlds, features, cnn, perception_worlds, overexpose) if kind == "vg" else None
+    feats = load_features(heldout, worlds, features, backbone) if kind == "vg" else None
     feat_dim = feats.table[data.MAPS[0]].shape[-1] if feats else 0
     if camera > 0 and features != "perception":
         raise SystemExit("--camera trains on the perception backbone's tables of other cameras: it needs --features perception")
     if clean_teacher and not (camera > 0 and distill_from):
         raise SystemExit("--clean-teacher gives the teachers the clean features in camera batches: it needs --camera and --distill-from")
-    if camera > 0 and overexpose:
-        raise SystemExit("--camera reads the tables of the backbone without --overexpose; give one of the two")
-    cameras = camera_features(cnn, perception_worlds) if camera > 0 else []
+    if camera > 0 and (backbone.overexpose or backbone.warm):
+        raise SystemExit("--camera reads the random-camera tables of a backbone without --overexpose or --warm; "
+                         "give one of the two")
+    cameras = camera_features(backbone) if camera > 0 else []
     model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout, heading=heading,
                       late=late, enc_hidden=enc_hidden)
-    student = feature_spec(dict(kind=kind, features=features, cnn=cnn, perception_worlds=perception_worlds,
-                                overexpose=overexpose))
+    student = None if kind == "lo" else (features, backbone)
     teachers, teacher_paths = load_teachers(distill_from, heldout, vocab, worlds=worlds, student=student) \
         if distill_from else ((), [])
     opt = torch.optim.Adam(model.parameters())
@@ -467,11 +499,7 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         cfg.update(features=features, swap=swap, modality_dropout=modality_dropout, heading=heading, late=late,
                    templates=templates)
     if kind == "vg" and features == "perception":
-        cfg.update(cnn=cnn)
-        if perception_worlds != 400:  # the runs before this option read the 400-world backbone and say nothing
-            cfg.update(perception_worlds=perception_worlds)
-        if overexpose:  # likewise: absent, a backbone trained without overexposed views
-            cfg.update(overexpose=overexpose)
+        cfg.update(backbone.config())
     if enc_hidden != ENC_HIDDEN:  # absent: the paper's width (runs recorded before the option)
         cfg.update(enc_hidden=enc_hidden)
     if ema > 0:
@@ -561,8 +589,7 @@ def finish(kind, heldout, model, vocab, worlds, feats, split, state, cfg, out, b
         # ensemble member for other oracle runs
         ck.update(arch="oracle")
     elif kind == "vg" and cfg.get("features") == "perception":
-        bb = torch.load(kept_perception_files(cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400),
-                                              cfg.get("overexpose", 0.0))[0], weights_only=False)
+        bb = torch.load(kept_perception_files(Backbone.of(cfg))[0], weights_only=False)
         ck.update(arch="perception", cnn=bb.get("cnn", "compact"), backbone=bb["model"], image=bb["image"],
                   backbone_weights=bb["weights"], head_sizes=bb["head_sizes"])
         training["backbone"] = bb["record"]
@@ -754,10 +781,22 @@ def overexposed(x, g):
     return (torch.from_numpy(x).float() * gain + offset).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
-def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-3, cnn="compact", overexpose=0.0):
-    """The perception backbone (model.Perception) on generated worlds only: no SAIL map in any training step, so one
-    backbone serves every fold and its features err alike on training and held-out maps. Writes
-    build/train/perception.pt and the SAIL maps' posterior tables (perception-features.npz)."""
+WARM = 0.25  # white balance of pretrain_perception's warmed views: R x (1 + w), B x (1 - w), w from -WARM to WARM
+
+
+def warmed(x, g):
+    """uint8 frames [n, h, w, 3] under a white balance along the warm-cold axis, one draw of w per frame (the issue's
+    `tint`, R x 1.15 and B x 0.85, is w = 0.15; the worlds' camera draws each channel's gain on its own, 0.85-1.15)."""
+    w = WARM * (2 * torch.rand(len(x), 1, 1, 1, generator=g) - 1)
+    gain = torch.cat([1 + w, torch.ones_like(w), 1 - w], dim=-1)
+    return (torch.from_numpy(x).float() * gain).round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+def pretrain_perception(backbone=Backbone(), views=60, epochs=30, batch=64, lr=2e-3):
+    """The perception backbone (model.Perception) on generated worlds only (`runtime worlds --seed <its seed + 1>`):
+    no SAIL map in any training step, so one backbone serves every fold and its features err alike on training and
+    held-out maps. Writes its checkpoint and the SAIL maps' posterior tables (perception_files)."""
+    seed, count, cnn, overexpose, warm = backbone.seed, backbone.worlds, backbone.cnn, backbone.overexpose, backbone.warm
     set_seed(seed)
     t0 = time.time()
     d = ensure_worlds(seed + 1, count, views)
@@ -771,13 +810,15 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     g = torch.Generator().manual_seed(seed)
     gx = torch.Generator().manual_seed(seed + 1)  # its own stream: the batches are those of the run without
-    ck_path, table_path = perception_files(cnn, count, overexpose)
+    gw = torch.Generator().manual_seed(seed + 2)  # likewise for the warmed views
+    ck_path, table_path = perception_files(backbone)
     log = ck_path.with_suffix(".log")
     n = len(Xn)
     for ep in range(epochs):
         net.train()
         perm = torch.randperm(n, generator=g)
         pick = torch.rand(n, generator=gx) < overexpose  # drawn afresh each epoch
+        warm_pick = torch.rand(n, generator=gw) < warm
         tot = 0.0
         for i in range(0, n, batch):
             idx = perm[i:i + batch]
@@ -785,6 +826,9 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
             if pick[idx].any():
                 over = idx[pick[idx]].numpy()
                 xb[pick[idx]] = torch.from_numpy(normalise(overexposed(X[over], gx), mean, std))
+            if warm_pick[idx].any():
+                sel = idx[warm_pick[idx]].numpy()
+                xb[warm_pick[idx]] = torch.from_numpy(normalise(warmed(X[sel], gw), mean, std))
             loss = sum(F.cross_entropy(z, Yt[idx, k]) for k, z in enumerate(net.logits(xb)))
             opt.zero_grad(); loss.backward(); opt.step()
             tot += loss.item() * len(idx)
@@ -797,9 +841,11 @@ def pretrain_perception(seed=0, count=400, views=60, epochs=30, batch=64, lr=2e-
     record = {"arch": "perception", "cnn": cnn, "heads": PERCEPTION_HEADS, "head_sizes": sizes, "worlds": str(d.name),
               "frames": int(n), "epochs": epochs, "seed": seed, "sail_node_frame_recognition": sail,
               **({"overexpose": overexpose, "overexposure": OVEREXPOSURE} if overexpose else {}),
+              **({"warm": WARM, "warm_share": warm} if warm else {}),
               "wall_time_seconds": round(time.time() - t0, 1)}
     weights = f"trained on {count} generated worlds ({n} frames), no SAIL map; frozen"
     weights += f" ({100 * overexpose:.0f} % of the views overexposed in each epoch)" if overexpose else ""
+    weights += f" ({100 * warm:.0f} % of the views warmed or cooled, |w| <= {WARM}, in each epoch)" if warm else ""
     torch.save({"model": net.state_dict(), "image": image, "record": record, "weights": weights,
                 "head_sizes": sizes, "cnn": cnn}, ck_path)
     return record
@@ -855,8 +901,7 @@ def restore_perception(model_dir):
     net.load_state_dict(ck["backbone"])
     training = json.loads((Path(model_dir) / "training.json").read_text())
     manifest = json.loads((Path(model_dir) / "manifest.json").read_text())
-    ck_path, table_path = perception_files(ck["cnn"], training["config"].get("perception_worlds", 400),
-                                           training["config"].get("overexpose", 0.0))
+    ck_path, table_path = perception_files(Backbone.of(training["config"]))
     sail = sail_tables(net, ck["image"]["mean"], ck["image"]["std"], table_path)
     if sail != training["backbone"]["sail_node_frame_recognition"]:
         raise SystemExit(f"{model_dir}: the restored backbone does not recognise the SAIL maps as its training.json says")
@@ -908,6 +953,12 @@ def main():
     ap.add_argument("--overexpose", type=float, default=0.0, metavar="SHARE",
                     help="perception: overexpose this share of the views afresh in every epoch (OVEREXPOSURE's "
                          "gain and offset, clipped); nav: the backbone read was trained so")
+    ap.add_argument("--warm", type=float, default=0.0, metavar="SHARE",
+                    help="perception: warm or cool this share of the views afresh in every epoch (R x (1 + w), "
+                         "B x (1 - w), |w| <= WARM); nav: the backbone read was trained so")
+    ap.add_argument("--perception-seed", type=int, default=0,
+                    help="perception: the backbone's training seed (its worlds: runtime worlds --seed S+1); nav: the "
+                         "seed of the backbone read")
     ap.add_argument("--restore", metavar="MODEL_DIR",
                     help="perception: take a shipped model's backbone (models/vg-grid) instead of training one")
     ap.add_argument("--name")
@@ -918,12 +969,12 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     TRAIN_DIR.mkdir(parents=True, exist_ok=True)
+    backbone = Backbone(a.cnn, a.perception_worlds, a.overexpose, a.warm, a.perception_seed)
     if a.what == "perception" and a.restore:
         print(json.dumps(restore_perception(a.restore), indent=1))
         return
     if a.what == "perception":
-        print(json.dumps(pretrain_perception(count=a.perception_worlds, epochs=a.bb_epochs, cnn=a.cnn,
-                                             overexpose=a.overexpose), indent=1))
+        print(json.dumps(pretrain_perception(backbone, epochs=a.bb_epochs), indent=1))
         return
     if a.heldout is None:
         ap.error(f"{a.what} needs --heldout (one of {', '.join(data.MAPS)})")
@@ -932,9 +983,9 @@ def main():
         return
     r = train_nav(a.kind, a.heldout, a.epochs, a.patience, a.batch, a.seed, a.dropout, a.word_dropout, a.name,
                   out_dir=a.out_dir, feat_dropout=a.feat_dropout, features=a.features, swap=a.swap,
-                  modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, cnn=a.cnn,
+                  modality_dropout=a.modality_dropout, heading=not a.no_heading, late=a.late, backbone=backbone,
                   templates=a.templates, ema=a.ema, distill_from=a.distill_from, distill=a.distill,
-                  perception_worlds=a.perception_worlds, overexpose=a.overexpose, camera=a.camera,
+                  camera=a.camera,
                   clean_teacher=a.clean_teacher, enc_hidden=a.encoder_hidden, chains=a.chains,
                   detours=a.detours)
     tr = finish(a.kind, a.heldout, *r)

@@ -186,19 +186,43 @@ def test_an_ensemble_decides_by_the_mean_of_its_agents_probabilities(episodes):
 
 def test_a_perception_backbone_is_named_by_its_cnn_and_worlds_and_ensembles_do_not_mix_them():
     from export import sweep
-    assert train.perception_files("patch")[0].name == "perception-patch.pt"  # the shipped one keeps its name
-    assert train.perception_files("patch", 800)[1].name == "perception-patch-n800-features.npz"
-    assert train.perception_files("compact", 800)[0].name == "perception-n800.pt"
-    assert train.perception_files("patch", 800, 0.3)[0].name == "perception-patch-n800-x30.pt"
-    assert sweep.feature_of("px-patch800-swap-md-nohead") == ("vg", "perception", "patch", 800, 0.0)
-    assert sweep.feature_of("px-patch-swap-md-nohead") == ("vg", "perception", "patch", 400, 0.0)
-    assert sweep.feature_of("px-patch800x30-swap-md-nohead-kdvl-ch") == ("vg", "perception", "patch", 800, 0.3)
+    B = train.Backbone
+    assert train.perception_files(B("patch"))[0].name == "perception-patch.pt"  # the shipped one keeps its name
+    assert train.perception_files(B("patch", 800))[1].name == "perception-patch-n800-features.npz"
+    assert train.perception_files(B("compact", 800))[0].name == "perception-n800.pt"
+    assert train.perception_files(B("patch", 800, 0.3))[0].name == "perception-patch-n800-x30.pt"
+    assert train.perception_files(B("patch", 800, warm=0.5, seed=1))[0].name == "perception-patch-n800-w50-s1.pt"
+    assert sweep.feature_of("px-patch800-swap-md-nohead") == ("vg", "perception", B("patch", 800))
+    assert sweep.feature_of("px-patch-swap-md-nohead") == ("vg", "perception", B("patch", 400))
+    assert sweep.feature_of("px-patch800x30-swap-md-nohead-kdvl-ch") == ("vg", "perception", B("patch", 800, 0.3))
+    assert sweep.feature_of("px-patch800c1-swap-md-nohead-kdvl-ch") == ("vg", "perception", B("patch", 800, seed=1))
+    assert sweep.feature_of("px-patch800w50-swap-md-nohead-kdvl-ch") == ("vg", "perception",
+                                                                         B("patch", 800, warm=0.5, seed=1))
     with pytest.raises(SystemExit, match="read different features"):
         sweep.ensemble(["px-patch-swap-md-nohead", "px-patch800-swap-md-nohead"])
     # a run's record names the backbone it read, so its teachers and ensembles read the same tables
     assert train.feature_spec({"kind": "vg", "features": "perception", "cnn": "patch", "perception_worlds": 800,
-                               "overexpose": 0.3}) == ("perception", "patch", 800, 0.3)
-    assert train.feature_spec({"kind": "vg", "features": "perception", "cnn": "patch"}) == ("perception", "patch", 400, 0.0)
+                               "overexpose": 0.3}) == ("perception", B("patch", 800, 0.3))
+    assert train.feature_spec({"kind": "vg", "features": "perception", "cnn": "patch"}) == ("perception", B("patch"))
+    # and a config records only what differs from the defaults, so the runs recorded before an option read the same
+    b = B("patch", 800, warm=0.5, seed=1)
+    assert b.config() == {"cnn": "patch", "perception_worlds": 800, "warm": 0.5, "perception_seed": 1}
+    assert B("patch").config() == {"cnn": "patch"} and train.Backbone.of(b.config()) == b
+    assert b.command() == "python -m export.train perception --cnn patch --perception-worlds 800 --warm 0.5 " \
+                          "--perception-seed 1"
+
+
+def test_warmed_frames_move_red_and_blue_apart_by_one_draw_per_frame():
+    g = torch.Generator().manual_seed(0)
+    x = np.random.default_rng(0).integers(40, 200, (64, 4, 4, 3)).astype(np.uint8)
+    y = train.warmed(x, g)
+    assert y.dtype == np.uint8 and y.shape == x.shape
+    assert np.array_equal(y[..., 1], x[..., 1])  # green is untouched
+    gain = y.astype(float) / x  # per frame: R x (1 + w), B x (1 - w), one w for all its pixels (to rounding)
+    w_r, w_b = gain[..., 0].reshape(64, -1) - 1, 1 - gain[..., 2].reshape(64, -1)
+    assert np.all(np.ptp(w_r, axis=1) < 0.03) and np.all(np.abs(w_r.mean(1) - w_b.mean(1)) < 0.02)
+    w = w_r.mean(1)
+    assert np.all(np.abs(w) <= train.WARM + 0.01) and w.min() < -0.1 and w.max() > 0.1  # both ways, up to WARM
 
 
 def test_overexposed_frames_clip_their_highlights_and_keep_their_order():
@@ -242,7 +266,8 @@ def test_a_shipped_perception_model_converts_back_to_training_form_with_the_same
 
 def test_shipped_models_are_teachers_and_a_language_only_teacher_reads_the_words_as_written(episodes):
     vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), "grid")[0])
-    models, paths = train.load_teachers(["models/vg", "models/lo"], "grid", vocab, student=("perception", "patch", 400, 0.0))
+    models, paths = train.load_teachers(["models/vg", "models/lo"], "grid", vocab,
+                                        student=("perception", train.Backbone("patch")))
     assert [p.split(" (sha256 ")[0] for p in paths] == ["models/vg-grid/reference.pt", "models/lo-grid/reference.pt"]
     assert all(len(p.split(" (sha256 ")[1]) == 17 for p in paths)  # 16 hex digits and the bracket
     assert [m.kind for m, _ in models] == ["vg", "lo"]
@@ -290,7 +315,7 @@ def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students
     train.restore_perception(data.ROOT / "models" / "vg-grid")
     vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), "grid")[0])
     worlds = data.load_worlds()
-    student_spec = ("oracle", "compact", 400, 0.0)
+    student_spec = ("oracle", train.Backbone())
     models, paths = train.load_teachers(["models/vg@HEAD", "models/lo"], "grid", vocab, worlds=worlds,
                                         student=student_spec)
     assert paths[0].startswith("models/vg-grid/reference.pt@HEAD (sha256 ")
@@ -298,7 +323,7 @@ def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students
     assert lf is None and tf is not None
     (_, own), _ = train.load_teachers(["models/vg", "models/lo"], "grid", vocab, worlds=worlds, student=None)
     assert own is not None  # a language-only student: the vg teacher reads its own features too
-    pixels = train.load_features("grid", worlds, "perception", "patch")
+    pixels = train.load_features("grid", worlds, "perception", train.Backbone("patch"))
     assert all(np.array_equal(tf.table[m], pixels.table[m]) for m in data.MAPS)
     with pytest.raises(SystemExit, match=r"models/vg-grid/reference\.pt at commit nope"):
         train.load_teachers(["models/vg@nope"], "grid", vocab)
@@ -323,9 +348,9 @@ def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students
 
 def test_an_ensemble_of_shipped_models_mixes_kinds_and_names_an_unknown_prefix():
     from export import sweep
-    assert sweep.feature_of("models/vg") == ("vg", "perception", "patch", 400, 0.0)
-    assert sweep.feature_of("models/lo") == ("lo", None, None, None, None)
-    assert sweep.feature_of("lo-kd") == ("lo", None, None, None, None)
+    assert sweep.feature_of("models/vg") == ("vg", "perception", train.Backbone("patch", 400))
+    assert sweep.feature_of("models/lo") == ("lo", None, None)
+    assert sweep.feature_of("lo-kd") == ("lo", None, None)
     with pytest.raises(SystemExit, match=r"models/nope-grid/training\.json is missing"):
         sweep.feature_of("models/nope")
     with pytest.raises(SystemExit, match=r"unknown configuration 'nope'"):
@@ -337,26 +362,34 @@ def test_restoring_the_shipped_perception_backbone_gives_the_recognition_pretrai
     rec = train.restore_perception(data.ROOT / "models" / "vg-grid")  # refuses a backbone that recognises otherwise
     pretrained = json.loads((data.ROOT / "models" / "vg-grid" / "training.json").read_text())["backbone"]
     assert rec == pretrained and rec["worlds"] and rec["frames"] == 24000  # how it was made travels on
-    ck_path, table_path = train.perception_files("patch")
+    ck_path, table_path = train.perception_files(train.Backbone("patch"))
     assert ck_path.parent == tmp_path and ck_path.exists()
     assert torch.load(ck_path, weights_only=False)["weights"].startswith("trained on 400 generated worlds")
-    feats = train.load_features("grid", data.load_worlds(), "perception", "patch")
+    feats = train.load_features("grid", data.load_worlds(), "perception", train.Backbone("patch"))
     assert feats.table["grid"].shape[-1] == sum(rec["head_sizes"])
     with pytest.raises(SystemExit, match=r"lo-grid has no perception backbone"):
         train.restore_perception(data.ROOT / "models" / "lo-grid")
 
 
-def test_the_kept_800_world_backbone_gives_its_kept_tables_and_recorded_recognition(tmp_path):
-    """export/backbones/ stands in for build/train/ on another machine: its tables must be the backbone's own."""
-    kept = data.ROOT / "export" / "backbones"
-    ck = torch.load(kept / "perception-patch-n800.pt", weights_only=False)
-    assert ck["record"]["worlds"] == "s1-n800-v60" and "overexpose" not in ck["record"]
+@pytest.mark.parametrize("kept", [train.Backbone("patch", 800), train.Backbone("patch", 800, seed=1),
+                                  train.Backbone("patch", 800, warm=0.5, seed=1)], ids=lambda b: b.command())
+def test_each_kept_800_world_backbone_is_what_its_name_says_and_gives_its_kept_tables(kept, tmp_path, monkeypatch):
+    """export/backbones/ stands in for build/train/ on another machine: its tables must be the backbone's own, and
+    its record must say it was trained as the Backbone that reads it by name."""
+    monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)
+    ck_path, table_path = train.kept_perception_files(kept)
+    assert ck_path.parent == data.ROOT / "export" / "backbones"
+    ck = torch.load(ck_path, weights_only=False)
+    rec = ck["record"]
+    assert rec["worlds"] == f"s{kept.seed + 1}-n{kept.worlds}-v60" and rec["seed"] == kept.seed
+    assert ck["cnn"] == kept.cnn and "overexpose" not in rec and rec.get("warm_share", 0.0) == kept.warm
+    assert ("warmed or cooled" in ck["weights"]) == bool(kept.warm)
     net = train.Perception(ck["head_sizes"], kernel=train.CNN_KERNEL[ck["cnn"]])
     net.load_state_dict(ck["model"])
     sail = train.sail_tables(net, ck["image"]["mean"], ck["image"]["std"], tmp_path / "t.npz")
-    assert sail == ck["record"]["sail_node_frame_recognition"]
-    assert all(sail[m]["item_visible"]["accuracy"] >= 0.90 for m in data.MAPS)  # why it is a candidate
-    now, kept_tables = np.load(tmp_path / "t.npz"), np.load(kept / "perception-patch-n800-features.npz")
+    assert sail == rec["sail_node_frame_recognition"]
+    assert all(sail[m]["item_visible"]["accuracy"] >= 0.90 for m in data.MAPS)  # why each is a candidate
+    now, kept_tables = np.load(tmp_path / "t.npz"), np.load(table_path)
     for m in data.MAPS:
         # to float rounding: another CPU's kernels (AVX-512 on an AMD EPYC) sum in another order, 2.3e-6 apart
         np.testing.assert_allclose(now[m], kept_tables[m], atol=1e-5)
@@ -366,16 +399,16 @@ def test_a_checkout_without_trained_backbones_reads_the_kept_copies(tmp_path, mo
     """build/train/ first, export/backbones/ where build/train/ has none, and a named error where neither has it."""
     monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)
     kept = data.ROOT / "export" / "backbones"
-    assert train.kept_perception_files("patch", 800) == (kept / "perception-patch-n800.pt",
-                                                          kept / "perception-patch-n800-features.npz")
-    f = train.load_features("grid", data.load_worlds(), "perception", "patch", 800)
+    assert train.kept_perception_files(train.Backbone("patch", 800)) == (kept / "perception-patch-n800.pt",
+                                                                         kept / "perception-patch-n800-features.npz")
+    f = train.load_features("grid", data.load_worlds(), "perception", train.Backbone("patch", 800))
     z = np.load(kept / "perception-patch-n800-features.npz")
     assert all(np.array_equal(f.table[m], z[m]) for m in data.MAPS)
     (tmp_path / "perception-patch-n800.pt").write_bytes(b"")  # one trained here wins
-    assert train.kept_perception_files("patch", 800)[0] == tmp_path / "perception-patch-n800.pt"
+    assert train.kept_perception_files(train.Backbone("patch", 800))[0] == tmp_path / "perception-patch-n800.pt"
     with pytest.raises(SystemExit, match=r"perception-patch-n800-x30-features.npz is missing: run `python -m "
                        r"export.train perception --cnn patch --perception-worlds 800 --overexpose 0.3` first"):
-        train.load_features("grid", data.load_worlds(), "perception", "patch", 800, 0.3)
+        train.load_features("grid", data.load_worlds(), "perception", train.Backbone("patch", 800, 0.3))
     # the shipped models' backbone has a kept copy too, the same tables: a checkout trains on it without --restore
     restored = tmp_path / "restored"
     monkeypatch.setattr(train, "TRAIN_DIR", restored)
@@ -386,6 +419,24 @@ def test_a_checkout_without_trained_backbones_reads_the_kept_copies(tmp_path, mo
     assert all(np.allclose(z[m], k[m], atol=1e-5) for m in data.MAPS)  # recomputed here: to float rounding
 
 
+def test_a_run_on_the_warm_backbone_records_it_and_ships_it(tmp_path, monkeypatch):
+    """The config names the backbone read (seed and warm views included), and the final checkpoint carries that
+    backbone's weights and record, so an export of the run runs the backbone the navigator was trained on."""
+    monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)  # no build/train/ backbone: the kept copy is read
+    warm = train.Backbone("patch", 800, warm=0.5, seed=1)
+    model, vocab, worlds, feats, split, state, cfg, out = train.train_nav(
+        "vg", "grid", epochs=1, batch=4, max_train=8, out_dir=tmp_path, quiet=True, features="perception",
+        backbone=warm, name="warm")
+    assert {k: cfg[k] for k in ("cnn", "perception_worlds", "warm", "perception_seed")} == warm.config()
+    assert "overexpose" not in cfg and train.Backbone.of(cfg) == warm
+    kept = torch.load(train.kept_perception_files(warm)[0], weights_only=False)
+    train.finish("vg", "grid", model, vocab, worlds, feats, ([], split[1][:2], split[2][:2]), state, cfg, out)
+    made = torch.load(out / "final.pt", weights_only=False)
+    assert made["arch"] == "perception" and made["backbone_weights"] == kept["weights"]
+    assert all(torch.equal(made["backbone"][k], kept["model"][k]) for k in kept["model"])
+    assert made["training"]["backbone"]["seed"] == 1 and made["training"]["backbone"]["warm_share"] == 0.5
+
+
 def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(episodes, tmp_path, monkeypatch):
     """--camera trains on the perception backbone's tables of the maps rendered through a random camera per frame:
     the same labels' evidence, blurred by the camera (not the clean tables, not equal to each other), cached, and
@@ -393,8 +444,8 @@ def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(
     monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)
     train.restore_perception(data.ROOT / "models" / "vg-grid")
     worlds = data.load_worlds()
-    clean = train.load_features("grid", worlds, "perception", "patch")
-    cams = train.camera_features("patch", cameras=2)
+    clean = train.load_features("grid", worlds, "perception", train.Backbone("patch"))
+    cams = train.camera_features(train.Backbone("patch"), cameras=2)
     assert len(cams) == 2 and cams[0].columns == clean.columns
     for m in data.MAPS:
         a, b, c = clean.table[m], cams[0].table[m], cams[1].table[m]
@@ -403,13 +454,13 @@ def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(
         # a camera changes how sure the backbone is more often than what it sees: most posteriors move less than 0.5
         agree = np.mean(np.abs(a - b) < 0.5)
         assert agree > 0.8, f"{m}: the camera changed {1 - agree:.0%} of the posteriors by more than 0.5"
-    again = train.camera_features("patch", cameras=2)
+    again = train.camera_features(train.Backbone("patch"), cameras=2)
     assert all(np.array_equal(x.table[m], y.table[m]) for x, y in zip(cams, again) for m in data.MAPS)
     with pytest.raises(SystemExit, match="--camera .* needs --features perception"):
         train.train_nav("vg", "grid", epochs=1, max_train=8, out_dir=tmp_path, quiet=True, features="oracle", camera=0.5)
     monkeypatch.setattr(train, "CAMERAS", 2)  # the cached tables above
     *_, state, cfg, _ = train.train_nav("vg", "grid", epochs=1, batch=4, max_train=8, out_dir=tmp_path, quiet=True,
-                                        features="perception", cnn="patch", camera=1.0, name="cam")
+                                        features="perception", backbone=train.Backbone("patch"), camera=1.0, name="cam")
     assert state["epoch"] == 1 and cfg["camera"] == 1.0 and cfg["cameras"] == 2
     # --clean-teacher: in a camera batch a teacher that reads the student's features gets the clean table instead
     calls = []
@@ -426,9 +477,9 @@ def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(
     monkeypatch.setattr(train, "load_teachers", lambda *a, **k: ([(_FeatureSpy(), None)], ["spy"]))
     with pytest.raises(SystemExit, match="--clean-teacher .* needs --camera and --distill-from"):
         train.train_nav("vg", "grid", epochs=1, max_train=8, out_dir=tmp_path, quiet=True, features="perception",
-                        cnn="patch", camera=0.5, clean_teacher=True)
+                        backbone=train.Backbone("patch"), camera=0.5, clean_teacher=True)
     *_, cfg, _ = train.train_nav("vg", "grid", epochs=1, batch=1, max_train=8, out_dir=tmp_path, quiet=True,
-                                 features="perception", cnn="patch", camera=0.5, clean_teacher=True,
+                                 features="perception", backbone=train.Backbone("patch"), camera=0.5, clean_teacher=True,
                                  distill_from=["spy"], name="cam-ct")
     assert cfg["clean_teacher"] is True and len(calls) == 8
     on_camera = [tf for seen, tf in calls if not is_clean(seen)]
@@ -460,7 +511,7 @@ def test_an_oracle_run_keeps_a_final_checkpoint_to_teach_with_that_is_never_ship
     assert all(torch.equal(made["model"][k], again["model"][k]) for k in made["model"])
     assert {k: v for k, v in made.items() if k != "model"} == {k: v for k, v in again.items() if k != "model"}
     (teacher, tf), = train.load_teachers(["oracle"], "grid", vocab, runs=tmp_path, worlds=worlds,
-                                         student=("oracle", "compact", 400, 0.0))[0]
+                                         student=("oracle", train.Backbone()))[0]
     assert tf is None and not teacher.use_heading
     monkeypatch.setattr(sweep, "RUNS", tmp_path)
     monkeypatch.setattr(sweep, "recorded", lambda: {("oracle", f, 1): {"dev_beam": 0.5, "seed": 1} for f in data.MAPS})
