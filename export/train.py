@@ -311,14 +311,16 @@ CAMERAS = 8  # random-camera renders of the SAIL maps (render --perturb random -
 def camera_features(backbone=Backbone(), cameras=None):
     """The perception backbone's tables of the SAIL maps' node frames, each frame through a random camera (drawn per
     frame as the generated worlds' views are), one table per seed 1..cameras: what `--camera` trains on. Cached next
-    to the clean tables. cameras: CAMERAS unless given."""
+    to the clean tables in build/train/. cameras: CAMERAS unless given."""
     cameras = cameras or CAMERAS
-    ck_path, table_path = perception_files(backbone)
+    ck_path = kept_perception_files(backbone)[0]
+    table_path = perception_files(backbone)[1]
     path = table_path.with_name(table_path.name.replace("-features.npz", f"-camera{cameras}-features.npz"))
     worlds = data.load_worlds()
     if not path.exists():
         if not ck_path.exists():
-            raise SystemExit(f"{ck_path} is missing: run `python -m export.train perception --restore models/vg-grid` first")
+            raise SystemExit(f"{ck_path} is missing: run `{backbone.command()}` (or `python -m export.train "
+                             "perception --restore models/vg-grid` for the shipped one) first")
         ck = torch.load(ck_path, weights_only=False)
         net = Perception(ck["head_sizes"], kernel=CNN_KERNEL[ck["cnn"]])
         net.load_state_dict(ck["model"])
@@ -468,9 +470,6 @@ def train_nav(kind, heldout, epochs=100, patience=15, batch=32, seed=1, dropout=
         raise SystemExit("--camera trains on the perception backbone's tables of other cameras: it needs --features perception")
     if clean_teacher and not (camera > 0 and distill_from):
         raise SystemExit("--clean-teacher gives the teachers the clean features in camera batches: it needs --camera and --distill-from")
-    if camera > 0 and (backbone.overexpose or backbone.warm):
-        raise SystemExit("--camera reads the random-camera tables of a backbone without --overexpose or --warm; "
-                         "give one of the two")
     cameras = camera_features(backbone) if camera > 0 else []
     model = Navigator(kind, len(vocab), feat_dim, dropout=dropout, feat_dropout=feat_dropout, heading=heading,
                       late=late, enc_hidden=enc_hidden)

@@ -8,6 +8,8 @@ import torch
 from export import agent, data, train
 from export.model import Navigator, load_navigator
 
+SHIPPED = train.Backbone("patch", 800, warm=0.5, seed=1)  # the shipped vg models' backbone (RESULTS, 28th session)
+
 
 def test_two_epoch_smoke_training_lowers_loss(tmp_path, episodes):
     _, _, _, _, _, state, _, _ = train.train_nav("lo", "jelly", epochs=2, patience=5, batch=8, max_train=24,
@@ -267,7 +269,7 @@ def test_a_shipped_perception_model_converts_back_to_training_form_with_the_same
 def test_shipped_models_are_teachers_and_a_language_only_teacher_reads_the_words_as_written(episodes):
     vocab = data.Vocab.build(e["text"] for e in data.splits(data.load_episodes(), "grid")[0])
     models, paths = train.load_teachers(["models/vg", "models/lo"], "grid", vocab,
-                                        student=("perception", train.Backbone("patch")))
+                                        student=("perception", SHIPPED))
     assert [p.split(" (sha256 ")[0] for p in paths] == ["models/vg-grid/reference.pt", "models/lo-grid/reference.pt"]
     assert all(len(p.split(" (sha256 ")[1]) == 17 for p in paths)  # 16 hex digits and the bracket
     assert [m.kind for m, _ in models] == ["vg", "lo"]
@@ -323,7 +325,7 @@ def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students
     assert lf is None and tf is not None
     (_, own), _ = train.load_teachers(["models/vg", "models/lo"], "grid", vocab, worlds=worlds, student=None)
     assert own is not None  # a language-only student: the vg teacher reads its own features too
-    pixels = train.load_features("grid", worlds, "perception", train.Backbone("patch"))
+    pixels = train.load_features("grid", worlds, "perception", SHIPPED)
     assert all(np.array_equal(tf.table[m], pixels.table[m]) for m in data.MAPS)
     with pytest.raises(SystemExit, match=r"models/vg-grid/reference\.pt at commit nope"):
         train.load_teachers(["models/vg@nope"], "grid", vocab)
@@ -348,7 +350,10 @@ def test_a_teacher_that_saw_other_features_reads_its_own_swapped_as_the_students
 
 def test_an_ensemble_of_shipped_models_mixes_kinds_and_names_an_unknown_prefix():
     from export import sweep
-    assert sweep.feature_of("models/vg") == ("vg", "perception", train.Backbone("patch", 400))
+    assert all(train.feature_spec(json.loads((data.ROOT / "models" / f"vg-{m}" / "training.json").read_text())
+                                  ["config"]) == ("perception", SHIPPED) for m in data.MAPS)
+    assert sweep.feature_of("models/vg") == ("vg", "perception", SHIPPED)
+    assert sweep.feature_of("models/vg@7c7ef63") == ("vg", "perception", train.Backbone("patch", 400))
     assert sweep.feature_of("models/lo") == ("lo", None, None)
     assert sweep.feature_of("lo-kd") == ("lo", None, None)
     with pytest.raises(SystemExit, match=r"models/nope-grid/training\.json is missing"):
@@ -361,11 +366,13 @@ def test_restoring_the_shipped_perception_backbone_gives_the_recognition_pretrai
     monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)
     rec = train.restore_perception(data.ROOT / "models" / "vg-grid")  # refuses a backbone that recognises otherwise
     pretrained = json.loads((data.ROOT / "models" / "vg-grid" / "training.json").read_text())["backbone"]
-    assert rec == pretrained and rec["worlds"] and rec["frames"] == 24000  # how it was made travels on
-    ck_path, table_path = train.perception_files(train.Backbone("patch"))
+    # how it was made travels on
+    assert rec == pretrained and rec["worlds"] == "s2-n800-v60" and rec["frames"] == 48000 and rec["seed"] == 1
+    ck_path, table_path = train.perception_files(SHIPPED)
     assert ck_path.parent == tmp_path and ck_path.exists()
-    assert torch.load(ck_path, weights_only=False)["weights"].startswith("trained on 400 generated worlds")
-    feats = train.load_features("grid", data.load_worlds(), "perception", train.Backbone("patch"))
+    weights = torch.load(ck_path, weights_only=False)["weights"]
+    assert weights.startswith("trained on 800 generated worlds") and "50 % of the views warmed or cooled" in weights
+    feats = train.load_features("grid", data.load_worlds(), "perception", SHIPPED)
     assert feats.table["grid"].shape[-1] == sum(rec["head_sizes"])
     with pytest.raises(SystemExit, match=r"lo-grid has no perception backbone"):
         train.restore_perception(data.ROOT / "models" / "lo-grid")
@@ -444,8 +451,8 @@ def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(
     monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)
     train.restore_perception(data.ROOT / "models" / "vg-grid")
     worlds = data.load_worlds()
-    clean = train.load_features("grid", worlds, "perception", train.Backbone("patch"))
-    cams = train.camera_features(train.Backbone("patch"), cameras=2)
+    clean = train.load_features("grid", worlds, "perception", SHIPPED)
+    cams = train.camera_features(SHIPPED, cameras=2)
     assert len(cams) == 2 and cams[0].columns == clean.columns
     for m in data.MAPS:
         a, b, c = clean.table[m], cams[0].table[m], cams[1].table[m]
@@ -454,13 +461,13 @@ def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(
         # a camera changes how sure the backbone is more often than what it sees: most posteriors move less than 0.5
         agree = np.mean(np.abs(a - b) < 0.5)
         assert agree > 0.8, f"{m}: the camera changed {1 - agree:.0%} of the posteriors by more than 0.5"
-    again = train.camera_features(train.Backbone("patch"), cameras=2)
+    again = train.camera_features(SHIPPED, cameras=2)
     assert all(np.array_equal(x.table[m], y.table[m]) for x, y in zip(cams, again) for m in data.MAPS)
     with pytest.raises(SystemExit, match="--camera .* needs --features perception"):
         train.train_nav("vg", "grid", epochs=1, max_train=8, out_dir=tmp_path, quiet=True, features="oracle", camera=0.5)
     monkeypatch.setattr(train, "CAMERAS", 2)  # the cached tables above
     *_, state, cfg, _ = train.train_nav("vg", "grid", epochs=1, batch=4, max_train=8, out_dir=tmp_path, quiet=True,
-                                        features="perception", backbone=train.Backbone("patch"), camera=1.0, name="cam")
+                                        features="perception", backbone=SHIPPED, camera=1.0, name="cam")
     assert state["epoch"] == 1 and cfg["camera"] == 1.0 and cfg["cameras"] == 2
     # --clean-teacher: in a camera batch a teacher that reads the student's features gets the clean table instead
     calls = []
@@ -477,9 +484,9 @@ def test_camera_features_are_the_backbone_s_posteriors_of_random_camera_renders(
     monkeypatch.setattr(train, "load_teachers", lambda *a, **k: ([(_FeatureSpy(), None)], ["spy"]))
     with pytest.raises(SystemExit, match="--clean-teacher .* needs --camera and --distill-from"):
         train.train_nav("vg", "grid", epochs=1, max_train=8, out_dir=tmp_path, quiet=True, features="perception",
-                        backbone=train.Backbone("patch"), camera=0.5, clean_teacher=True)
+                        backbone=SHIPPED, camera=0.5, clean_teacher=True)
     *_, cfg, _ = train.train_nav("vg", "grid", epochs=1, batch=1, max_train=8, out_dir=tmp_path, quiet=True,
-                                 features="perception", backbone=train.Backbone("patch"), camera=0.5, clean_teacher=True,
+                                 features="perception", backbone=SHIPPED, camera=0.5, clean_teacher=True,
                                  distill_from=["spy"], name="cam-ct")
     assert cfg["clean_teacher"] is True and len(calls) == 8
     on_camera = [tf for seen, tf in calls if not is_clean(seen)]
