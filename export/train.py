@@ -795,7 +795,7 @@ def pretrain_perception(backbone=Backbone(), views=60, epochs=30, batch=64, lr=2
     """The perception backbone (model.Perception) on generated worlds only (`runtime worlds --seed <its seed + 1>`):
     no SAIL map in any training step, so one backbone serves every fold and its features err alike on training and
     held-out maps. Writes its checkpoint and the SAIL maps' posterior tables (perception_files)."""
-    seed, count, cnn, overexpose, warm = backbone.seed, backbone.worlds, backbone.cnn, backbone.overexpose, backbone.warm
+    cnn, count, overexpose, warm, seed = backbone
     set_seed(seed)
     t0 = time.time()
     d = ensure_worlds(seed + 1, count, views)
