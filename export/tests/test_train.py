@@ -227,6 +227,22 @@ def test_warmed_frames_move_red_and_blue_apart_by_one_draw_per_frame():
     assert np.all(np.abs(w) <= train.WARM + 0.01) and w.min() < -0.1 and w.max() > 0.1  # both ways, up to WARM
 
 
+def test_pretraining_a_warm_backbone_writes_it_under_its_name_with_how_it_was_made(tmp_path, monkeypatch):
+    """One epoch on three tiny generated worlds: the checkpoint and tables land where Backbone names them, its
+    record and weights text say the views were warmed, and its worlds are the seed's own (seed + 1)."""
+    monkeypatch.setattr(train, "TRAIN_DIR", tmp_path)
+    monkeypatch.setattr(train, "WORLDS_DIR", tmp_path / "worlds")
+    b = train.Backbone("patch", 3, warm=0.5, seed=2)
+    rec = train.pretrain_perception(b, views=4, epochs=1, batch=4)
+    ck_path, table_path = train.perception_files(b)
+    assert ck_path.name == "perception-patch-n3-w50-s2.pt" and ck_path.exists() and table_path.exists()
+    ck = torch.load(ck_path, weights_only=False)
+    assert rec["worlds"] == "s3-n3-v4" and rec["seed"] == 2 and rec["frames"] == 12
+    assert rec["warm"] == train.WARM and rec["warm_share"] == 0.5 and "overexpose" not in rec
+    assert ck["cnn"] == "patch" and "50 % of the views warmed or cooled" in ck["weights"]
+    assert set(np.load(table_path).files) == set(data.MAPS)
+
+
 def test_overexposed_frames_clip_their_highlights_and_keep_their_order():
     g = torch.Generator().manual_seed(0)
     x = np.tile(np.arange(0, 256, 5, dtype=np.uint8), (2, 4, 1))[..., None].repeat(3, -1)[:, :, :48]  # [2, 4, 48, 3]
