@@ -136,7 +136,7 @@ CONFIGS = {
                                            "0.3", "--no-heading", "--distill-from", "models/vg@7c7ef63",
                                            "models/lo@7c7ef63", "--distill", "0.5", "--chains"],
     # the same on a second training of that backbone (pretraining seed 1, worlds seed 2): the control of
-    # px-patch800w50-* (its first records were trained on branch exp-warm's cdf0a5a, whose backbone had no seed in
+    # px-patch800w50-* (its first records were trained on branch exp-control's cdf0a5a, whose backbone had no seed in
     # its name)
     "px-patch800c1-swap-md-nohead-kdvl-ch": ["--kind", "vg", "--features", "perception", "--cnn", "patch",
                                              "--perception-worlds", "800", "--perception-seed", "1", *SHIPPED,
