@@ -452,9 +452,7 @@ def feature_of(config):
         return args[args.index(flag) + 1] if flag in args else default
     if arg("--kind", "vg") == "lo":
         return "lo", None, None
-    return (arg("--kind", "vg"), arg("--features", "cnn"),
-            Backbone(arg("--cnn", "compact"), int(arg("--perception-worlds", 400)), float(arg("--overexpose", 0.0)),
-                     float(arg("--warm", 0.0)), int(arg("--perception-seed", 0))))
+    return arg("--kind", "vg"), arg("--features", "cnn"), Backbone.of_args(args)
 
 
 def main():

@@ -227,6 +227,11 @@ def load_teachers(configs, heldout, vocab, runs=None, worlds=None, student=None)
     return teachers, names
 
 
+# Backbone's fields as a training config names them, in field order; as --perception-worlds and so on, train.py's
+# options of the same names
+BACKBONE_KEYS = ("cnn", "perception_worlds", "overexpose", "warm", "perception_seed")
+
+
 class Backbone(NamedTuple):
     """Which perception backbone (pretrain_perception): its convolutions (model.CNN_KERNEL), the generated worlds it
     was trained on, the shares of its views seen in each epoch through an overexposed camera (OVEREXPOSURE) and a
@@ -241,22 +246,24 @@ class Backbone(NamedTuple):
     def of(cls, cfg):
         """The backbone a training config read (a key is absent where it has its default, as in the runs recorded
         before its option)."""
-        return cls(cfg.get("cnn", "compact"), cfg.get("perception_worlds", 400), cfg.get("overexpose", 0.0),
-                   cfg.get("warm", 0.0), cfg.get("perception_seed", 0))
+        return cls(*(cfg.get(k, d) for k, d in zip(BACKBONE_KEYS, cls._field_defaults.values())))
+
+    @classmethod
+    def of_args(cls, args):
+        """The backbone a command line of `train.py nav` reads (a sweep configuration's arguments)."""
+        def arg(key, default):
+            flag = "--" + key.replace("_", "-")
+            return type(default)(args[args.index(flag) + 1]) if flag in args else default
+        return cls(*(arg(k, d) for k, d in zip(BACKBONE_KEYS, cls._field_defaults.values())))
 
     def config(self):
-        """The keys of `of` that differ from their defaults."""
-        d = Backbone()
-        keys = (("perception_worlds", self.worlds, d.worlds), ("overexpose", self.overexpose, d.overexpose),
-                ("warm", self.warm, d.warm), ("perception_seed", self.seed, d.seed))
-        return {"cnn": self.cnn, **{k: v for k, v, default in keys if v != default}}
+        """The keys `of` reads: cnn always, the others where they differ from their defaults."""
+        return {k: v for k, v, d in zip(BACKBONE_KEYS, self, self._field_defaults.values()) if k == "cnn" or v != d}
 
     def command(self):
         """The command that trains it."""
-        out = f"python -m export.train perception --cnn {self.cnn} --perception-worlds {self.worlds}"
-        out += f" --overexpose {self.overexpose}" if self.overexpose else ""
-        out += f" --warm {self.warm}" if self.warm else ""
-        return out + (f" --perception-seed {self.seed}" if self.seed else "")
+        return "python -m export.train perception " + " ".join(f"--{k.replace('_', '-')} {v}"
+                                                               for k, v in self.config().items())
 
 
 def perception_files(backbone):
@@ -822,12 +829,9 @@ def pretrain_perception(backbone=Backbone(), views=60, epochs=30, batch=64, lr=2
         for i in range(0, n, batch):
             idx = perm[i:i + batch]
             xb = Xn[idx]
-            if pick[idx].any():
-                over = idx[pick[idx]].numpy()
-                xb[pick[idx]] = torch.from_numpy(normalise(overexposed(X[over], gx), mean, std))
-            if warm_pick[idx].any():
-                sel = idx[warm_pick[idx]].numpy()
-                xb[warm_pick[idx]] = torch.from_numpy(normalise(warmed(X[sel], gw), mean, std))
+            for chosen, camera, gen in ((pick, overexposed, gx), (warm_pick, warmed, gw)):
+                if chosen[idx].any():
+                    xb[chosen[idx]] = torch.from_numpy(normalise(camera(X[idx[chosen[idx]].numpy()], gen), mean, std))
             loss = sum(F.cross_entropy(z, Yt[idx, k]) for k, z in enumerate(net.logits(xb)))
             opt.zero_grad(); loss.backward(); opt.step()
             tot += loss.item() * len(idx)
